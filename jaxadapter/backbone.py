@@ -1,0 +1,41 @@
+"""The frozen backbone as the rest of the package sees it: frames in, one feature vector per frame out.
+
+A backbone lives in a converted folder (``weights/NAME/``, see :mod:`jaxadapter.convert`); its
+``config.json`` names the kind, and :func:`load_backbone` hands the folder to that kind's class:
+
+* ``"vpt"``   -> :class:`jaxadapter.vpt.VPTBackbone`
+* ``"siglip"`` (FixRes: SigLIP 1 and fixed-resolution SigLIP2) and ``"siglip2"`` (NaFlex)
+  -> :class:`jaxadapter.siglip.SiglipBackbone`
+
+Every backbone class offers:
+
+* ``kind: str``, ``config`` (its frozen dataclass), ``params`` (pytree), ``feature_dim: int``,
+  ``input_size: tuple[int, int]`` (H, W the frames are resized to), ``identity: str`` (hash of config and
+  parameters, used by feature-cache manifests), ``num_params: int``;
+* ``encode(frames) -> np.ndarray [T, D]`` float32 for one episode's uint8 RGB frames ``[T, H, W, 3]``;
+* ``encode_stream(chunks) -> Iterator[np.ndarray [t, D]]``: the same over an iterator of frame chunks of
+  one episode, with bounded memory (VPT carries its transformer state from chunk to chunk).
+"""
+
+from __future__ import annotations
+
+import os
+
+from .convert import CheckpointError, load_converted, save_converted
+
+
+def load_backbone(path: str | os.PathLike):
+    """Load a converted backbone folder (written by ``convert_weights.py`` or :func:`save_backbone`)."""
+    kind, config, params, source = load_converted(path)
+    if kind == "vpt":
+        from .vpt import VPTBackbone
+
+        return VPTBackbone.from_converted(config, params, source=source, path=str(path))
+    if kind in ("siglip", "siglip2"):
+        from .siglip import SiglipBackbone
+
+        return SiglipBackbone.from_converted(kind, config, params, source=source, path=str(path))
+    raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
+
+
+__all__ = ["load_backbone", "save_converted"]
