@@ -12,9 +12,11 @@ Every backbone class offers:
 * ``kind: str``, ``config`` (its frozen dataclass), ``params`` (pytree), ``feature_dim: int``,
   ``input_size: tuple[int, int]`` (H, W the frames are resized to), ``identity: str`` (hash of config and
   parameters, used by feature-cache manifests), ``num_params: int``;
-* ``encode(frames) -> np.ndarray [T, D]`` float32 for one episode's uint8 RGB frames ``[T, H, W, 3]``;
-* ``encode_stream(chunks) -> Iterator[np.ndarray [t, D]]``: the same over an iterator of frame chunks of
-  one episode, with bounded memory (VPT carries its transformer state from chunk to chunk).
+* ``encode(frames) -> np.ndarray [T, D]`` float32 for one episode's uint8 RGB frames ``[T, H, W, 3]``
+  (resized inside when not at ``input_size``), computed from a fresh state;
+* ``stream() -> stream`` whose ``stream.encode(frames [t, H, W, 3]) -> np.ndarray [t, D]`` continues the
+  same episode chunk after chunk with bounded memory (VPT carries its transformer state between calls;
+  SigLIP has none). ``encode`` equals concatenating ``stream().encode`` over any chunking.
 """
 
 from __future__ import annotations
