@@ -333,3 +333,51 @@ def params_digest(flat: dict[str, np.ndarray], config: dict) -> str:
         h.update(a.tobytes())
     return h.hexdigest()[:16]
 
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+
+
+def main(argv=None) -> int:
+    """``convert_weights.py vpt --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(
+        prog="convert_weights.py",
+        description="Convert released PyTorch checkpoints into jaxadapter backbone folders "
+        "(params.safetensors + config.json). Nothing in a checkpoint is ever executed.",
+    )
+    sub = parser.add_subparsers(dest="family", required=True)
+    p_vpt = sub.add_parser("vpt", help="OpenAI VPT: a .model file (kwargs) and its .weights (state dict)")
+    p_vpt.add_argument("--model", required=True, help="e.g. foundation-model-1x.model")
+    p_vpt.add_argument("--weights", required=True, help="e.g. foundation-model-1x.weights")
+    p_vpt.add_argument("--out", required=True, help="output folder, e.g. weights/vpt-1x")
+    for name in ("siglip2", "siglip"):
+        p_sig = sub.add_parser(name, help="a local Hugging Face SigLIP/SigLIP2 folder (save_pretrained layout)")
+        p_sig.add_argument("--checkpoint", required=True, help="folder with config.json and model.safetensors / shards / pytorch_model.bin")
+        p_sig.add_argument("--out", required=True, help="output folder, e.g. weights/siglip2-b16")
+    args = parser.parse_args(argv)
+
+    try:
+        if args.family == "vpt":
+            from .vpt import convert_checkpoint
+
+            config, params, summary = convert_checkpoint(args.model, args.weights)
+            kind = "vpt"
+            source = {"model": str(args.model), "weights": str(args.weights)}
+        else:
+            from .siglip import convert_checkpoint
+
+            kind, config, params, summary = convert_checkpoint(args.checkpoint)
+            source = {"checkpoint": str(args.checkpoint)}
+        save_converted(args.out, kind, config, params, source=source)
+    except CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{kind}: {summary_line(summary)} -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
