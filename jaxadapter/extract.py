@@ -82,6 +82,16 @@ def _sources(ep) -> list[str]:
     return out
 
 
+def _relative(paths: list[str], root: Path) -> list[str]:
+    """Paths relative to the data folder where they lie under it (records stay valid if it moves)."""
+    root = Path(os.path.abspath(root))
+    out = []
+    for p in paths:
+        a = Path(os.path.abspath(p))
+        out.append(str(a.relative_to(root)) if a.is_relative_to(root) else str(a))
+    return out
+
+
 def _estimate_frames(ep) -> int:
     """Rows in the episode's .jsonl files (a cheap upper bound on its frames, for the progress bar)."""
     n = 0
@@ -278,6 +288,7 @@ def extract(
         raise ExtractError(f"{data_dir}: two episodes are both named {dup!r}")
     mine = shard_episodes(episodes, shard)
     header = F.make_header(bb, options, dtype, _preprocessing(contractor, tuple(bb.input_size)))
+    header["data_dir"] = os.path.abspath(data_dir)
     cache = F.CacheWriter(cache_dir, header, sources=names)
     cache.clean_stale([e.name for e in mine])
     pending = [e for e in mine if not cache.is_done(e.name)]
@@ -339,7 +350,7 @@ def extract(
                     bar.update(len(payload), postfix=f"{summary['done']}/{len(pending)} episodes")
             elif kind == "end":
                 try:
-                    job.finish(_sources(ep), nulls)
+                    job.finish(_relative(_sources(ep), data_dir), nulls)
                 except _Mismatch as e:
                     job.abort()
                     fail(ep, str(e))

@@ -19,7 +19,8 @@ Layout of a cache folder::
         zs_button_logp.npy       VPT only: log-prob of the true button class under the pretrained head [T]
         zs_camera_logp.npy       VPT only: same for the camera class [T]
         zs_marginals.npy         VPT only: the head's binary marginals [T, 42] (losses.binary_marginals)
-        record.json              the episode's manifest entry; written inside the folder before the rename
+        record.json              the episode's manifest entry (sources relative to the manifest's
+                                 data_dir); written inside the folder before the rename
       failed/NAME.json           an episode that could not be read, with the reason (retried next run)
 
 An episode folder is assembled under ``episodes/.tmp-NAME-HOST-PID`` and renamed into place only once
@@ -74,6 +75,7 @@ def make_header(backbone, options, dtype: str, preprocessing: dict) -> dict:
         "feature_dim": int(backbone.feature_dim),
         "input_size": [int(s) for s in backbone.input_size],
         "backbone_path": str(getattr(backbone, "path", "") or ""),
+        "data_dir": "",
         "preprocessing": preprocessing,
         "dtype": dtype,
         "reader_options": options_dict(options),
