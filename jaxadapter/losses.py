@@ -1,0 +1,175 @@
+"""Losses and metrics of the hierarchical action, the way the seed abstract measures its adapters.
+
+* **CE over integer classes** (:func:`cross_entropy`): button-class CE plus camera-class CE, the camera
+  term counted only where the *target's* camera meta-action is on (``CAMERA_ON_TABLE[target_button]``),
+  as VPT's hierarchical head scores an action: ``log p(a) = log p(button) + on * log p(camera)``. Per
+  sample that is the negative log-likelihood of the whole action, so ``ce = ce_buttons + ce_camera``
+  where both are averaged over *all* samples (the camera term is 0 where the meta-action is off);
+  ``ce_camera_on`` is the camera CE averaged over the camera-on samples only, for reading.
+* **MAE over binary vectors** (:func:`mae`): the predicted vector is the marginal probability of each of
+  the 20 buttons and of each pitch / yaw bin under the predicted distributions
+  (:func:`binary_marginals`); the truth is the binary vector of the label after the hierarchical round
+  trip (``actions.binary_vector(*actions.classes_to_factored(b, c))``); the mean absolute difference over
+  the 42 dimensions and the samples.
+* **Accuracy** per head: argmax button class == target; argmax camera class == target over camera-on
+  targets only (elsewhere the camera head is not used).
+
+Every function works on batches and takes an optional per-sample ``weight [N]`` (0 for padding rows).
+For accumulation over many batches, :func:`metric_sums` returns sums and :func:`metrics_from_sums`
+divides them at the end. Everything is jax.numpy and jit-safe; numpy arrays are accepted.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .actions import (
+    BUTTON_CLASS_TABLE,
+    CAMERA_CLASS_TABLE,
+    CAMERA_NULL_BIN,
+    CAMERA_ON_TABLE,
+    N_CAMERA_BINS,
+)
+
+# float32 views of the action tables, built once.
+_BUTTONS_CB = np.asarray(BUTTON_CLASS_TABLE, np.float32)  # [8641, 20]
+_CAMERA_ON_C = np.asarray(CAMERA_ON_TABLE, np.float32)  # [8641]
+_EYE = np.eye(N_CAMERA_BINS, dtype=np.float32)
+_PITCH_CK = _EYE[CAMERA_CLASS_TABLE[:, 0]]  # [121, 11]: camera class -> one-hot pitch bin
+_YAW_CK = _EYE[CAMERA_CLASS_TABLE[:, 1]]  # [121, 11]
+_NULL_K = _EYE[CAMERA_NULL_BIN]  # [11]
+
+SUM_KEYS = ("n", "n_on", "ce_buttons", "ce_camera", "mae", "correct_buttons", "correct_camera")
+
+
+def binary_marginals(button_logp, camera_logp) -> jax.Array:
+    """Marginal probability of every binary-vector entry: ``[N, 8641], [N, 121] -> [N, 42]``.
+
+    Inputs are log-probabilities (logits are fine too: they are normalised here). Buttons:
+    ``p_button @ BUTTON_CLASS_TABLE``; each camera axis: ``P(on) * marginal of the camera class over that
+    axis's bins + P(off) * one-hot(null bin 5)``, with ``P(on) = p_button @ CAMERA_ON_TABLE``.
+    """
+    p_b = jnp.exp(jax.nn.log_softmax(jnp.asarray(button_logp, jnp.float32), axis=-1))
+    p_c = jnp.exp(jax.nn.log_softmax(jnp.asarray(camera_logp, jnp.float32), axis=-1))
+    buttons = p_b @ _BUTTONS_CB
+    on = (p_b @ _CAMERA_ON_C)[..., None]
+    pitch = on * (p_c @ _PITCH_CK) + (1.0 - on) * _NULL_K
+    yaw = on * (p_c @ _YAW_CK) + (1.0 - on) * _NULL_K
+    return jnp.concatenate([buttons, pitch, yaw], axis=-1)
+
+
+def target_binary(button_class, camera_class) -> jax.Array:
+    """The binary vector ``[N, 42]`` of a label after the hierarchical round trip (jit-safe).
+
+    Equals ``actions.binary_vector(*actions.classes_to_factored(button_class, camera_class))``.
+    """
+    bc = jnp.asarray(button_class)
+    cc = jnp.asarray(camera_class)
+    on = jnp.asarray(_CAMERA_ON_C)[bc][..., None]
+    pitch = on * jnp.asarray(_PITCH_CK)[cc] + (1.0 - on) * _NULL_K
+    yaw = on * jnp.asarray(_YAW_CK)[cc] + (1.0 - on) * _NULL_K
+    return jnp.concatenate([jnp.asarray(_BUTTONS_CB)[bc], pitch, yaw], axis=-1)
+
+
+def camera_on(button_class) -> jax.Array:
+    """1.0 where the button class's camera meta-action is on, else 0.0: ``[N] -> [N]``."""
+    return jnp.asarray(_CAMERA_ON_C)[jnp.asarray(button_class)]
+
+
+def _pick(logp_nc, target_n):
+    return jnp.take_along_axis(logp_nc, jnp.asarray(target_n)[:, None].astype(jnp.int32), axis=1)[:, 0]
+
+
+def metric_sums(button_logits, camera_logits, button_class, camera_class, weight=None) -> dict:
+    """Weighted sums of every metric over a batch (add them up over batches, then :func:`metrics_from_sums`).
+
+    ``button_logits [N, 8641]``, ``camera_logits [N, 121]``, targets ``[N]`` int, ``weight [N]`` (default 1).
+    Keys: :data:`SUM_KEYS`; ``n`` = sum of weights, ``n_on`` = sum of weights of camera-on targets.
+    """
+    logp_b = jax.nn.log_softmax(jnp.asarray(button_logits, jnp.float32), axis=-1)
+    logp_c = jax.nn.log_softmax(jnp.asarray(camera_logits, jnp.float32), axis=-1)
+    w = jnp.ones(logp_b.shape[0], jnp.float32) if weight is None else jnp.asarray(weight, jnp.float32)
+    on = camera_on(button_class)
+    ce_b = -_pick(logp_b, button_class)
+    ce_c = -_pick(logp_c, camera_class) * on
+    pred = binary_marginals(logp_b, logp_c)
+    truth = target_binary(button_class, camera_class)
+    abs_err = jnp.mean(jnp.abs(pred - truth), axis=-1)
+    hit_b = (jnp.argmax(logp_b, axis=-1) == jnp.asarray(button_class)).astype(jnp.float32)
+    hit_c = (jnp.argmax(logp_c, axis=-1) == jnp.asarray(camera_class)).astype(jnp.float32) * on
+    return {
+        "n": jnp.sum(w),
+        "n_on": jnp.sum(w * on),
+        "ce_buttons": jnp.sum(w * ce_b),
+        "ce_camera": jnp.sum(w * ce_c),
+        "mae": jnp.sum(w * abs_err),
+        "correct_buttons": jnp.sum(w * hit_b),
+        "correct_camera": jnp.sum(w * hit_c),
+    }
+
+
+def metrics_from_sums(sums: dict) -> dict:
+    """Sums (possibly accumulated over batches) -> means as Python floats.
+
+    ``ce``, ``ce_buttons``, ``ce_camera`` (these two add up to ``ce``), ``ce_camera_on``, ``mae``,
+    ``acc_buttons``, ``acc_camera`` (over camera-on targets; NaN when there are none), ``n``, ``n_on``.
+    """
+    s = {k: float(np.asarray(v, np.float64)) for k, v in sums.items()}
+    n, n_on = s["n"], s["n_on"]
+    if n <= 0:
+        raise ValueError("metrics over zero samples")
+    nan = float("nan")
+    return {
+        "ce": (s["ce_buttons"] + s["ce_camera"]) / n,
+        "ce_buttons": s["ce_buttons"] / n,
+        "ce_camera": s["ce_camera"] / n,
+        "ce_camera_on": s["ce_camera"] / n_on if n_on > 0 else nan,
+        "mae": s["mae"] / n,
+        "acc_buttons": s["correct_buttons"] / n,
+        "acc_camera": s["correct_camera"] / n_on if n_on > 0 else nan,
+        "n": n,
+        "n_on": n_on,
+    }
+
+
+def cross_entropy(button_logits, camera_logits, button_class, camera_class, weight=None) -> dict:
+    """``{"ce", "ce_buttons", "ce_camera"}`` as scalar arrays (weighted means over the batch; jit-safe)."""
+    s = metric_sums(button_logits, camera_logits, button_class, camera_class, weight)
+    ce_b, ce_c = s["ce_buttons"] / s["n"], s["ce_camera"] / s["n"]
+    return {"ce": ce_b + ce_c, "ce_buttons": ce_b, "ce_camera": ce_c}
+
+
+def training_loss(button_logits, camera_logits, button_class, camera_class) -> jax.Array:
+    """Mean hierarchical CE (button CE + camera CE where on) over the batch: the training objective."""
+    logp_b = jax.nn.log_softmax(button_logits.astype(jnp.float32), axis=-1)
+    logp_c = jax.nn.log_softmax(camera_logits.astype(jnp.float32), axis=-1)
+    ce = -_pick(logp_b, button_class) - _pick(logp_c, camera_class) * camera_on(button_class)
+    return jnp.mean(ce)
+
+
+def mae(button_logits, camera_logits, button_class, camera_class, weight=None) -> jax.Array:
+    """Mean absolute difference between :func:`binary_marginals` and :func:`target_binary` (weighted)."""
+    s = metric_sums(button_logits, camera_logits, button_class, camera_class, weight)
+    return s["mae"] / s["n"]
+
+
+def accuracy(button_logits, camera_logits, button_class, camera_class, weight=None) -> dict:
+    """``{"acc_buttons", "acc_camera"}``; the camera accuracy counts camera-on targets only (NaN if none)."""
+    s = metric_sums(button_logits, camera_logits, button_class, camera_class, weight)
+    return {"acc_buttons": s["correct_buttons"] / s["n"], "acc_camera": s["correct_camera"] / s["n_on"]}
+
+
+__all__ = [
+    "SUM_KEYS",
+    "accuracy",
+    "binary_marginals",
+    "camera_on",
+    "cross_entropy",
+    "mae",
+    "metric_sums",
+    "metrics_from_sums",
+    "target_binary",
+    "training_loss",
+]
