@@ -1,0 +1,391 @@
+"""Trainable adapters that read a window of frozen frame features and previous actions and predict the next action.
+
+A window holds the features of frames o_1..o_T (``feats_btd``, ``[B, T, D]``) and the actions taken at the
+first T-1 of them, a_1..a_{T-1} (``prev_bsa``, ``[B, T-1, 42]``); the target is a_T. Both adapters output
+the hierarchical action VPT's head uses: ``button_logits [B, 8641]`` and ``camera_logits [B, 121]``.
+
+**Previous actions are fed as binary vectors** (20 button bits + 11 pitch one-hot + 11 yaw one-hot, the
+vector :func:`jaxadapter.actions.binary_vector` builds from the hierarchical class after the round trip)
+through one dense layer, not as button-class / camera-class embedding tables. An 8641 x d table is mostly
+rows that a few thousand windows never touch; a rare combination such as "forward+jump+attack" shares
+its bits with common ones and so gets a meaningful embedding anyway, and the input layer costs 42 x d
+parameters instead of 8762 x d.
+
+**Transformer adapter** (the main one; the fusion follows Flamingo's gated cross-attention, Alayrac et al.
+2022, with pre-LN blocks as in GPT-2). The sequence of "action tokens" is a_1..a_{T-1} embedded, then a
+learned query for step T, each with a learned position. Every block does
+
+    a = a + SelfAttn(LN(a))                            causal: token t sees tokens <= t
+    a = a + tanh(gate) * CrossAttn(LN(a), LN(v))      causal in time: token t sees frames o_1..o_t
+    a = a + MLP(LN(a))
+
+where ``v`` are the visual tokens (LN, dense to the width, learned positions). Both attentions add a
+learned recency bias ``-slope_h * (t - s)`` to their logits (ALiBi, Press et al. 2022, with learnable
+slopes initialised 1, 1/2, 1/4, ... per head): the latest frame and the latest action carry most of
+the information about the next action, and learned positions that start at std 0.02 would need
+hundreds of steps to single them out after the LayerNorms. Token t is the action taken
+*at* frame t, so it may see that frame; the query (token T) sees all T frames and all previous actions.
+``gate`` starts at 0, so a fresh adapter is exactly its action-only self. Adam moves a scalar by about
+the learning rate per step whatever the size of its gradient, which would open a gate at lr 1e-3 only
+after hundreds of steps; the gate therefore reads ``tanh(gate_scale * gate)`` (``gate_scale`` 10 by
+default, the same as a 10x learning rate for the gate), so vision is used within a few dozen steps
+(``tests/test_adapters.py`` checks that a vision-only target is learnt).
+
+**FiLM adapter** (the comparison; Perez et al. 2018). A context vector is an MLP of the flattened
+action history; it generates per-channel ``gamma, beta`` (zero-initialised, so the modulation starts as
+the identity) that modulate the projected visual tokens ``v * (1 + gamma) + beta``; the T modulated
+tokens are flattened and go through an MLP. No attention, and a first MLP layer that sees every frame at
+once: more parameters per window and less inductive bias, which is why it is the one expected to overfit.
+
+Both end in ``LN`` then two dense heads. The heads' weights start small (std 0.01; zero would block
+every gradient into the trunk for the first step) and their biases at zero, or at the training set's
+log prior (:func:`set_output_prior`), so that a fresh adapter predicts nearly the prior.
+
+Parameters are plain dicts; dense weights are ``[in, out]`` as in :mod:`jaxadapter.nn`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import nn
+
+# The hierarchical action space (see jaxadapter.actions; repeated here so that the adapters do not need it).
+N_BUTTON_CLASSES = 8641
+N_CAMERA_CLASSES = 121
+BINARY_DIM = 42
+
+PARAM_BUDGET = 500_000_000  # backbone + adapter, the seed abstract's budget
+
+
+class AdapterError(ValueError):
+    """An adapter configuration or its inputs do not fit together; the message says which and how."""
+
+
+@dataclass(frozen=True)
+class TransformerAdapterConfig:
+    """Cross-attention fusion adapter. ``window`` is T (frames per window, T-1 previous actions)."""
+
+    feature_dim: int
+    window: int = 16
+    width: int = 128
+    depth: int = 2
+    heads: int = 4
+    mlp_ratio: int = 4
+    gate_scale: float = 10.0
+    ln_eps: float = 1e-5
+    n_button_classes: int = N_BUTTON_CLASSES
+    n_camera_classes: int = N_CAMERA_CLASSES
+    action_dim: int = BINARY_DIM
+
+    kind = "transformer"
+
+    def __post_init__(self):
+        _check_common(self)
+        if self.width % self.heads:
+            raise AdapterError(f"transformer adapter: width {self.width} is not divisible by heads {self.heads}")
+
+
+@dataclass(frozen=True)
+class FilmAdapterConfig:
+    """FiLM adapter. ``width``: projected visual channels; ``hidden``: MLP width; ``depth``: MLP layers."""
+
+    feature_dim: int
+    window: int = 16
+    width: int = 128
+    hidden: int = 256
+    depth: int = 2
+    context: int = 128
+    ln_eps: float = 1e-5
+    n_button_classes: int = N_BUTTON_CLASSES
+    n_camera_classes: int = N_CAMERA_CLASSES
+    action_dim: int = BINARY_DIM
+
+    kind = "film"
+
+    def __post_init__(self):
+        _check_common(self)
+
+
+AdapterConfig = TransformerAdapterConfig | FilmAdapterConfig
+
+
+def _check_common(cfg) -> None:
+    name = type(cfg).__name__
+    for field in dataclasses.fields(cfg):
+        v = getattr(cfg, field.name)
+        if isinstance(v, int) and not isinstance(v, bool) and v < 1:
+            raise AdapterError(f"{name}: {field.name} must be >= 1, got {v}")
+    if cfg.window < 2:
+        raise AdapterError(f"{name}: window must be >= 2 (T frames and T-1 previous actions), got {cfg.window}")
+
+
+def make_config(kind: str, feature_dim: int, window: int, **widths) -> AdapterConfig:
+    """``kind`` "transformer" or "film"; ``widths`` are that config's fields (unknown ones are an error)."""
+    cls = {"transformer": TransformerAdapterConfig, "film": FilmAdapterConfig}.get(kind)
+    if cls is None:
+        raise AdapterError(f"unknown adapter {kind!r} (expected 'transformer' or 'film')")
+    names = {f.name for f in dataclasses.fields(cls)}
+    bad = sorted(set(widths) - names)
+    if bad:
+        raise AdapterError(f"{kind} adapter has no option {bad[0]!r} (it has: {', '.join(sorted(names))})")
+    return cls(feature_dim=int(feature_dim), window=int(window), **widths)
+
+
+def config_to_dict(cfg: AdapterConfig) -> dict:
+    return {"kind": cfg.kind, **dataclasses.asdict(cfg)}
+
+
+def config_from_dict(d: dict) -> AdapterConfig:
+    d = dict(d)
+    kind = d.pop("kind")
+    return make_config(kind, d.pop("feature_dim"), d.pop("window"), **d)
+
+
+# ---------------------------------------------------------------------------------------------- init
+
+
+def _normal(key, shape, std=0.02):
+    return std * jax.random.normal(key, shape, jnp.float32)
+
+
+def _attn_init(key, d: int) -> dict:
+    kq, kk, kv, ko = jax.random.split(key, 4)
+    return {
+        "q": nn.dense_init(kq, d, d),
+        "k": nn.dense_init(kk, d, d),
+        "v": nn.dense_init(kv, d, d),
+        "o": nn.dense_init(ko, d, d),
+    }
+
+
+def _mlp_init(key, d: int, hidden: int) -> dict:
+    k1, k2 = jax.random.split(key)
+    return {"fc1": nn.dense_init(k1, d, hidden), "fc2": nn.dense_init(k2, hidden, d)}
+
+
+def _recency_init(heads: int) -> jax.Array:
+    """Per-head slopes of the recency bias, 1, 1/2, 1/4, ...: head 0 looks mostly at the latest step."""
+    return jnp.asarray([2.0 ** -h for h in range(heads)], jnp.float32)
+
+
+def _heads_init(key, d: int, cfg) -> dict:
+    k1, k2 = jax.random.split(key)
+    return {
+        "buttons": {"weight": _normal(k1, (d, cfg.n_button_classes), 0.01), "bias": jnp.zeros((cfg.n_button_classes,))},
+        "camera": {"weight": _normal(k2, (d, cfg.n_camera_classes), 0.01), "bias": jnp.zeros((cfg.n_camera_classes,))},
+    }
+
+
+def transformer_init(key, cfg: TransformerAdapterConfig) -> dict:
+    d, t = cfg.width, cfg.window
+    keys = jax.random.split(key, 7 + cfg.depth)
+    blocks = []
+    for i in range(cfg.depth):
+        ks, kc, km = jax.random.split(keys[7 + i], 3)
+        blocks.append(
+            {
+                "self_norm": nn.norm_init(d),
+                "self_attn": _attn_init(ks, d),
+                "self_recency": _recency_init(cfg.heads),
+                "cross_norm": nn.norm_init(d),
+                "cross_kv_norm": nn.norm_init(d),
+                "cross_attn": _attn_init(kc, d),
+                "cross_recency": _recency_init(cfg.heads),
+                "gate": jnp.zeros((1,), jnp.float32),
+                "mlp_norm": nn.norm_init(d),
+                "mlp": _mlp_init(km, d, cfg.mlp_ratio * d),
+            }
+        )
+    return {
+        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": nn.dense_init(keys[0], cfg.feature_dim, d)},
+        "pos_visual": _normal(keys[1], (t, d)),
+        "action_embed": nn.dense_init(keys[2], cfg.action_dim, d),
+        "query": _normal(keys[3], (d,)),
+        "pos_action": _normal(keys[4], (t, d)),
+        "blocks": blocks,
+        "final_norm": nn.norm_init(d),
+        "head": _heads_init(keys[5], d, cfg),
+    }
+
+
+def film_init(key, cfg: FilmAdapterConfig) -> dict:
+    d, t = cfg.width, cfg.window
+    keys = jax.random.split(key, 4 + cfg.depth)
+    mlp = []
+    d_in = t * d
+    for i in range(cfg.depth):
+        mlp.append(nn.dense_init(keys[4 + i], d_in, cfg.hidden))
+        d_in = cfg.hidden
+    return {
+        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": nn.dense_init(keys[0], cfg.feature_dim, d)},
+        "history": nn.dense_init(keys[1], (t - 1) * cfg.action_dim, cfg.context),
+        "film": {"weight": jnp.zeros((cfg.context, 2 * d)), "bias": jnp.zeros((2 * d,))},
+        "mlp": mlp,
+        "final_norm": nn.norm_init(cfg.hidden),
+        "head": _heads_init(keys[2], cfg.hidden, cfg),
+    }
+
+
+def _init(key, cfg):
+    return transformer_init(key, cfg) if isinstance(cfg, TransformerAdapterConfig) else film_init(key, cfg)
+
+
+_init_jit = jax.jit(_init, static_argnums=1)
+
+
+def init(key, cfg: AdapterConfig) -> dict:
+    """Fresh parameters for either adapter (float32 pytree of dicts and lists), in one jitted call."""
+    if not isinstance(cfg, (TransformerAdapterConfig, FilmAdapterConfig)):
+        raise AdapterError(f"not an adapter config: {type(cfg).__name__}")
+    return _init_jit(key, cfg)
+
+
+def abstract(cfg: AdapterConfig) -> dict:
+    """Shapes and dtypes of :func:`init`'s output (``jax.ShapeDtypeStruct`` leaves), computed without work."""
+    return jax.eval_shape(lambda k: _init(k, cfg), jax.random.PRNGKey(0))
+
+
+def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
+    """Return ``params`` with the head biases set to log priors ``[8641]`` and ``[121]``.
+
+    With zero head weights the fresh adapter then predicts exactly the prior, so training starts at the
+    class-prior baseline instead of at log(8641) nats.
+    """
+    head = params["head"]
+    new_head = {
+        "buttons": {**head["buttons"], "bias": jnp.asarray(button_log_prior, jnp.float32)},
+        "camera": {**head["camera"], "bias": jnp.asarray(camera_log_prior, jnp.float32)},
+    }
+    if new_head["buttons"]["bias"].shape != head["buttons"]["bias"].shape:
+        raise AdapterError(f"button prior has shape {new_head['buttons']['bias'].shape}, head needs {head['buttons']['bias'].shape}")
+    if new_head["camera"]["bias"].shape != head["camera"]["bias"].shape:
+        raise AdapterError(f"camera prior has shape {new_head['camera']['bias'].shape}, head needs {head['camera']['bias'].shape}")
+    return {**params, "head": new_head}
+
+
+# --------------------------------------------------------------------------------------------- apply
+
+
+def _mha(p: dict, x_btd, kv_bsd, heads: int, mask_ts, slopes_h, dist_ts) -> jax.Array:
+    q = nn.split_heads(nn.dense(p["q"], x_btd), heads)
+    k = nn.split_heads(nn.dense(p["k"], kv_bsd), heads)
+    v = nn.split_heads(nn.dense(p["v"], kv_bsd), heads)
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    bias_hts = -slopes_h[:, None, None] * dist_ts
+    out_bhtd = nn.attention(q, k, v, scale, mask_bhts=mask_ts[None, None], bias_bhts=bias_hts[None])
+    return nn.dense(p["o"], nn.merge_heads(out_bhtd))
+
+
+def _mlp(p: dict, x):
+    return nn.dense(p["fc2"], nn.gelu_tanh(nn.dense(p["fc1"], x)))
+
+
+def _check_inputs(cfg, feats_btd, prev_bsa):
+    t = cfg.window
+    if feats_btd.ndim != 3 or feats_btd.shape[1:] != (t, cfg.feature_dim):
+        raise AdapterError(f"features have shape {tuple(feats_btd.shape)}, the adapter needs [B, {t}, {cfg.feature_dim}]")
+    if prev_bsa.ndim != 3 or prev_bsa.shape[1:] != (t - 1, cfg.action_dim):
+        raise AdapterError(f"previous actions have shape {tuple(prev_bsa.shape)}, the adapter needs [B, {t - 1}, {cfg.action_dim}]")
+    if prev_bsa.shape[0] != feats_btd.shape[0]:
+        raise AdapterError(f"batch sizes differ: features {feats_btd.shape[0]}, previous actions {prev_bsa.shape[0]}")
+
+
+def _visual_tokens(p: dict, cfg, feats_btd):
+    return nn.dense(p["proj"], nn.layer_norm(p["norm"], feats_btd.astype(jnp.float32), cfg.ln_eps))
+
+
+def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa) -> jax.Array:
+    """Final (normed) action-token states ``[B, T, width]``: a_1..a_{T-1}, then the query for step T."""
+    _check_inputs(cfg, feats_btd, prev_bsa)
+    b, t = feats_btd.shape[0], cfg.window
+    v_btd = _visual_tokens(params["visual"], cfg, feats_btd) + params["pos_visual"]
+    act_bsd = nn.dense(params["action_embed"], prev_bsa.astype(jnp.float32))
+    query_b1d = jnp.broadcast_to(params["query"], (b, 1, cfg.width))
+    a_btd = jnp.concatenate([act_bsd, query_b1d], axis=1) + params["pos_action"]
+    # One mask and one distance serve both attentions: token t may see tokens and frames s <= t.
+    causal_tt = jnp.tril(jnp.ones((t, t), bool))
+    dist_tt = (jnp.arange(t)[:, None] - jnp.arange(t)[None, :]).astype(jnp.float32)
+    for blk in params["blocks"]:
+        h = nn.layer_norm(blk["self_norm"], a_btd, cfg.ln_eps)
+        a_btd = a_btd + _mha(blk["self_attn"], h, h, cfg.heads, causal_tt, blk["self_recency"], dist_tt)
+        h = nn.layer_norm(blk["cross_norm"], a_btd, cfg.ln_eps)
+        kv = nn.layer_norm(blk["cross_kv_norm"], v_btd, cfg.ln_eps)
+        gate = jnp.tanh(cfg.gate_scale * blk["gate"][0])
+        a_btd = a_btd + gate * _mha(blk["cross_attn"], h, kv, cfg.heads, causal_tt, blk["cross_recency"], dist_tt)
+        h = nn.layer_norm(blk["mlp_norm"], a_btd, cfg.ln_eps)
+        a_btd = a_btd + _mlp(blk["mlp"], h)
+    return nn.layer_norm(params["final_norm"], a_btd, cfg.ln_eps)
+
+
+def _heads(p: dict, h_bd):
+    return nn.dense(p["buttons"], h_bd), nn.dense(p["camera"], h_bd)
+
+
+def transformer_apply(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa):
+    """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
+    h_btd = transformer_tokens(params, cfg, feats_btd, prev_bsa)
+    return _heads(params["head"], h_btd[:, -1])
+
+
+def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
+    """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
+    _check_inputs(cfg, feats_btd, prev_bsa)
+    b = feats_btd.shape[0]
+    v_btd = _visual_tokens(params["visual"], cfg, feats_btd)
+    ctx_bc = nn.gelu_tanh(nn.dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
+    gamma_bd, beta_bd = jnp.split(nn.dense(params["film"], ctx_bc), 2, axis=-1)
+    v_btd = v_btd * (1.0 + gamma_bd[:, None, :]) + beta_bd[:, None, :]
+    h = v_btd.reshape(b, -1)
+    for layer in params["mlp"]:
+        h = nn.gelu_tanh(nn.dense(layer, h))
+    return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps))
+
+
+def apply(params: dict, cfg: AdapterConfig, feats_btd, prev_bsa):
+    """Either adapter: ``(button_logits [B, 8641], camera_logits [B, 121])``."""
+    if isinstance(cfg, TransformerAdapterConfig):
+        return transformer_apply(params, cfg, feats_btd, prev_bsa)
+    if isinstance(cfg, FilmAdapterConfig):
+        return film_apply(params, cfg, feats_btd, prev_bsa)
+    raise AdapterError(f"not an adapter config: {type(cfg).__name__}")
+
+
+# ------------------------------------------------------------------------------------------- budget
+
+
+def param_count(params_or_cfg) -> int:
+    """Number of trainable scalars of an adapter: its parameters, or its config (via :func:`abstract`)."""
+    if isinstance(params_or_cfg, (TransformerAdapterConfig, FilmAdapterConfig)):
+        params_or_cfg = abstract(params_or_cfg)
+    return nn.count_params(params_or_cfg)
+
+
+def check_budget(adapter_params: int, backbone_params: int | None, log=print, budget: int = PARAM_BUDGET) -> bool:
+    """Report the parameter counts; warn (``warnings.warn`` and ``log``) when the sum exceeds ``budget``.
+
+    Returns True when within budget (or when the backbone's count is unknown).
+    """
+    if backbone_params is None:
+        log(f"adapter: {adapter_params:,} parameters (backbone size unknown)")
+        return True
+    total = int(adapter_params) + int(backbone_params)
+    log(f"parameters: backbone {int(backbone_params):,} + adapter {int(adapter_params):,} = {total:,}")
+    if total > budget:
+        msg = f"backbone + adapter = {total:,} parameters, over the {budget:,} budget of the seed experiment"
+        warnings.warn(msg, stacklevel=2)
+        log(f"warning: {msg}")
+        return False
+    return True
+
+
+def numpy_params(params) -> dict:
+    """A copy of the parameters as numpy float32 arrays (for saving, or for a reference model)."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), params)
