@@ -1,0 +1,1 @@
+"""PyTorch references the JAX models are tested against (written from the original papers' code, not copied)."""
