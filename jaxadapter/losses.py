@@ -60,6 +60,20 @@ def binary_marginals(button_logp, camera_logp) -> jax.Array:
     return jnp.concatenate([buttons, pitch, yaw], axis=-1)
 
 
+def binary_marginals_numpy(button_logp, camera_logp) -> np.ndarray:
+    """:func:`binary_marginals` in float64 numpy, for small host-side computations (no compilation)."""
+    lb = np.asarray(button_logp, np.float64)
+    lc = np.asarray(camera_logp, np.float64)
+    p_b = np.exp(lb - lb.max(-1, keepdims=True))
+    p_b /= p_b.sum(-1, keepdims=True)
+    p_c = np.exp(lc - lc.max(-1, keepdims=True))
+    p_c /= p_c.sum(-1, keepdims=True)
+    on = (p_b @ _CAMERA_ON_C.astype(np.float64))[..., None]
+    pitch = on * (p_c @ _PITCH_CK) + (1.0 - on) * _NULL_K
+    yaw = on * (p_c @ _YAW_CK) + (1.0 - on) * _NULL_K
+    return np.concatenate([p_b @ _BUTTONS_CB.astype(np.float64), pitch, yaw], axis=-1)
+
+
 def target_binary(button_class, camera_class) -> jax.Array:
     """The binary vector ``[N, 42]`` of a label after the hierarchical round trip (jit-safe).
 
@@ -165,6 +179,7 @@ __all__ = [
     "SUM_KEYS",
     "accuracy",
     "binary_marginals",
+    "binary_marginals_numpy",
     "camera_on",
     "cross_entropy",
     "mae",
