@@ -311,3 +311,53 @@ def test_bad_index_and_offline_download(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "http://127.0.0.1:9/a/x.mp4: download failed" in err and "needs network access" in err
     assert not list((tmp_path / "dl").iterdir())
+
+
+def _expected_from_truth(truth):
+    """What VPT's conversion makes of what the scripted player physically did (not of the recorded jsonl)."""
+    n = len(truth)
+    buttons = np.zeros((n, 20), np.uint8)
+    camera = np.zeros((n, 2))
+    json_null = np.ones(n, bool)
+    last = 0
+    for i, t in enumerate(truth):
+        for k in t["keys"]:
+            if k in C.KEYBOARD_BUTTON_MAPPING:
+                json_null[i] = False
+                if C.KEYBOARD_BUTTON_MAPPING[k] in A.BUTTONS:
+                    buttons[i, A.BUTTONS.index(C.KEYBOARD_BUTTON_MAPPING[k])] = 1
+        for code, name in ((0, "attack"), (1, "use"), (2, None)):
+            if code in t["mouse_buttons"]:
+                json_null[i] = False
+                if name:
+                    buttons[i, A.BUTTONS.index(name)] = 1
+        camera[i] = np.trunc(t["dy"] * 0.15), np.trunc(t["dx"] * 0.15)
+        json_null[i] &= t["dx"] == 0 and t["dy"] == 0
+        if t["hotbar"] != last:
+            buttons[i, A.BUTTONS.index(f"hotbar.{t['hotbar'] + 1}")] = 1
+        last = t["hotbar"]
+    return buttons, camera, json_null
+
+
+def test_synthetic_episode_reads_back_as_the_player_pressed(tmp_path):
+    from jaxadapter import synthetic as S
+
+    frames = 240
+    ep = S.write_episode(tmp_path, seed=0, index=3, frames=frames)  # index 3: starts with a stuck attack
+    truth = [t for _, _, t in S.simulate_episode(0, 3, frames, render=False)]
+    recorded = [json.loads(s) for s in ep.segments[0][1].read_text().splitlines()]
+    assert recorded[0]["mouse"]["newButtons"] == [0] and 0 not in truth[0]["mouse_buttons"]
+    stuck = [i for i, (r, t) in enumerate(zip(recorded, truth)) if 0 in r["mouse"]["buttons"] and 0 not in t["mouse_buttons"]]
+    assert len(stuck) > 10  # the recorder reported attack the player never pressed
+
+    rows = C.load_episode_actions(ep, C.ReaderOptions(drop_null=False))
+    buttons, camera, json_null = _expected_from_truth(truth)
+    assert (rows["buttons"] == buttons).all()
+    assert (rows["camera"] == camera).all()
+    policy_null = ~buttons.any(1) & (A.camera_to_bins(camera) == 5).all(1)
+    assert (rows["is_null"] == (json_null | policy_null)).all()
+    assert rows["buttons"][:, 0].sum() > 0 and rows["camera"].any() and rows["is_null"].any() and not rows["is_null"].all()
+    kept = C.load_episode_actions(ep)
+    assert len(kept["frame"]) == int((~rows["is_null"]).sum())
+    n = sum(len(c) for c in C.iter_episode_frames(ep, (128, 128), chunk=50))
+    assert n == len(kept["frame"])
