@@ -20,6 +20,8 @@ recorded under ``failed/`` and counted; it never stops the job.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import os
 import queue
 import sys
@@ -27,6 +29,8 @@ import threading
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import features as F
@@ -105,11 +109,15 @@ def _estimate_frames(ep) -> int:
     return n
 
 
-def _preprocessing(contractor, size: tuple[int, int]) -> dict:
-    desc = getattr(contractor, "PREPROCESSING", None)
-    base = dict(desc) if isinstance(desc, dict) else {"reader": "jaxadapter.contractor.iter_episode_frames"}
-    base["size"] = [int(size[0]), int(size[1])]
-    return base
+def _preprocessing(size: tuple[int, int]) -> dict:
+    """What the frames went through before the backbone (stored in, and compared by, the manifest)."""
+    return {
+        "reader": "jaxadapter.contractor.iter_episode_frames",
+        "cursor": "drawn while isGuiOpen",
+        "resize": "cv2.INTER_LINEAR",
+        "color": "RGB",
+        "size": [int(size[0]), int(size[1])],
+    }
 
 
 class _Producer(threading.Thread):
@@ -137,7 +145,7 @@ class _Producer(threading.Thread):
     def run(self):
         for ep in self.episodes:
             try:
-                actions = self.c.load_episode_actions(ep, self.options)
+                actions = load_actions(self.c, ep, self.options)
                 if not self._put(("start", ep, actions)):
                     return
                 for frames in self.c.iter_episode_frames(ep, size=self.size, options=self.options, chunk=self.chunk):
@@ -163,6 +171,20 @@ class _Producer(threading.Thread):
         self.join(timeout=5)
 
 
+def load_actions(contractor, ep, options) -> dict:
+    """The reader's rows for ``ep`` plus ``null_dropped`` (how many null rows ``options.drop_null`` removed).
+
+    Reads the episode once with the null rows kept and drops them here, exactly as
+    ``contractor.load_episode_actions`` does (``rows[~is_null]``), so the count costs no second read.
+    """
+    if not getattr(options, "drop_null", False):
+        rows = contractor.load_episode_actions(ep, options)
+        return {"rows": rows, "null_dropped": 0}
+    rows = contractor.load_episode_actions(ep, dataclasses.replace(options, drop_null=False))
+    keep = ~np.asarray(rows["is_null"], bool)
+    return {"rows": {k: v[keep] for k, v in rows.items()}, "null_dropped": int((~keep).sum())}
+
+
 def _load_backbone(backbone):
     if isinstance(backbone, (str, os.PathLike)):
         from .backbone import load_backbone
@@ -174,8 +196,8 @@ def _load_backbone(backbone):
 class _EpisodeJob:
     """Encodes one episode chunk by chunk into an :class:`~jaxadapter.features.EpisodeWriter`."""
 
-    def __init__(self, cache: F.CacheWriter, bb, ep, actions: dict, dtype: str, losses):
-        self.ep, self.bb, self.actions, self.dtype, self.losses = ep, bb, actions, dtype, losses
+    def __init__(self, cache: F.CacheWriter, bb, ep, actions: dict, dtype: str, chunk: int):
+        self.ep, self.bb, self.actions, self.dtype, self.chunk = ep, bb, actions, dtype, chunk
         self.length = int(len(actions["button_class"]))
         self.pos = 0
         self.vpt = bb.kind == "vpt"
@@ -193,14 +215,10 @@ class _EpisodeJob:
             raise _Mismatch(f"{self.ep.name}: the video has more frames than the {self.length} action rows (frame {self.pos + t - 1})")
         sl = slice(self.pos, self.pos + t)
         if self.vpt:
-            feats, logp = self._encode_vpt(frames)
-            bcls = np.asarray(self.actions["button_class"][sl], np.int64)
-            ccls = np.asarray(self.actions["camera_class"][sl], np.int64)
-            b, c = np.asarray(logp["buttons"], np.float32), np.asarray(logp["camera"], np.float32)
-            rows = np.arange(t)
-            self.writer.put("zs_button_logp", self.pos, b[rows, bcls])
-            self.writer.put("zs_camera_logp", self.pos, c[rows, ccls])
-            self.writer.put("zs_marginals", self.pos, np.asarray(self.losses.binary_marginals(b, c), np.float32))
+            feats, (zs_b, zs_c, zs_m) = self._encode_vpt(frames, self.actions["button_class"][sl], self.actions["camera_class"][sl])
+            self.writer.put("zs_button_logp", self.pos, zs_b)
+            self.writer.put("zs_camera_logp", self.pos, zs_c)
+            self.writer.put("zs_marginals", self.pos, zs_m)
         else:
             feats = self.stream.encode(frames)
         feats = np.asarray(feats, np.float32)
@@ -215,12 +233,23 @@ class _EpisodeJob:
         self.writer.put("features", self.pos, stored)
         self.pos += t
 
-    def _encode_vpt(self, frames):
+    def _encode_vpt(self, frames, bcls, ccls):
+        """VPT: features and the zero-shot arrays of one chunk, the head's state carried by the stream."""
+        t = len(frames)
+        if hasattr(self.stream, "latents"):  # the latent stays on the device; only [t, 44] come back
+            from . import vpt
+
+            latent_td = self.stream.latents(frames)[0]
+            n = max(self.chunk, t)  # pad the tail chunk: one compiled shape per job
+            pad = lambda a: np.concatenate([np.asarray(a), np.zeros((n - t, *np.shape(a)[1:]), np.asarray(a).dtype)])  # noqa: E731
+            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, pad(latent_td), pad(np.asarray(bcls, np.int32)), pad(np.asarray(ccls, np.int32)))
+            return np.asarray(latent_td), tuple(np.asarray(a)[:t] for a in zs)
         if hasattr(self.stream, "encode_with_log_probs"):
-            return self.stream.encode_with_log_probs(frames)
+            feats, logp = self.stream.encode_with_log_probs(frames)
+            return feats, _zero_shot_host(logp, bcls, ccls)
         raise ExtractError(
-            "this VPT backbone's stream() has no encode_with_log_probs(chunk); the zero-shot baseline "
-            "cannot be computed causally over the episode"
+            "this VPT backbone's stream() offers neither latents(chunk) nor encode_with_log_probs(chunk); the "
+            "zero-shot baseline cannot be computed causally over the episode"
         )
 
     def finish(self, source_files: list[str], null_dropped: int) -> bool:
@@ -240,11 +269,24 @@ class _Mismatch(Exception):
     pass
 
 
-def _null_dropped(actions: dict, options) -> int:
-    for key in ("null_dropped", "num_null_dropped", "dropped_null"):
-        if key in actions:
-            return int(np.asarray(actions[key]))
-    return 0
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _zero_shot(heads_fn, params, cfg, latent_td, bcls_t, ccls_t):
+    """VPT's head on latents ``[t, D]`` -> (log p(true button class) ``[t]``, log p(true camera class) ``[t]``,
+    binary marginals ``[t, 42]``), all in one jitted call so the ``[t, 8641]`` log-probs never leave it."""
+    from . import losses
+
+    logp = heads_fn(params, cfg, latent_td)
+    b = jnp.take_along_axis(logp["buttons"], bcls_t[:, None], axis=-1)[:, 0]
+    c = jnp.take_along_axis(logp["camera"], ccls_t[:, None], axis=-1)[:, 0]
+    return b, c, losses.binary_marginals(logp["buttons"], logp["camera"])
+
+
+def _zero_shot_host(logp: dict, bcls, ccls):
+    from . import losses
+
+    b, c = np.asarray(logp["buttons"], np.float32), np.asarray(logp["camera"], np.float32)
+    rows = np.arange(len(b))
+    return b[rows, np.asarray(bcls)], c[rows, np.asarray(ccls)], np.asarray(losses.binary_marginals(b, c), np.float32)
 
 
 def extract(
@@ -257,22 +299,25 @@ def extract(
     shard: tuple[int, int] = (0, 1),
     progress: bool = True,
     log=print,
-    chunk: int = CHUNK,
+    chunk: int | None = None,
     prefetch: int = PREFETCH,
 ) -> dict:
     """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
 
     ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
+    ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
+    bytes do not depend on it beyond float rounding.
     Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
     ``failed``, ``failures`` (messages), ``frames`` (encoded now), ``null_dropped``, ``seconds``.
     Raises :class:`ExtractError` (no episodes), :class:`~jaxadapter.features.CacheError` (a cache made
     otherwise) or :class:`~jaxadapter.convert.CheckpointError` (not a backbone folder).
     """
-    from . import contractor, losses
+    from . import contractor
 
     t0 = time.perf_counter()
     options = options if options is not None else contractor.ReaderOptions()
     bb = _load_backbone(backbone)
+    chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise ExtractError(f"{data_dir}: no such data folder")
@@ -287,7 +332,7 @@ def extract(
         dup = next(n for i, n in enumerate(names) if i and names[i - 1] == n)
         raise ExtractError(f"{data_dir}: two episodes are both named {dup!r}")
     mine = shard_episodes(episodes, shard)
-    header = F.make_header(bb, options, dtype, _preprocessing(contractor, tuple(bb.input_size)))
+    header = F.make_header(bb, options, dtype, _preprocessing(tuple(bb.input_size)))
     header["data_dir"] = os.path.abspath(data_dir)
     cache = F.CacheWriter(cache_dir, header, sources=names)
     cache.clean_stale([e.name for e in mine])
@@ -328,8 +373,8 @@ def extract(
             if kind == "crash":
                 raise payload
             if kind == "start":
-                job = _EpisodeJob(cache, bb, ep, payload, dtype, losses)
-                nulls = _null_dropped(payload, options)
+                job = _EpisodeJob(cache, bb, ep, payload["rows"], dtype, chunk)
+                nulls = payload["null_dropped"]
                 continue
             if kind == "error":
                 if job is not None and job.ep is ep:
@@ -392,6 +437,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-null", action="store_true", help="keep null-action frames (dropped by default)")
     ap.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (truncated by default)")
     ap.add_argument("--join-segments", action="store_true", help="join consecutive segments of a session into one episode")
+    ap.add_argument("--frame-slack", type=int, default=0, help="tolerated |frames - lines| per segment (tail dropped)")
+    ap.add_argument("--chunk", type=int, default=None, help="frames per encode step (default: the backbone's)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -399,10 +446,14 @@ def main(argv=None) -> int:
 
         shard = parse_shard(args.shard)
         options = contractor.ReaderOptions(
-            drop_null=not args.keep_null, truncate_camera=not args.float_camera, join_segments=args.join_segments
+            drop_null=not args.keep_null,
+            truncate_camera=not args.float_camera,
+            join_segments=args.join_segments,
+            frame_slack=args.frame_slack,
         )
         summary = extract(
-            args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=shard, progress=not args.no_progress
+            args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=shard,
+            progress=not args.no_progress, chunk=args.chunk,
         )
     except (ExtractError, F.CacheError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
