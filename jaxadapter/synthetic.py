@@ -36,7 +36,7 @@ import json
 import math
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -686,7 +686,7 @@ class Player:
         self.cooldown = 0
         self.stuck_attack = stuck_attack
 
-    def _rand_key_overlays(self, keys: set, explore: bool) -> None:
+    def _rand_key_overlays(self, explore: bool) -> None:
         r = self.rng
         ov = self.overlay
         if explore:
@@ -828,7 +828,7 @@ class Player:
                 self.gui_plan = []
         self.sprint_left -= 1
         if self.mode in ("explore", "target", "turn"):
-            self._rand_key_overlays(keys, self.mode == "explore")
+            self._rand_key_overlays(self.mode == "explore")
         for k in list(self.overlay):
             if k == "wheel":
                 wheel = 1 if r.random() < 0.5 else -1
