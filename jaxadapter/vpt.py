@@ -26,7 +26,8 @@ depend on the chunk length: chunks of 1, 7, 128 or 300 frames give the same late
 
 Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with ``.`` -> ``/``
 (``net/img_process/cnn/stacks/0/firstconv/layer/weight``); layouts follow :mod:`jaxadapter.nn` (dense
-``[in, out]``, conv HWIO). The value normaliser's buffers sit under ``value_head/normalizer/`` with the rest.
+``[in, out]``, conv HWIO). The value normaliser's buffers sit under ``value_head/normalizer/`` with the rest
+(``debiasing_term`` as shape ``(1,)``: the torch scalar, kept 1-d so every file format round-trips it).
 """
 
 from __future__ import annotations
@@ -391,7 +392,7 @@ def init(key: jax.Array, cfg: VPTConfig) -> dict:
             "normalizer": {
                 "running_mean": jnp.zeros((1,), jnp.float32),
                 "running_mean_sq": jnp.zeros((1,), jnp.float32),
-                "debiasing_term": jnp.zeros((), jnp.float32),
+                "debiasing_term": jnp.zeros((1,), jnp.float32),  # torch: shape (); kept 1-d so files round-trip
             },
         },
     }
@@ -644,8 +645,8 @@ def _value(params: dict, cfg: VPTConfig, latent_btd):
     v_bt = nn.dense(vh["linear"], latent_btd)[..., 0]
     nz = vh["normalizer"]
     eps = 1e-5  # NormalizeEwma.epsilon
-    mean = nz["running_mean"][0] / jnp.maximum(nz["debiasing_term"], eps)
-    mean_sq = nz["running_mean_sq"][0] / jnp.maximum(nz["debiasing_term"], eps)
+    mean = nz["running_mean"][0] / jnp.maximum(nz["debiasing_term"][0], eps)
+    mean_sq = nz["running_mean_sq"][0] / jnp.maximum(nz["debiasing_term"][0], eps)
     var = jnp.maximum(mean_sq - jnp.square(mean), 1e-2)
     return v_bt * jnp.sqrt(var) + mean
 
@@ -663,6 +664,7 @@ def value(params: dict, cfg: VPTConfig, latent_btd) -> jax.Array:
 _DENSE_T = lambda a: np.ascontiguousarray(a.T)  # noqa: E731  torch [out, in] -> [in, out]
 _CONV_T = lambda a: np.ascontiguousarray(a.transpose(2, 3, 1, 0))  # noqa: E731  OIHW -> HWIO
 _SAME = lambda a: a  # noqa: E731
+_TO_1D = lambda a: a.reshape(1)  # noqa: E731  a torch scalar () -> (1,) (0-d arrays do not survive every writer)
 
 _CONV = r"net\.img_process\.cnn\.stacks\.\d+\.(firstconv|blocks\.\d+\.conv[01])"
 # torch key (regex) -> transform; the JAX path is the key with '.' -> '/'
@@ -689,7 +691,8 @@ KEY_TABLE: list[tuple[str, Any]] = [
     (r"pi_head\.(buttons|camera)\.linear_layer\.bias", _SAME),
     (r"value_head\.linear\.weight", _DENSE_T),
     (r"value_head\.linear\.bias", _SAME),
-    (r"value_head\.normalizer\.(running_mean|running_mean_sq|debiasing_term)", _SAME),
+    (r"value_head\.normalizer\.(running_mean|running_mean_sq)", _SAME),
+    (r"value_head\.normalizer\.debiasing_term", _TO_1D),
 ]
 _KEY_TABLE_RE = [(re.compile(p + r"$"), f) for p, f in KEY_TABLE]
 # Keys dropped on purpose. The released policies have none: every tensor of MinecraftAgentPolicy is used.
