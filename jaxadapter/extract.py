@@ -326,7 +326,7 @@ def extract(
     for p in problems:
         log(f"warning: {p}")
     if not episodes:
-        raise ExtractError(f"{data_dir}: no episodes found (expected .mp4 + .jsonl pairs, or an index .json)")
+        raise ExtractError(f"{data_dir}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs in it or below it)")
     names = sorted(e.name for e in episodes)
     if len(set(names)) != len(names):
         dup = next(n for i, n in enumerate(names) if i and names[i - 1] == n)
@@ -430,7 +430,7 @@ def extract(
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxadapter.extract", description=__doc__.split("\n\n")[0])
     ap.add_argument("--backbone", required=True, help="converted backbone folder (weights/NAME)")
-    ap.add_argument("--data", required=True, help="recordings folder (contractor .mp4 + .jsonl, or an index .json)")
+    ap.add_argument("--data", required=True, help="recordings folder (contractor NAME.mp4 + NAME.jsonl pairs)")
     ap.add_argument("--out", default=None, help="cache folder (default: cache/<data>-<backbone>-<identity>)")
     ap.add_argument("--dtype", default="float16", choices=F.FEATURE_DTYPES, help="stored feature dtype")
     ap.add_argument("--shard", default="0/1", help="i/n: do every n-th episode from the i-th (default 0/1)")

@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -360,8 +361,18 @@ def test_shards_union_is_the_whole(work, siglip_cache, siglip_bb, data_dir):
     names = [[e.name for e in p] for p in parts]
     assert sorted(names[0] + names[1]) == sorted(e.name for e in eps) and not set(names[0]) & set(names[1])
     out = work / "cache-sharded"
-    sums = [extract(siglip_bb, data_dir, out, shard=(i, 2), progress=False, log=quiet, chunk=CHUNK) for i in (1, 0)]
-    assert [s["done"] for s in sums] == [len(names[1]), len(names[0])]
+    # Two writers at once on one folder (threads here; the manifest lock is per open file, as across processes).
+    sums = [None, None]
+
+    def run(i):
+        sums[i] = extract(siglip_bb, data_dir, out, shard=(i, 2), progress=False, log=quiet, chunk=CHUNK)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in (1, 0)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [s["done"] for s in sums] == [len(names[0]), len(names[1])]
     assert open_cache(work / "cache-sharded").missing == []
     assert tree_bytes(out) == tree_bytes(siglip_cache[0])
     assert parse_shard("1/4") == (1, 4)
