@@ -5,8 +5,8 @@ actions a_1..a_{T-1} (as binary vectors of their hierarchical classes) and the t
 class and camera class. Windows start at every position ``0, stride, 2*stride, ...`` that leaves T steps.
 
 **The split** is by episode, never by window (neighbouring windows share T-1 frames, so a window split
-would leak), and deterministic: :func:`split_episodes` ranks episodes by a hash of ``(seed, name)``, so the
-split does not depend on the order the cache lists them in, and adding an episode moves no other one.
+would leak), and deterministic: :func:`split_episodes` ranks episodes by a hash of ``(seed, name)`` and
+sends the first ones to validation, so the split does not depend on the order the cache lists them in.
 
 **Balanced sampling.** :class:`BalancedSampler` draws the training windows of an epoch with replacement,
 with weight ``count(target class) ** -power`` (``power`` 0: every window once per epoch, in a random

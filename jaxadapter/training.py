@@ -29,6 +29,7 @@ pretrained head zero-shot, on the same validation targets.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import queue
@@ -257,6 +258,15 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
     return step
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled(acfg, lr: float, weight_decay: float, warmup: float, clip: float, total_steps: int):
+    """(optimizer, train step, eval step) for one adapter and schedule; cached so that runs with the same
+    configuration in one process (a resume, a test suite) compile once."""
+    probe = TrainConfig(lr=lr, weight_decay=weight_decay, warmup=warmup, clip=clip)
+    tx = make_optimizer(probe, total_steps)
+    return tx, make_train_step(acfg, tx), make_eval_step(acfg)
+
+
 def make_eval_step(acfg: adapters.AdapterConfig):
     """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted)."""
 
@@ -303,9 +313,10 @@ def save_checkpoint(path, params, opt_state, step: int, epoch: int, cfg: TrainCo
     """Params, optimiser state (its leaves in tree order), the prior correction; config in the metadata."""
     from safetensors.numpy import save
 
-    tensors = {f"params/{k}": np.ascontiguousarray(np.asarray(v)) for k, v in flatten(jax.device_get(params)).items()}
+    # np.array(copy, order C) keeps 0-d arrays 0-d (np.ascontiguousarray would make them 1-d)
+    tensors = {f"params/{k}": np.array(v, order="C") for k, v in flatten(jax.device_get(params)).items()}
     for i, leaf in enumerate(jax.tree_util.tree_leaves(jax.device_get(opt_state))):
-        tensors[f"opt/{i:04d}"] = np.ascontiguousarray(np.asarray(leaf))
+        tensors[f"opt/{i:04d}"] = np.array(leaf, order="C")
     tensors["prior/button_ratio"] = np.asarray(ratio[0], np.float32)
     tensors["prior/camera_ratio"] = np.asarray(ratio[1], np.float32)
     meta = {
@@ -477,7 +488,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         f"batch {batch}, {steps_per_epoch} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
 
-    tx = make_optimizer(cfg, total_steps)
+    tx, train_step, eval_step = _compiled(acfg, cfg.lr, cfg.weight_decay, cfg.warmup, cfg.clip, total_steps)
     params = adapters.init(jax.random.PRNGKey(cfg.seed), acfg)
     params = adapters.set_output_prior(params, *sampler.sampled_log_prior())
     n_params = adapters.param_count(params)
@@ -531,8 +542,6 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         "steps_per_epoch": steps_per_epoch,
     })
 
-    train_step = make_train_step(acfg, tx)
-    eval_step = make_eval_step(acfg)
     last_good = start_epoch if start_epoch > 0 else None
 
     for epoch in range(start_epoch + 1, cfg.epochs + 1):
