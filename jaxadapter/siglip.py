@@ -1,0 +1,936 @@
+"""SigLIP and SigLIP2 vision towers in pure JAX: configs, forward passes, preprocessing, converter, backbone.
+
+Two variants, both a pre-LN ViT with a multi-head attention pooling ("MAP") head:
+
+* **FixRes** (kind ``"siglip"``: SigLIP 1 and the fixed-resolution SigLIP2 checkpoints, HF ``model_type``
+  ``siglip`` / ``siglip_vision_model``): square ``image_size`` inputs, conv patch embedding, one learned
+  position per patch.
+* **NaFlex** (kind ``"siglip2"``: HF ``model_type`` ``siglip2`` / ``siglip2_vision_model``): each image keeps
+  its aspect ratio, is resized so that it fills at most ``max_num_patches`` patches, patchified in
+  ``(py, px, c)`` order and padded; a linear patch embedding; the ``sqrt(num_patches)``-square grid of learned
+  positions is resized per image with antialiased bilinear interpolation; padding is masked out of the
+  encoder's attention and the MAP head.
+
+The math follows Hugging Face transformers 5 (``models/siglip/modeling_siglip.py``,
+``models/siglip2/modeling_siglip2.py``: ``SiglipVisionModel``, ``Siglip2VisionModel``) and the papers
+(Zhai et al. 2023, "Sigmoid Loss for Language Image Pre-Training"; Tschannen et al. 2025, "SigLIP 2").
+``tests/test_siglip.py`` checks parity against transformers module by module.
+
+Parameters are plain nested dicts/lists whose paths are the HF keys without the ``vision_model.`` prefix
+(``embeddings/patch_embedding/weight``, ``encoder/layers/0/self_attn/q_proj/weight``, ``head/probe``, ...),
+in JAX layouts:
+
+* linear ``weight`` is ``[in, out]`` (HF ``[out, in]``, transposed by the converter);
+* the FixRes conv ``embeddings/patch_embedding/weight`` is HWIO ``[p, p, C, D]`` (HF OIHW). It is applied as
+  a matmul over patches flattened in ``(py, px, c)`` order, which is exactly the HWIO weight reshaped to
+  ``[p*p*C, D]``; the NaFlex linear patch embedding is ``[p*p*C, D]`` in the same order;
+* the MAP head keeps PyTorch's fused ``nn.MultiheadAttention`` input projection:
+  ``head/attention/in_proj_weight`` is ``[D, 3D]`` (HF ``[3D, D]`` transposed; columns are q, k, v) and
+  ``head/attention/in_proj_bias`` is ``[3D]``, so the tree still reads like the checkpoint.
+
+The encoder fuses q/k/v into one matmul and runs its identical layers with ``jax.lax.scan`` over
+parameters stacked inside the jitted function (compile time stays flat in depth; the stored tree keeps one
+entry per layer, as in the checkpoint).
+
+Preprocessing (numpy + OpenCV) and how it differs from HF's processors:
+
+* FixRes: frames are resized to ``image_size x image_size`` (aspect ratio not kept, like HF's
+  ``SiglipImageProcessor``), then ``x / 255``, then ``(x - 0.5) / 0.5``. HF resizes with PIL / torchvision
+  bilinear *with antialiasing* when downscaling. We use ``cv2.INTER_AREA`` when shrinking (the closest cheap
+  OpenCV match: a box filter over the source footprint, where HF uses a triangle filter over twice that
+  footprint, so our result is slightly sharper: typically a few grey levels of 255 per pixel apart on natural
+  frames) and ``cv2.INTER_LINEAR`` when enlarging (no antialiasing is involved then, so this matches HF's
+  bilinear up to rounding). The model itself is exact; only this resize differs.
+* NaFlex: the target size follows HF's ``get_image_size_for_max_num_patches`` (same binary search on the
+  scale, sides rounded up to multiples of the patch size), resized with the same OpenCV rule, rescaled and
+  normalised as above, cut into patches in ``(py, px, c)`` order. :func:`preprocess_naflex` pads to
+  ``max_num_patches`` with a mask exactly like HF; the backbone's ``encode`` skips the padding (all frames of
+  an episode share one size, and masked padding does not change the output).
+
+:class:`SiglipBackbone` wraps either variant behind :mod:`jaxadapter.backbone`'s protocol; its feature is
+the MAP head's pooled embedding (``pooler_output``), or the mean of the last hidden states for a checkpoint
+saved without a head.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Union
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import nn
+from .convert import CheckpointError, assign_strict, flatten, params_digest, read_hf_state_dict, unflatten
+
+Params = dict
+
+
+class FrameError(ValueError):
+    """Frames handed to a SigLIP backbone or preprocessing function have the wrong type or shape."""
+
+
+# -------------------------------------------------------------------------------------------- configs
+
+
+_ACTIVATIONS = {
+    "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
+    "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
+    "gelu_fast": lambda x: jax.nn.gelu(x, approximate=True),
+    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+}
+
+
+@dataclass(frozen=True)
+class SiglipVisionConfig:
+    """FixRes SigLIP / SigLIP2 vision tower (HF ``SiglipVisionConfig``; defaults are that class's = B/16-224)."""
+
+    hidden_size: int = 768
+    intermediate_size: int = 3072
+    num_hidden_layers: int = 12
+    num_attention_heads: int = 12
+    num_channels: int = 3
+    image_size: int = 224
+    patch_size: int = 16
+    layer_norm_eps: float = 1e-6
+    hidden_act: str = "gelu_pytorch_tanh"
+    vision_use_head: bool = True
+
+    @property
+    def grid(self) -> int:
+        """Patches per side."""
+        return self.image_size // self.patch_size
+
+    @property
+    def num_positions(self) -> int:
+        return self.grid**2
+
+
+@dataclass(frozen=True)
+class Siglip2VisionConfig:
+    """NaFlex SigLIP2 vision tower (HF ``Siglip2VisionConfig``) plus the processor's ``max_num_patches``.
+
+    ``num_patches`` is the size of the learned position grid (a square, 256 = 16 x 16); ``max_num_patches``
+    bounds the patches an image is resized to (HF ``Siglip2ImageProcessor.max_num_patches``).
+    """
+
+    hidden_size: int = 768
+    intermediate_size: int = 3072
+    num_hidden_layers: int = 12
+    num_attention_heads: int = 12
+    num_channels: int = 3
+    num_patches: int = 256
+    patch_size: int = 16
+    layer_norm_eps: float = 1e-6
+    hidden_act: str = "gelu_pytorch_tanh"
+    vision_use_head: bool = True
+    max_num_patches: int = 256
+
+    @property
+    def grid(self) -> int:
+        """Side of the learned position grid."""
+        return math.isqrt(self.num_patches)
+
+    @property
+    def num_positions(self) -> int:
+        return self.num_patches
+
+
+AnyConfig = Union[SiglipVisionConfig, Siglip2VisionConfig]
+
+KIND_OF = {SiglipVisionConfig: "siglip", Siglip2VisionConfig: "siglip2"}
+CONFIG_OF = {"siglip": SiglipVisionConfig, "siglip2": Siglip2VisionConfig}
+
+
+def demo_config() -> SiglipVisionConfig:
+    """A small SigLIP2-shaped FixRes tower (96x96, patch 16, width 192, 3 layers, 3 heads of 64) for demos.
+
+    Encodes far more than 300 frames/s on 2 CPU cores (see ``benchmarks/bench_siglip.py``).
+    """
+    return SiglipVisionConfig(
+        hidden_size=192, intermediate_size=768, num_hidden_layers=3, num_attention_heads=3, image_size=96, patch_size=16
+    )
+
+
+def config_to_dict(cfg: AnyConfig) -> dict:
+    """The JSON form stored in a converted folder's ``config.json``."""
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(kind: str, d: dict, filename: str = "config") -> AnyConfig:
+    """Rebuild a config from :func:`config_to_dict` output (or a HF vision config); missing keys take defaults."""
+    if kind not in CONFIG_OF:
+        raise CheckpointError(f"{filename}: unknown SigLIP kind {kind!r} (expected 'siglip' or 'siglip2')")
+    cls = CONFIG_OF[kind]
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{filename}: the vision config must be a JSON object, got {type(d).__name__}")
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d or d[f.name] is None:
+            continue
+        values[f.name] = _check_field(cls, f, d[f.name], filename)
+    cfg = cls(**values)
+    _validate(cfg, filename)
+    return cfg
+
+
+def _check_field(cls, f, v, filename):
+    name = f.name
+    if name in ("image_size", "patch_size") and isinstance(v, (list, tuple)):
+        if len(v) != 2 or v[0] != v[1]:
+            raise CheckpointError(f"{filename}: {name} {v} is not square; only square {name} is supported")
+        v = v[0]
+    default = f.default
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise CheckpointError(f"{filename}: {name} must be true or false, got {v!r}")
+        return v
+    if isinstance(default, int):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise CheckpointError(f"{filename}: {name} must be a positive integer, got {v!r}")
+        return v
+    if isinstance(default, float):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0:
+            raise CheckpointError(f"{filename}: {name} must be a positive number, got {v!r}")
+        return float(v)
+    if name == "hidden_act" and v not in _ACTIVATIONS:
+        raise CheckpointError(f"{filename}: hidden_act {v!r} is not supported (known: {', '.join(_ACTIVATIONS)})")
+    return v
+
+
+def _validate(cfg: AnyConfig, filename: str) -> None:
+    if cfg.hidden_size % cfg.num_attention_heads:
+        raise CheckpointError(
+            f"{filename}: hidden_size {cfg.hidden_size} is not divisible by num_attention_heads {cfg.num_attention_heads}"
+        )
+    if isinstance(cfg, SiglipVisionConfig) and cfg.image_size < cfg.patch_size:
+        raise CheckpointError(f"{filename}: image_size {cfg.image_size} is smaller than patch_size {cfg.patch_size}")
+    if isinstance(cfg, Siglip2VisionConfig) and cfg.grid**2 != cfg.num_patches:
+        raise CheckpointError(f"{filename}: num_patches {cfg.num_patches} is not a square (the position grid is square)")
+
+
+_MODEL_TYPES = {
+    "siglip": ("siglip", True),
+    "siglip_vision_model": ("siglip", False),
+    "siglip2": ("siglip2", True),
+    "siglip2_vision_model": ("siglip2", False),
+}
+
+
+def read_hf_config(folder: str | os.PathLike) -> AnyConfig:
+    """The vision config of a HF folder saved for ``Siglip(2)Model`` or ``Siglip(2)VisionModel``.
+
+    Hub ``config.json`` files are sparse; absent keys take transformers' class defaults. For NaFlex,
+    ``max_num_patches`` comes from ``preprocessor_config.json`` when the folder has one (else 256).
+    """
+    folder = Path(folder)
+    path = folder / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{folder}: no config.json (expected a Hugging Face folder saved with save_pretrained)")
+    try:
+        top = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(top, dict):
+        raise CheckpointError(f"{path}: expected a JSON object at the top")
+    model_type = top.get("model_type")
+    if model_type not in _MODEL_TYPES:
+        raise CheckpointError(
+            f"{path}: model_type {model_type!r} is not a SigLIP vision model "
+            f"(expected one of {', '.join(_MODEL_TYPES)})"
+        )
+    kind, full = _MODEL_TYPES[model_type]
+    vision = (top.get("vision_config") or {}) if full else top
+    where = f"{path} (vision_config)" if full else str(path)
+    if full and not isinstance(vision, dict):
+        raise CheckpointError(f"{path}: vision_config must be a JSON object, got {type(vision).__name__}")
+    vision = dict(vision)
+    if kind == "siglip2":
+        vision.pop("max_num_patches", None)
+        pre = folder / "preprocessor_config.json"
+        if pre.is_file():
+            try:
+                mnp = json.loads(pre.read_text()).get("max_num_patches")
+            except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as e:
+                raise CheckpointError(f"{pre}: not a valid preprocessor config ({e})") from None
+            if mnp is not None:
+                vision["max_num_patches"] = mnp
+    return config_from_dict(kind, vision, where)
+
+
+# ----------------------------------------------------------------------------------------------- init
+
+
+def param_shapes(cfg: AnyConfig) -> dict[str, tuple[int, ...]]:
+    """Flat ``{path: shape}`` of every parameter of ``cfg``'s tower (the converter's target table)."""
+    d, f, p, c = cfg.hidden_size, cfg.intermediate_size, cfg.patch_size, cfg.num_channels
+    s = {}
+    if isinstance(cfg, SiglipVisionConfig):
+        s["embeddings/patch_embedding/weight"] = (p, p, c, d)
+    else:
+        s["embeddings/patch_embedding/weight"] = (p * p * c, d)
+    s["embeddings/patch_embedding/bias"] = (d,)
+    s["embeddings/position_embedding/weight"] = (cfg.num_positions, d)
+    for i in range(cfg.num_hidden_layers):
+        pre = f"encoder/layers/{i}/"
+        for ln in ("layer_norm1", "layer_norm2"):
+            s[pre + ln + "/weight"] = (d,)
+            s[pre + ln + "/bias"] = (d,)
+        for proj in ("q_proj", "k_proj", "v_proj", "out_proj"):
+            s[pre + f"self_attn/{proj}/weight"] = (d, d)
+            s[pre + f"self_attn/{proj}/bias"] = (d,)
+        s[pre + "mlp/fc1/weight"] = (d, f)
+        s[pre + "mlp/fc1/bias"] = (f,)
+        s[pre + "mlp/fc2/weight"] = (f, d)
+        s[pre + "mlp/fc2/bias"] = (d,)
+    s["post_layernorm/weight"] = (d,)
+    s["post_layernorm/bias"] = (d,)
+    if cfg.vision_use_head:
+        s["head/probe"] = (1, 1, d)
+        s["head/attention/in_proj_weight"] = (d, 3 * d)
+        s["head/attention/in_proj_bias"] = (3 * d,)
+        s["head/attention/out_proj/weight"] = (d, d)
+        s["head/attention/out_proj/bias"] = (d,)
+        s["head/layernorm/weight"] = (d,)
+        s["head/layernorm/bias"] = (d,)
+        s["head/mlp/fc1/weight"] = (d, f)
+        s["head/mlp/fc1/bias"] = (f,)
+        s["head/mlp/fc2/weight"] = (f, d)
+        s["head/mlp/fc2/bias"] = (d,)
+    return s
+
+
+def abstract(cfg: AnyConfig):
+    """The parameter tree as ``jax.ShapeDtypeStruct`` leaves (no memory), e.g. for ``jax.eval_shape``."""
+    return unflatten({k: jax.ShapeDtypeStruct(v, jnp.float32) for k, v in param_shapes(cfg).items()})
+
+
+def init(key: jax.Array, cfg: AnyConfig) -> Params:
+    """Random parameters for ``cfg`` (PyTorch-default linears, unit-scale probe, 1/sqrt(D) positions)."""
+    d, f, p, c = cfg.hidden_size, cfg.intermediate_size, cfg.patch_size, cfg.num_channels
+    keys = iter(jax.random.split(key, 8 + 6 * cfg.num_hidden_layers))
+    if isinstance(cfg, SiglipVisionConfig):
+        patch = nn.conv_init(next(keys), p, p, c, d)
+    else:
+        patch = nn.dense_init(next(keys), p * p * c, d)
+    pos = jax.random.normal(next(keys), (cfg.num_positions, d), jnp.float32) / math.sqrt(d)
+    layers = []
+    for _ in range(cfg.num_hidden_layers):
+        layers.append(
+            {
+                "layer_norm1": nn.norm_init(d),
+                "self_attn": {name: nn.dense_init(next(keys), d, d) for name in ("q_proj", "k_proj", "v_proj", "out_proj")},
+                "layer_norm2": nn.norm_init(d),
+                "mlp": {"fc1": nn.dense_init(next(keys), d, f), "fc2": nn.dense_init(next(keys), f, d)},
+            }
+        )
+    params = {
+        "embeddings": {"patch_embedding": patch, "position_embedding": {"weight": pos}},
+        "encoder": {"layers": layers},
+        "post_layernorm": nn.norm_init(d),
+    }
+    if cfg.vision_use_head:
+        in_proj = nn.dense_init(next(keys), d, 3 * d)
+        params["head"] = {
+            "probe": jax.random.normal(next(keys), (1, 1, d), jnp.float32),
+            "attention": {
+                "in_proj_weight": in_proj["weight"],
+                "in_proj_bias": jnp.zeros((3 * d,), jnp.float32),
+                "out_proj": nn.dense_init(next(keys), d, d),
+            },
+            "layernorm": nn.norm_init(d),
+            "mlp": {"fc1": nn.dense_init(next(keys), d, f), "fc2": nn.dense_init(next(keys), f, d)},
+        }
+    return params
+
+
+# ---------------------------------------------------------------------------------------------- apply
+
+
+def _mlp(p: Params, cfg: AnyConfig, x_btd: jax.Array) -> jax.Array:
+    return nn.dense(p["fc2"], _ACTIVATIONS[cfg.hidden_act](nn.dense(p["fc1"], x_btd)))
+
+
+def _key_mask(mask_bn: jax.Array | None) -> jax.Array | None:
+    """``[B, N]`` validity -> ``[B, 1, 1, N]`` (broadcast over heads and queries)."""
+    return None if mask_bn is None else mask_bn.astype(bool)[:, None, None, :]
+
+
+def _self_attention(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None) -> jax.Array:
+    """Multi-head self-attention with one fused q/k/v matmul; ``[B, T, D] -> [B, T, D]``.
+
+    ``p`` holds HF's ``q_proj``/``k_proj``/``v_proj``/``out_proj``, or (prepared, see :func:`prepare`)
+    ``qkv`` ``{weight [D, 3D], bias [3D]}`` in place of the first three.
+    """
+    b, t, d = x_btd.shape
+    h = cfg.num_attention_heads
+    qkv = p["qkv"] if "qkv" in p else _fuse_qkv(p)
+    qkv_bt3hk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h)
+    q_bthk, k_bthk, v_bthk = qkv_bt3hk[:, :, 0], qkv_bt3hk[:, :, 1], qkv_bt3hk[:, :, 2]
+    out_bthk = _attend(q_bthk, k_bthk, v_bthk, mask_bn)
+    return nn.dense(p["out_proj"], out_bthk.reshape(b, t, d))
+
+
+def _fuse_qkv(p: Params) -> Params:
+    names = ("q_proj", "k_proj", "v_proj")
+    return {
+        "weight": jnp.concatenate([p[n]["weight"] for n in names], axis=-1),
+        "bias": jnp.concatenate([p[n]["bias"] for n in names], axis=-1),
+    }
+
+
+def _attend(q_bthk, k_bshk, v_bshk, mask_bn):
+    """``softmax(q k^T / sqrt(K), masked over keys) v``; takes and returns ``[B, T, H, K]``.
+
+    The products run in ``[B, H, T, K]`` layout: XLA:CPU's batched matmul is several times faster with the
+    batch dimensions leading than with an einsum over the ``bthk`` layout.
+    """
+    scale = q_bthk.shape[-1] ** -0.5
+    q_bhtk = (q_bthk * scale).transpose(0, 2, 1, 3)
+    k_bhks = k_bshk.transpose(0, 2, 3, 1)
+    v_bhsk = v_bshk.transpose(0, 2, 1, 3)
+    logits_bhts = jnp.matmul(q_bhtk, k_bhks)
+    if mask_bn is not None:
+        logits_bhts = jnp.where(_key_mask(mask_bn), logits_bhts, jnp.finfo(logits_bhts.dtype).min)
+    weights_bhts = jax.nn.softmax(logits_bhts, axis=-1)
+    return jnp.matmul(weights_bhts, v_bhsk).transpose(0, 2, 1, 3)
+
+
+def encoder_layer(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None = None) -> jax.Array:
+    """One pre-LN block (HF ``SiglipEncoderLayer``): ``x + attn(ln1(x))``, then ``+ mlp(ln2(.))``.
+
+    ``mask_bn`` (bool ``[B, N]``, True = real patch) hides padded keys; ``None`` attends everywhere.
+    """
+    eps = cfg.layer_norm_eps
+    x_btd = x_btd + _self_attention(p["self_attn"], cfg, nn.layer_norm(p["layer_norm1"], x_btd, eps), mask_bn)
+    return x_btd + _mlp(p["mlp"], cfg, nn.layer_norm(p["layer_norm2"], x_btd, eps))
+
+
+def prepare(params: Params) -> Params:
+    """The compute layout of a parameter tree: encoder layers stacked on a leading axis with q/k/v fused.
+
+    ``{"embeddings", "encoder": {"stacked": {..., "self_attn": {"qkv", "out_proj"}}}, "post_layernorm",
+    "head"}``. :func:`apply` does this inside its jit on every call; :class:`SiglipBackbone` does it once.
+    """
+    layers = params["encoder"]["layers"]
+    fused = [dict(lp, self_attn={"qkv": _fuse_qkv(lp["self_attn"]), "out_proj": lp["self_attn"]["out_proj"]}) for lp in layers]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *fused) if fused else None
+    return dict(params, encoder={"stacked": stacked})
+
+
+def unprepare(prepared: Params) -> Params:
+    """Inverse of :func:`prepare`: back to the checkpoint-mirroring tree (new arrays)."""
+    stacked = prepared["encoder"]["stacked"]
+    layers = []
+    n = 0 if stacked is None else jax.tree_util.tree_leaves(stacked)[0].shape[0]
+    for i in range(n):
+        lp = jax.tree_util.tree_map(lambda a: a[i], stacked)
+        w, bias = lp["self_attn"]["qkv"]["weight"], lp["self_attn"]["qkv"]["bias"]
+        d = w.shape[0]
+        attn = {f"{n}_proj": {"weight": w[:, j * d : (j + 1) * d], "bias": bias[j * d : (j + 1) * d]} for j, n in enumerate("qkv")}
+        attn["out_proj"] = lp["self_attn"]["out_proj"]
+        layers.append(dict(lp, self_attn=attn))
+    return dict(prepared, encoder={"layers": layers})
+
+
+def encoder(enc: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None = None) -> jax.Array:
+    """All encoder layers: ``enc`` is ``params["encoder"]`` (``{"layers": [...]}``) or prepared (``{"stacked"}``).
+
+    Prepared layers run under ``jax.lax.scan`` (one compiled body for any depth); a plain list is unrolled.
+    """
+    if "stacked" in enc:
+        if enc["stacked"] is None:
+            return x_btd
+
+        def body(x, p):
+            return encoder_layer(p, cfg, x, mask_bn), None
+
+        x_btd, _ = jax.lax.scan(body, x_btd, enc["stacked"])
+        return x_btd
+    for lp in enc["layers"]:
+        x_btd = encoder_layer(lp, cfg, x_btd, mask_bn)
+    return x_btd
+
+
+def map_head(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None = None) -> jax.Array:
+    """Multi-head attention pooling (HF ``SiglipMultiheadAttentionPoolingHead``): ``[B, N, D] -> [B, D]``.
+
+    A learned probe attends over the tokens (PyTorch ``nn.MultiheadAttention`` with a fused input
+    projection, padding hidden as ``key_padding_mask``), then a residual ``LN -> MLP``.
+    """
+    b, n, d = x_btd.shape
+    h = cfg.num_attention_heads
+    att = p["attention"]
+    w_q, w_kv = att["in_proj_weight"][:, :d], att["in_proj_weight"][:, d:]
+    b_q, b_kv = att["in_proj_bias"][:d], att["in_proj_bias"][d:]
+    q_1d = jnp.matmul(p["probe"][0], w_q) + b_q
+    kv_bn2hk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h)
+    q_b1hk = jnp.broadcast_to(q_1d.reshape(1, 1, h, d // h), (b, 1, h, d // h))
+    out_b1hk = _attend(q_b1hk, kv_bn2hk[:, :, 0], kv_bn2hk[:, :, 1], mask_bn)
+    y_bd = nn.dense(att["out_proj"], out_b1hk.reshape(b, d))
+    return y_bd + _mlp(p["mlp"], cfg, nn.layer_norm(p["layernorm"], y_bd, cfg.layer_norm_eps))
+
+
+def _patchify(x_bhwc: jax.Array, p: int) -> jax.Array:
+    """``[B, H, W, C] -> [B, (H/p)*(W/p), p*p*C]``, patches row-major, each in ``(py, px, c)`` order."""
+    b, hh, ww, c = x_bhwc.shape
+    gh, gw = hh // p, ww // p
+    x = x_bhwc[:, : gh * p, : gw * p].reshape(b, gh, p, gw, p, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, gh * gw, p * p * c)
+
+
+def embed_fixres(params: Params, cfg: SiglipVisionConfig, pixels_bhwc: jax.Array) -> jax.Array:
+    """HF ``SiglipVisionEmbeddings``: stride-p conv (as a patch matmul) plus learned positions -> ``[B, N, D]``."""
+    p = cfg.patch_size
+    emb = params["embeddings"]
+    w_kd = emb["patch_embedding"]["weight"].reshape(p * p * cfg.num_channels, cfg.hidden_size)
+    x_bnd = jnp.matmul(_patchify(pixels_bhwc, p), w_kd) + emb["patch_embedding"]["bias"]
+    return x_bnd + emb["position_embedding"]["weight"]
+
+
+def _tower(params: Params, cfg: AnyConfig, x_bnd: jax.Array, mask_bn):
+    x_bnd = encoder(params["encoder"], cfg, x_bnd, mask_bn)
+    last_bnd = nn.layer_norm(params["post_layernorm"], x_bnd, cfg.layer_norm_eps)
+    pooled_bd = map_head(params["head"], cfg, last_bnd, mask_bn) if cfg.vision_use_head else None
+    return last_bnd, pooled_bd
+
+
+def _check_pixels(cfg: SiglipVisionConfig, pixels_bhwc) -> None:
+    s = cfg.image_size
+    if pixels_bhwc.ndim != 4 or tuple(pixels_bhwc.shape[1:]) != (s, s, cfg.num_channels):
+        raise FrameError(
+            f"SigLIP pixels must be [B, {s}, {s}, {cfg.num_channels}] (image_size {s}); got {tuple(pixels_bhwc.shape)}"
+        )
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _apply_jit(params, cfg, pixels_bhwc):
+    return _tower(params, cfg, embed_fixres(params, cfg, pixels_bhwc), None)
+
+
+def apply(params: Params, cfg: SiglipVisionConfig, pixels_bhwc: jax.Array) -> tuple[jax.Array, jax.Array | None]:
+    """FixRes forward (HF ``SiglipVisionModel``), jitted.
+
+    ``pixels_bhwc``: float ``[B, S, S, C]`` already normalised to [-1, 1] (S = ``image_size``).
+    Returns ``(last_hidden_state [B, N, D], pooled [B, D])``; ``pooled`` is None without a head.
+    """
+    _check_pixels(cfg, pixels_bhwc)
+    return _apply_jit(params, cfg, jnp.asarray(pixels_bhwc, jnp.float32))
+
+
+# --------------------------------------------------------------------------------------------- NaFlex
+
+
+def _aa_bilinear_weights(out_size: int, in_size: int) -> np.ndarray:
+    """``[out, in]`` weights of ``F.interpolate(mode="bilinear", antialias=True, align_corners=False)`` on one axis.
+
+    PyTorch's antialiased kernel (``upsample_bilinear2d_aa``) is a triangle filter whose support grows with
+    the downscale factor (``max(scale, 1)``), centred at ``(i + 0.5) * scale - 0.5`` in source pixels, each
+    row normalised to sum 1. Upscaling (support 1) reduces to ordinary bilinear with edge clamping.
+    """
+    scale = in_size / out_size
+    support = max(scale, 1.0)
+    center_o = (np.arange(out_size, dtype=np.float64) + 0.5) * scale - 0.5
+    w_oi = np.clip(1.0 - np.abs(np.arange(in_size, dtype=np.float64)[None, :] - center_o[:, None]) / support, 0.0, None)
+    return w_oi / w_oi.sum(axis=1, keepdims=True)
+
+
+def position_resize_weights(spatial_shapes_b2, grid: int, max_len: int) -> np.ndarray:
+    """``[B, max_len, grid*grid]`` float32 matrices that resize the position grid to each image's patch grid.
+
+    Row ``i*w + j`` of image ``b`` (``h, w = spatial_shapes[b]``) holds the antialiased-bilinear weights of
+    output position ``(i, j)``; rows past ``h*w`` (padding) repeat row 0, as HF's
+    ``resize_positional_embeddings`` does. Computed in numpy, outside jit, once per distinct shape.
+    """
+    shapes = np.asarray(spatial_shapes_b2, dtype=np.int64).reshape(-1, 2)
+    out = np.zeros((len(shapes), max_len, grid * grid), np.float32)
+    for b, (h, w) in enumerate(shapes):
+        out[b] = _resize_matrix(int(h), int(w), grid, max_len)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _resize_matrix(h: int, w: int, grid: int, max_len: int) -> np.ndarray:
+    if h <= 0 or w <= 0 or h * w > max_len:
+        raise FrameError(f"spatial shape ({h}, {w}) must be positive and hold at most {max_len} patches")
+    m = np.einsum("ia,jb->ijab", _aa_bilinear_weights(h, grid), _aa_bilinear_weights(w, grid)).reshape(h * w, grid * grid)
+    full = np.empty((max_len, grid * grid), np.float32)
+    full[: h * w] = m
+    full[h * w :] = m[0]
+    full.setflags(write=False)
+    return full
+
+
+def embed_naflex(params: Params, cfg: Siglip2VisionConfig, patches_bnp: jax.Array, pos_weights_bnk: jax.Array) -> jax.Array:
+    """HF ``Siglip2VisionEmbeddings``: linear patch embedding plus resized positions -> ``[B, N, D]``.
+
+    ``pos_weights_bnk`` comes from :func:`position_resize_weights` (``K = num_patches``).
+    """
+    emb = params["embeddings"]
+    x_bnd = nn.dense(emb["patch_embedding"], patches_bnp)
+    return x_bnd + jnp.matmul(pos_weights_bnk, emb["position_embedding"]["weight"])
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _apply_naflex_jit(params, cfg, patches_bnp, pos_weights_bnk, mask_bn):
+    return _tower(params, cfg, embed_naflex(params, cfg, patches_bnp, pos_weights_bnk), mask_bn)
+
+
+def apply_naflex(
+    params: Params, cfg: Siglip2VisionConfig, patches_bnp, spatial_shapes_b2, mask_bn
+) -> tuple[jax.Array, jax.Array | None]:
+    """NaFlex forward (HF ``Siglip2VisionModel``), jitted.
+
+    ``patches_bnp``: float ``[B, N, p*p*C]`` in ``(py, px, c)`` order (HF's ``pixel_values``);
+    ``spatial_shapes_b2``: int ``[B, 2]`` patch rows and columns per image (concrete, not traced);
+    ``mask_bn``: ``[B, N]`` 1 for real patches, 0 for padding (HF's ``pixel_attention_mask``).
+    Returns ``(last_hidden_state [B, N, D], pooled [B, D])``; ``pooled`` is None without a head.
+    """
+    patches_bnp = jnp.asarray(patches_bnp, jnp.float32)
+    p = cfg.patch_size
+    if patches_bnp.ndim != 3 or patches_bnp.shape[-1] != p * p * cfg.num_channels:
+        raise FrameError(f"NaFlex patches must be [B, N, {p * p * cfg.num_channels}]; got {tuple(patches_bnp.shape)}")
+    b, n, _ = patches_bnp.shape
+    mask_bn = np.asarray(mask_bn)
+    if mask_bn.shape != (b, n):
+        raise FrameError(f"NaFlex mask must be [B, N] = {(b, n)} like the patches; got {mask_bn.shape}")
+    pos = position_resize_weights(spatial_shapes_b2, cfg.grid, n)
+    if pos.shape[0] != b:
+        raise FrameError(f"spatial_shapes holds {pos.shape[0]} images but the patches {b}")
+    return _apply_naflex_jit(params, cfg, patches_bnp, pos, jnp.asarray(mask_bn.astype(bool)))
+
+
+# ----------------------------------------------------------------------------------------- preprocessing
+
+
+def _check_frames(frames) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.ndim == 3:
+        frames = frames[None]
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise FrameError(f"frames must be uint8 RGB [T, H, W, 3]; got {frames.dtype} {tuple(frames.shape)}")
+    if frames.shape[1] < 1 or frames.shape[2] < 1:
+        raise FrameError(f"frames have no pixels: shape {tuple(frames.shape)}")
+    return frames
+
+
+def resize_frames(frames_thwc: np.ndarray, height: int, width: int) -> np.ndarray:
+    """uint8 ``[T, H, W, 3] -> [T, height, width, 3]``: ``cv2.INTER_AREA`` to shrink, ``INTER_LINEAR`` to enlarge."""
+    frames_thwc = _check_frames(frames_thwc)
+    t, h, w, _ = frames_thwc.shape
+    if (h, w) == (height, width):
+        return frames_thwc
+    interp = cv2.INTER_AREA if height <= h and width <= w else cv2.INTER_LINEAR
+    out = np.empty((t, height, width, 3), np.uint8)
+    for i in range(t):
+        out[i] = cv2.resize(frames_thwc[i], (width, height), interpolation=interp)
+    return out
+
+
+def normalize(frames_u8):
+    """uint8 -> float32 in [-1, 1]: ``(x / 255 - 0.5) / 0.5`` (works on numpy and inside jit)."""
+    xp = jnp if isinstance(frames_u8, jax.Array) else np
+    return (frames_u8.astype(xp.float32) * (1.0 / 255.0) - 0.5) / 0.5
+
+
+def preprocess_fixres(frames_thwc: np.ndarray, cfg: SiglipVisionConfig) -> np.ndarray:
+    """uint8 ``[T, H, W, 3]`` -> float32 ``[T, S, S, 3]`` in [-1, 1], ready for :func:`apply`."""
+    return normalize(resize_frames(frames_thwc, cfg.image_size, cfg.image_size))
+
+
+def naflex_size(height: int, width: int, patch_size: int, max_num_patches: int, eps: float = 1e-5) -> tuple[int, int]:
+    """HF's ``get_image_size_for_max_num_patches``: the largest aspect-keeping size within the patch budget.
+
+    Binary search on the scale; each side is rounded up to a multiple of ``patch_size`` (at least one patch).
+    """
+
+    def side(scale: float, size: int) -> int:
+        return max(patch_size, math.ceil(size * scale / patch_size) * patch_size)
+
+    lo, hi = eps / 10, 100.0
+    while hi - lo >= eps:
+        mid = (lo + hi) / 2
+        if (side(mid, height) / patch_size) * (side(mid, width) / patch_size) <= max_num_patches:
+            lo = mid
+        else:
+            hi = mid
+    return side(lo, height), side(lo, width)
+
+
+def preprocess_naflex(
+    frames_thwc: np.ndarray, cfg: Siglip2VisionConfig, max_num_patches: int | None = None, pad: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """uint8 ``[T, H, W, 3]`` (one size) -> ``(patches [T, N, p*p*3], spatial_shapes [T, 2], mask [T, N])``.
+
+    Like HF's ``Siglip2ImageProcessor``: resize to :func:`naflex_size`, normalise, patchify in ``(py, px, c)``
+    order, and (``pad=True``) zero-pad to ``N = max_num_patches`` with mask 0; ``pad=False`` gives
+    ``N = h*w``. For images of different sizes, call once per image and stack.
+    """
+    frames_thwc = _check_frames(frames_thwc)
+    mnp = cfg.max_num_patches if max_num_patches is None else max_num_patches
+    p = cfg.patch_size
+    t, h, w, _ = frames_thwc.shape
+    th, tw = naflex_size(h, w, p, mnp)
+    x = normalize(resize_frames(frames_thwc, th, tw))
+    gh, gw = th // p, tw // p
+    patches = x.reshape(t, gh, p, gw, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(t, gh * gw, p * p * 3)
+    n = mnp if pad else gh * gw
+    out = np.zeros((t, n, p * p * 3), np.float32)
+    out[:, : gh * gw] = patches
+    mask = np.zeros((t, n), np.int32)
+    mask[:, : gh * gw] = 1
+    return out, np.tile(np.array([[gh, gw]], np.int64), (t, 1)), mask
+
+
+# ------------------------------------------------------------------------------------------- converter
+
+
+_PREFIX = "vision_model."
+
+
+def _linear_t(a: np.ndarray) -> np.ndarray:
+    return a.T
+
+
+def _same(a: np.ndarray) -> np.ndarray:
+    return a
+
+
+def _oihw_to_hwio(a: np.ndarray) -> np.ndarray:
+    return a.transpose(2, 3, 1, 0) if a.ndim == 4 else a
+
+
+def _rule_for(kind: str):
+    """Map a HF key (``vision_model.`` stripped) to ``(tree path, transform)``: the whole table is here."""
+    patch_weight = _oihw_to_hwio if kind == "siglip" else _linear_t
+    table = [
+        (r"embeddings\.patch_embedding\.weight", patch_weight),
+        (r"embeddings\.patch_embedding\.bias", _same),
+        (r"embeddings\.position_embedding\.weight", _same),
+        (r"encoder\.layers\.\d+\.layer_norm[12]\.(weight|bias)", _same),
+        (r"encoder\.layers\.\d+\.self_attn\.(q|k|v|out)_proj\.weight", _linear_t),
+        (r"encoder\.layers\.\d+\.self_attn\.(q|k|v|out)_proj\.bias", _same),
+        (r"encoder\.layers\.\d+\.mlp\.fc[12]\.weight", _linear_t),
+        (r"encoder\.layers\.\d+\.mlp\.fc[12]\.bias", _same),
+        (r"post_layernorm\.(weight|bias)", _same),
+        (r"head\.probe", _same),
+        (r"head\.attention\.in_proj_weight", _linear_t),
+        (r"head\.attention\.in_proj_bias", _same),
+        (r"head\.attention\.out_proj\.weight", _linear_t),
+        (r"head\.attention\.out_proj\.bias", _same),
+        (r"head\.layernorm\.(weight|bias)", _same),
+        (r"head\.mlp\.fc[12]\.weight", _linear_t),
+        (r"head\.mlp\.fc[12]\.bias", _same),
+    ]
+    compiled = [(re.compile(pat), fn) for pat, fn in table]
+
+    def rule(key: str):
+        short = key[len(_PREFIX) :] if key.startswith(_PREFIX) else key
+        for pat, fn in compiled:
+            if pat.fullmatch(short):
+                return short.replace(".", "/"), fn
+        return None
+
+    return rule
+
+
+def _ignored(key: str) -> bool:
+    """Keys dropped on purpose: the text tower, the contrastive scale/bias, and integer position-id buffers."""
+    return (
+        key.startswith("text_model.")
+        or key in ("logit_scale", "logit_bias")
+        or key.endswith("embeddings.position_ids")
+    )
+
+
+def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, dict]:
+    """Convert a HF SigLIP / SigLIP2 folder (``config.json`` + weights) into this module's layout.
+
+    Returns ``(kind, config_json, params, summary)``: ``kind`` is ``"siglip"`` (FixRes) or ``"siglip2"``
+    (NaFlex); ``config_json`` is :func:`config_to_dict` of the vision config; ``params`` is the tree of numpy
+    float32 arrays; ``summary`` counts tensors and parameters and lists the ignored keys. Raises
+    :class:`~jaxadapter.convert.CheckpointError` naming the file and key on any mismatch.
+    """
+    folder = Path(folder)
+    cfg = read_hf_config(folder)
+    kind = KIND_OF[type(cfg)]
+    source, described = read_hf_state_dict(folder)
+    flat, summary = assign_strict(source, param_shapes(cfg), _rule_for(kind), _ignored, described)
+    summary = dict(summary, kind=kind, read=described, model_type=json.loads((folder / "config.json").read_text())["model_type"])
+    return kind, config_to_dict(cfg), unflatten(flat), summary
+
+
+# -------------------------------------------------------------------------------------------- backbone
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << (n - 1).bit_length()
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _encode_fixres_u8(params, cfg, frames_u8):
+    last, pooled = _tower(params, cfg, embed_fixres(params, cfg, normalize(frames_u8)), None)
+    return last, (pooled if pooled is not None else jnp.mean(last, axis=1))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _encode_naflex_u8(params, cfg, patches_u8, pos_weights_bnk):
+    last, pooled = _tower(params, cfg, embed_naflex(params, cfg, normalize(patches_u8), pos_weights_bnk), None)
+    return last, (pooled if pooled is not None else jnp.mean(last, axis=1))
+
+
+class SiglipBackbone:
+    """A frozen SigLIP (FixRes) or SigLIP2 (NaFlex) vision tower behind :mod:`jaxadapter.backbone`'s protocol.
+
+    ``encode`` resizes uint8 RGB frames (see the module docstring), runs the jitted tower in batches of at
+    most ``batch_size`` frames (the last one padded to a power of two so only a few shapes compile) and
+    returns the pooled embedding per frame. ``input_size`` is ``(image_size, image_size)`` for FixRes; for
+    NaFlex it is the size HF's rule picks for the 640x360 contractor frames (``(192, 336)``: 12x21 = 252
+    patches at the default ``max_num_patches`` 256); frames of other sizes get their own rule size.
+    """
+
+    def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
+                 batch_size: int = 32):
+        if KIND_OF.get(type(config)) != kind:
+            raise CheckpointError(f"{path or 'SiglipBackbone'}: kind {kind!r} does not match config {type(config).__name__}")
+        self.kind = kind
+        self.config = config
+        self.source = source or {}
+        self.path = path
+        self.batch_size = int(batch_size)
+        want = param_shapes(config)
+        got = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
+        where = f"{path}/params.safetensors" if path else "params"
+        for k, shape in want.items():
+            if k not in got:
+                raise CheckpointError(f"{where}: missing tensor {k} {shape}")
+            if got[k] != shape:
+                raise CheckpointError(f"{where}: tensor {k} has shape {got[k]} but the configuration needs {shape}")
+        extra = sorted(set(got) - set(want))
+        if extra:
+            raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {got[extra[0]]}")
+        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
+        self.feature_dim = config.hidden_size
+        self.num_params = nn.count_params(self.params)
+        if kind == "siglip":
+            self.input_size = (config.image_size, config.image_size)
+        else:
+            self.input_size = naflex_size(360, 640, config.patch_size, config.max_num_patches)
+
+    @classmethod
+    def from_converted(cls, kind: str, config: dict, params: Params, source: dict | None = None, path: str | None = None):
+        """Build from what :func:`jaxadapter.convert.load_converted` returns."""
+        where = f"{path}/config.json" if path else "config"
+        return cls(kind, config_from_dict(kind, config, where), params, source=source, path=path)
+
+    @classmethod
+    def random(cls, cfg: AnyConfig | None = None, seed: int = 0):
+        """A randomly initialised backbone (``demo_config()`` by default), for demos and tests."""
+        cfg = demo_config() if cfg is None else cfg
+        return cls(KIND_OF[type(cfg)], cfg, init(jax.random.PRNGKey(seed), cfg), source={"random_seed": seed})
+
+    @functools.cached_property
+    def identity(self) -> str:
+        """Hash of config and parameters (for feature-cache manifests)."""
+        flat = {k: np.asarray(v) for k, v in flatten(self.params).items()}
+        return params_digest(flat, {"kind": self.kind, **config_to_dict(self.config)})
+
+    # -- encoding
+
+    def _batches(self, frames):
+        """Yield ``(uint8 model input, n_real)`` chunks; NaFlex chunks also carry the position weights."""
+        frames = _check_frames(frames)
+        t, h, w, _ = frames.shape
+        cfg = self.config
+        if self.kind == "siglip2":
+            th, tw = naflex_size(h, w, cfg.patch_size, cfg.max_num_patches)
+            p = cfg.patch_size
+            gh, gw = th // p, tw // p
+            pos = np.asarray(_resize_matrix(gh, gw, cfg.grid, gh * gw))
+        for start in range(0, t, self.batch_size):
+            chunk = frames[start : start + self.batch_size]
+            n = len(chunk)
+            if self.kind == "siglip":
+                x = resize_frames(chunk, cfg.image_size, cfg.image_size)
+            else:
+                x = resize_frames(chunk, th, tw)
+                x = x.reshape(n, gh, p, gw, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(n, gh * gw, p * p * 3)
+            b = min(self.batch_size, _next_pow2(n))
+            if b != n:
+                x = np.concatenate([x, np.zeros((b - n, *x.shape[1:]), np.uint8)])
+            if self.kind == "siglip":
+                yield _encode_fixres_u8(self.params, cfg, jnp.asarray(x)), n
+            else:
+                pos_b = np.broadcast_to(pos, (b, *pos.shape))
+                yield _encode_naflex_u8(self.params, cfg, jnp.asarray(x), jnp.asarray(pos_b)), n
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory)."""
+        outs = [np.asarray(pooled)[:n] for (_, pooled), n in self._batches(frames)]
+        if not outs:
+            return np.zeros((0, self.feature_dim), np.float32)
+        return np.concatenate(outs).astype(np.float32, copy=False)
+
+    def hidden_states(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, N, D]`` last hidden states (after the post-LN)."""
+        outs = [np.asarray(last)[:n] for (last, _), n in self._batches(frames)]
+        if not outs:
+            return np.zeros((0, 0, self.feature_dim), np.float32)
+        return np.concatenate(outs).astype(np.float32, copy=False)
+
+    def stream(self) -> "SiglipStream":
+        """A stream for chunked encoding; SigLIP is per-frame, so it carries no state."""
+        return SiglipStream(self)
+
+    def __repr__(self):
+        return (f"SiglipBackbone(kind={self.kind!r}, D={self.feature_dim}, layers={self.config.num_hidden_layers}, "
+                f"input_size={self.input_size}, params={self.num_params:,})")
+
+
+class SiglipStream:
+    """Chunk-by-chunk encoding; stateless (each frame is encoded on its own)."""
+
+    def __init__(self, backbone: SiglipBackbone):
+        self.backbone = backbone
+
+    def encode(self, frames: np.ndarray) -> np.ndarray:
+        return self.backbone.encode(frames)
+
+
+__all__ = [
+    "FrameError",
+    "SiglipVisionConfig",
+    "Siglip2VisionConfig",
+    "SiglipBackbone",
+    "SiglipStream",
+    "demo_config",
+    "config_to_dict",
+    "config_from_dict",
+    "read_hf_config",
+    "param_shapes",
+    "abstract",
+    "init",
+    "apply",
+    "apply_naflex",
+    "embed_fixres",
+    "embed_naflex",
+    "encoder_layer",
+    "encoder",
+    "map_head",
+    "position_resize_weights",
+    "naflex_size",
+    "resize_frames",
+    "normalize",
+    "preprocess_fixres",
+    "preprocess_naflex",
+    "convert_checkpoint",
+]
