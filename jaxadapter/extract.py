@@ -224,7 +224,8 @@ class _EpisodeJob:
         feats = np.asarray(feats, np.float32)
         if feats.shape != (t, self.bb.feature_dim):
             raise RuntimeError(f"backbone returned {feats.shape} for {t} frames, expected ({t}, {self.bb.feature_dim})")
-        stored = feats.astype(self.dtype)
+        with np.errstate(over="ignore"):  # checked just below, with a message that says what to do
+            stored = feats.astype(self.dtype)
         if self.dtype == "float16" and not np.isfinite(stored).all() and np.isfinite(feats).all():
             raise ExtractError(
                 f"{self.ep.name}: frame {self.pos + int(np.argmin(np.isfinite(stored).all(1)))}: features overflow "
@@ -241,8 +242,9 @@ class _EpisodeJob:
 
             latent_td = self.stream.latents(frames)[0]
             n = max(self.chunk, t)  # pad the tail chunk: one compiled shape per job
-            pad = lambda a: np.concatenate([np.asarray(a), np.zeros((n - t, *np.shape(a)[1:]), np.asarray(a).dtype)])  # noqa: E731
-            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, pad(latent_td), pad(np.asarray(bcls, np.int32)), pad(np.asarray(ccls, np.int32)))
+            cls = np.zeros((2, n), np.int32)
+            cls[0, :t], cls[1, :t] = bcls, ccls
+            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, jnp.pad(latent_td, ((0, n - t), (0, 0))), cls)
             return np.asarray(latent_td), tuple(np.asarray(a)[:t] for a in zs)
         if hasattr(self.stream, "encode_with_log_probs"):
             feats, logp = self.stream.encode_with_log_probs(frames)
@@ -270,14 +272,15 @@ class _Mismatch(Exception):
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _zero_shot(heads_fn, params, cfg, latent_td, bcls_t, ccls_t):
-    """VPT's head on latents ``[t, D]`` -> (log p(true button class) ``[t]``, log p(true camera class) ``[t]``,
-    binary marginals ``[t, 42]``), all in one jitted call so the ``[t, 8641]`` log-probs never leave it."""
+def _zero_shot(heads_fn, params, cfg, latent_td, classes_2t):
+    """VPT's head on latents ``[t, D]`` and the true (button, camera) classes ``[2, t]`` -> (log p(button class)
+    ``[t]``, log p(camera class) ``[t]``, binary marginals ``[t, 42]``), in one jitted call so the
+    ``[t, 8641]`` log-probs never leave the device."""
     from . import losses
 
     logp = heads_fn(params, cfg, latent_td)
-    b = jnp.take_along_axis(logp["buttons"], bcls_t[:, None], axis=-1)[:, 0]
-    c = jnp.take_along_axis(logp["camera"], ccls_t[:, None], axis=-1)[:, 0]
+    b = jnp.take_along_axis(logp["buttons"], classes_2t[0][:, None], axis=-1)[:, 0]
+    c = jnp.take_along_axis(logp["camera"], classes_2t[1][:, None], axis=-1)[:, 0]
     return b, c, losses.binary_marginals(logp["buttons"], logp["camera"])
 
 
@@ -405,6 +408,7 @@ def extract(
                     summary["null_dropped"] += nulls
                     if bar is not None:  # replace the estimate by the true length
                         bar.total = max(bar.total - estimates[ep.name] + job.length, bar.n) if bar.total else None
+                        bar.postfix = f"{summary['done']}/{len(pending)} episodes"
                 job = None
                 if time.monotonic() - last_manifest > 30:
                     cache.rebuild_manifest()

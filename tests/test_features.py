@@ -281,6 +281,32 @@ class _Failing:
         return S()
 
 
+class _Scaled:
+    """A backbone whose features are scaled past float16's range."""
+
+    def __init__(self, bb, factor):
+        self._bb, self.factor = bb, factor
+
+    def __getattr__(self, name):
+        return getattr(self._bb, name)
+
+    def stream(self):
+        inner, factor = self._bb.stream(), self.factor
+
+        class S:
+            def encode(self, frames):
+                return inner.encode(frames) * factor
+
+        return S()
+
+
+def test_float16_overflow_is_refused(work, siglip_bb, data_dir):
+    out = work / "cache-overflow"
+    with pytest.raises(ExtractError, match=r"overflow float16 .*--dtype float32"):
+        extract(_Scaled(siglip_bb, 1e9), data_dir, out, progress=False, log=quiet, chunk=CHUNK)
+    assert open_cache(out).episodes == []
+
+
 def test_resume_after_interruption_gives_the_same_bytes(work, siglip_cache, siglip_bb, data_dir):
     out = work / "cache-resumed"
     first = open_cache(siglip_cache[0]).episodes[0]
