@@ -512,8 +512,16 @@ def open_cache(cache_dir, expect: dict | None = None) -> FeatureCache:
     return FeatureCache(cache_dir, manifest, list(records.values()))
 
 
+def extract(backbone, data_dir, cache_dir=None, **kwargs) -> dict:
+    """The extraction job, :func:`jaxadapter.extract.extract` (re-exported here beside the reader)."""
+    from .extract import extract as _extract
+
+    return _extract(backbone, data_dir, cache_dir, **kwargs)
+
+
 __all__ = [
     "CacheError",
+    "extract",
     "CacheWriter",
     "CachedEpisode",
     "EpisodeWriter",
