@@ -314,43 +314,50 @@ def abstract(cfg: AnyConfig):
     return unflatten({k: jax.ShapeDtypeStruct(v, jnp.float32) for k, v in param_shapes(cfg).items()})
 
 
+def _init_kind(path: str, shapes: dict) -> tuple[str, float]:
+    """How :func:`init` fills a leaf: ``("uniform", bound)``, ``("normal", std)``, ``("ones"|"zeros", 0)``."""
+    leaf = path.rsplit("/", 1)[-1]
+    if path.endswith("position_embedding/weight"):
+        return "normal", shapes[path][-1] ** -0.5
+    if path == "head/probe":
+        return "normal", 1.0
+    if path == "head/attention/in_proj_bias":
+        return "zeros", 0.0
+    if "norm" in path:
+        return ("ones" if leaf == "weight" else "zeros"), 0.0
+    weight = shapes[path.rsplit("/", 1)[0] + "/weight"] if leaf == "bias" else shapes[path]
+    return "uniform", math.prod(weight[:-1]) ** -0.5  # PyTorch's default: U(+-1/sqrt(fan_in))
+
+
 def init(key: jax.Array, cfg: AnyConfig) -> Params:
-    """Random parameters for ``cfg`` (PyTorch-default linears, unit-scale probe, 1/sqrt(D) positions)."""
-    d, f, p, c = cfg.hidden_size, cfg.intermediate_size, cfg.patch_size, cfg.num_channels
-    keys = iter(jax.random.split(key, 8 + 6 * cfg.num_hidden_layers))
-    if isinstance(cfg, SiglipVisionConfig):
-        patch = nn.conv_init(next(keys), p, p, c, d)
-    else:
-        patch = nn.dense_init(next(keys), p * p * c, d)
-    pos = jax.random.normal(next(keys), (cfg.num_positions, d), jnp.float32) / math.sqrt(d)
-    layers = []
-    for _ in range(cfg.num_hidden_layers):
-        layers.append(
-            {
-                "layer_norm1": nn.norm_init(d),
-                "self_attn": {name: nn.dense_init(next(keys), d, d) for name in ("q_proj", "k_proj", "v_proj", "out_proj")},
-                "layer_norm2": nn.norm_init(d),
-                "mlp": {"fc1": nn.dense_init(next(keys), d, f), "fc2": nn.dense_init(next(keys), f, d)},
-            }
-        )
-    params = {
-        "embeddings": {"patch_embedding": patch, "position_embedding": {"weight": pos}},
-        "encoder": {"layers": layers},
-        "post_layernorm": nn.norm_init(d),
+    """Random parameters for ``cfg``: PyTorch-default linears and conv (U(+-1/sqrt(fan_in)) for weight and
+    bias), LayerNorms at 1/0, positions N(0, 1/D), probe N(0, 1). One jitted call with two random draws
+    (threefry compiles slowly on CPU when called once per leaf).
+    """
+    return unflatten(_init_flat(key, cfg))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _init_flat(key: jax.Array, cfg: AnyConfig) -> dict:
+    shapes = param_shapes(cfg)
+    kinds = {k: _init_kind(k, shapes) for k in shapes}
+    sizes = {k: math.prod(v) for k, v in shapes.items()}
+    k_u, k_n = jax.random.split(key)
+    pools = {
+        "uniform": jax.random.uniform(k_u, (sum(sizes[k] for k in shapes if kinds[k][0] == "uniform"),), jnp.float32, -1.0, 1.0),
+        "normal": jax.random.normal(k_n, (sum(sizes[k] for k in shapes if kinds[k][0] == "normal"),), jnp.float32),
     }
-    if cfg.vision_use_head:
-        in_proj = nn.dense_init(next(keys), d, 3 * d)
-        params["head"] = {
-            "probe": jax.random.normal(next(keys), (1, 1, d), jnp.float32),
-            "attention": {
-                "in_proj_weight": in_proj["weight"],
-                "in_proj_bias": jnp.zeros((3 * d,), jnp.float32),
-                "out_proj": nn.dense_init(next(keys), d, d),
-            },
-            "layernorm": nn.norm_init(d),
-            "mlp": {"fc1": nn.dense_init(next(keys), d, f), "fc2": nn.dense_init(next(keys), f, d)},
-        }
-    return params
+    offsets = {"uniform": 0, "normal": 0}
+    out = {}
+    for k, shape in shapes.items():
+        how, scale = kinds[k]
+        if how in pools:
+            o = offsets[how]
+            out[k] = pools[how][o : o + sizes[k]].reshape(shape) * scale
+            offsets[how] = o + sizes[k]
+        else:
+            out[k] = (jnp.ones if how == "ones" else jnp.zeros)(shape, jnp.float32)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- apply
@@ -380,11 +387,11 @@ def _self_attention(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Ar
     return nn.dense(p["out_proj"], out_bthk.reshape(b, t, d))
 
 
-def _fuse_qkv(p: Params) -> Params:
+def _fuse_qkv(p: Params, xp=jnp) -> Params:
     names = ("q_proj", "k_proj", "v_proj")
     return {
-        "weight": jnp.concatenate([p[n]["weight"] for n in names], axis=-1),
-        "bias": jnp.concatenate([p[n]["bias"] for n in names], axis=-1),
+        "weight": xp.concatenate([p[n]["weight"] for n in names], axis=-1),
+        "bias": xp.concatenate([p[n]["bias"] for n in names], axis=-1),
     }
 
 
@@ -419,11 +426,14 @@ def prepare(params: Params) -> Params:
     """The compute layout of a parameter tree: encoder layers stacked on a leading axis with q/k/v fused.
 
     ``{"embeddings", "encoder": {"stacked": {..., "self_attn": {"qkv", "out_proj"}}}, "post_layernorm",
-    "head"}``. :func:`apply` does this inside its jit on every call; :class:`SiglipBackbone` does it once.
+    "head"}``. Works on numpy leaves (on the host, as :class:`SiglipBackbone` does once at load) and on JAX
+    arrays or tracers.
     """
     layers = params["encoder"]["layers"]
-    fused = [dict(lp, self_attn={"qkv": _fuse_qkv(lp["self_attn"]), "out_proj": lp["self_attn"]["out_proj"]}) for lp in layers]
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *fused) if fused else None
+    xp = np if all(isinstance(a, np.ndarray) for a in jax.tree_util.tree_leaves(layers)) else jnp
+    fused = [dict(lp, self_attn={"qkv": _fuse_qkv(lp["self_attn"], xp), "out_proj": lp["self_attn"]["out_proj"]})
+             for lp in layers]
+    stacked = jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *fused) if fused else None
     return dict(params, encoder={"stacked": stacked})
 
 
@@ -600,13 +610,13 @@ def apply_naflex(
     if patches_bnp.ndim != 3 or patches_bnp.shape[-1] != p * p * cfg.num_channels:
         raise FrameError(f"NaFlex patches must be [B, N, {p * p * cfg.num_channels}]; got {tuple(patches_bnp.shape)}")
     b, n, _ = patches_bnp.shape
-    mask_bn = np.asarray(mask_bn)
+    mask_bn = jnp.asarray(mask_bn)
     if mask_bn.shape != (b, n):
-        raise FrameError(f"NaFlex mask must be [B, N] = {(b, n)} like the patches; got {mask_bn.shape}")
+        raise FrameError(f"NaFlex mask must be [B, N] = {(b, n)} like the patches; got {tuple(mask_bn.shape)}")
     pos = position_resize_weights(spatial_shapes_b2, cfg.grid, n)
     if pos.shape[0] != b:
         raise FrameError(f"spatial_shapes holds {pos.shape[0]} images but the patches {b}")
-    return _apply_naflex_jit(params, cfg, patches_bnp, pos, jnp.asarray(mask_bn.astype(bool)))
+    return _apply_naflex_jit(params, cfg, patches_bnp, pos, mask_bn.astype(bool))
 
 
 # ----------------------------------------------------------------------------------------- preprocessing
@@ -776,16 +786,27 @@ def _next_pow2(n: int) -> int:
     return 1 << (n - 1).bit_length()
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _encode_fixres_u8(params, cfg, frames_u8):
-    last, pooled = _tower(params, cfg, embed_fixres(params, cfg, normalize(frames_u8)), None)
-    return last, (pooled if pooled is not None else jnp.mean(last, axis=1))
+# Options for the jitted encoders (per function, not global XLA_FLAGS); see benchmarks/bench_siglip.py.
+_COMPILER_OPTIONS: dict = {}
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _encode_naflex_u8(params, cfg, patches_u8, pos_weights_bnk):
-    last, pooled = _tower(params, cfg, embed_naflex(params, cfg, normalize(patches_u8), pos_weights_bnk), None)
-    return last, (pooled if pooled is not None else jnp.mean(last, axis=1))
+def _features(last_bnd, pooled_bd, hidden: bool):
+    if hidden:
+        return last_bnd
+    return pooled_bd if pooled_bd is not None else jnp.mean(last_bnd, axis=1)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 3), compiler_options=_COMPILER_OPTIONS)
+def _encode_fixres_u8(prepared, cfg, frames_u8, hidden):
+    """uint8 ``[B, S, S, 3]`` -> pooled ``[B, D]`` (or last hidden states ``[B, N, D]`` when ``hidden``)."""
+    return _features(*_tower(prepared, cfg, embed_fixres(prepared, cfg, normalize(frames_u8)), None), hidden)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 4), compiler_options=_COMPILER_OPTIONS)
+def _encode_naflex_u8(prepared, cfg, patches_u8, pos_weights_bnk, hidden):
+    """uint8 patches ``[B, N, p*p*3]`` (no padding) -> pooled ``[B, D]`` (or ``[B, N, D]`` when ``hidden``)."""
+    x_bnd = embed_naflex(prepared, cfg, normalize(patches_u8), pos_weights_bnk)
+    return _features(*_tower(prepared, cfg, x_bnd, None), hidden)
 
 
 class SiglipBackbone:
@@ -796,12 +817,16 @@ class SiglipBackbone:
     returns the pooled embedding per frame. ``input_size`` is ``(image_size, image_size)`` for FixRes; for
     NaFlex it is the size HF's rule picks for the 640x360 contractor frames (``(192, 336)``: 12x21 = 252
     patches at the default ``max_num_patches`` 256); frames of other sizes get their own rule size.
+
+    The weights are held once, in :func:`prepare`'s compute layout; ``params`` rebuilds the
+    checkpoint-mirroring tree on access.
     """
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int = 32):
+                 batch_size: int = 16):
+        where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
-            raise CheckpointError(f"{path or 'SiglipBackbone'}: kind {kind!r} does not match config {type(config).__name__}")
+            raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
         self.kind = kind
         self.config = config
         self.source = source or {}
@@ -809,7 +834,6 @@ class SiglipBackbone:
         self.batch_size = int(batch_size)
         want = param_shapes(config)
         got = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
-        where = f"{path}/params.safetensors" if path else "params"
         for k, shape in want.items():
             if k not in got:
                 raise CheckpointError(f"{where}: missing tensor {k} {shape}")
@@ -818,9 +842,11 @@ class SiglipBackbone:
         extra = sorted(set(got) - set(want))
         if extra:
             raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {got[extra[0]]}")
-        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
+        host = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
+        self.prepared = jax.tree_util.tree_map(jnp.asarray, prepare(host))
+        del host
         self.feature_dim = config.hidden_size
-        self.num_params = nn.count_params(self.params)
+        self.num_params = int(sum(math.prod(s) for s in want.values()))
         if kind == "siglip":
             self.input_size = (config.image_size, config.image_size)
         else:
@@ -838,6 +864,11 @@ class SiglipBackbone:
         cfg = demo_config() if cfg is None else cfg
         return cls(KIND_OF[type(cfg)], cfg, init(jax.random.PRNGKey(seed), cfg), source={"random_seed": seed})
 
+    @property
+    def params(self) -> Params:
+        """The checkpoint-mirroring parameter tree (rebuilt from the prepared weights on each access)."""
+        return unprepare(self.prepared)
+
     @functools.cached_property
     def identity(self) -> str:
         """Hash of config and parameters (for feature-cache manifests)."""
@@ -846,8 +877,8 @@ class SiglipBackbone:
 
     # -- encoding
 
-    def _batches(self, frames):
-        """Yield ``(uint8 model input, n_real)`` chunks; NaFlex chunks also carry the position weights."""
+    def _batches(self, frames, hidden: bool):
+        """Run the tower over ``frames`` in batches; yields ``(features, n_real)``."""
         frames = _check_frames(frames)
         t, h, w, _ = frames.shape
         cfg = self.config
@@ -855,7 +886,7 @@ class SiglipBackbone:
             th, tw = naflex_size(h, w, cfg.patch_size, cfg.max_num_patches)
             p = cfg.patch_size
             gh, gw = th // p, tw // p
-            pos = np.asarray(_resize_matrix(gh, gw, cfg.grid, gh * gw))
+            pos = _resize_matrix(gh, gw, cfg.grid, gh * gw)
         for start in range(0, t, self.batch_size):
             chunk = frames[start : start + self.batch_size]
             n = len(chunk)
@@ -868,21 +899,21 @@ class SiglipBackbone:
             if b != n:
                 x = np.concatenate([x, np.zeros((b - n, *x.shape[1:]), np.uint8)])
             if self.kind == "siglip":
-                yield _encode_fixres_u8(self.params, cfg, jnp.asarray(x)), n
+                yield _encode_fixres_u8(self.prepared, cfg, jnp.asarray(x), hidden), n
             else:
                 pos_b = np.broadcast_to(pos, (b, *pos.shape))
-                yield _encode_naflex_u8(self.params, cfg, jnp.asarray(x), jnp.asarray(pos_b)), n
+                yield _encode_naflex_u8(self.prepared, cfg, jnp.asarray(x), jnp.asarray(pos_b), hidden), n
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory)."""
-        outs = [np.asarray(pooled)[:n] for (_, pooled), n in self._batches(frames)]
+        outs = [np.asarray(f)[:n] for f, n in self._batches(frames, hidden=False)]
         if not outs:
             return np.zeros((0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
 
     def hidden_states(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, N, D]`` last hidden states (after the post-LN)."""
-        outs = [np.asarray(last)[:n] for (last, _), n in self._batches(frames)]
+        outs = [np.asarray(f)[:n] for f, n in self._batches(frames, hidden=True)]
         if not outs:
             return np.zeros((0, 0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
@@ -925,6 +956,8 @@ __all__ = [
     "embed_naflex",
     "encoder_layer",
     "encoder",
+    "prepare",
+    "unprepare",
     "map_head",
     "position_resize_weights",
     "naflex_size",
