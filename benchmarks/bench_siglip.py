@@ -1,12 +1,20 @@
 #!/usr/bin/env python
 """SigLIP2-B/16-224 (FixRes) frame encoding speed: jaxadapter's JAX tower vs transformers' SiglipVisionModel.
 
-Both get random weights (the same ones: the HF model is converted with ``convert_checkpoint``) and the same
-uint8 frames, fp32, PyTorch with ``torch.set_num_threads(cores)`` under ``torch.inference_mode``. JAX time
-includes the in-jit uint8 -> [-1, 1] normalisation; both exclude resizing (frames are generated at 224x224).
-Prints frames/s of each, the ratio, the model's FLOPs per frame and a measured fp32 matmul peak.
+Both run the same random weights (the HF model is saved, converted with ``convert_checkpoint`` and loaded
+with ``load_backbone``) on the same uint8 224x224 frames, fp32; PyTorch uses ``torch.set_num_threads(cores)``
+and ``torch.inference_mode``, HF's default (sdpa) attention, and the same uint8 -> [-1, 1] normalisation.
+Resizing is excluded on both sides (frames are generated at 224x224).
 
-    python benchmarks/bench_siglip.py [--frames 64] [--batch 32] [--layers 12]
+The two are timed batch by batch, alternating (a JAX batch, then the same frames through PyTorch), so a
+shared or throttled CPU slows both alike; after one warm-up batch each (JAX compiles there). Prints frames/s
+of each, the ratio, the model's matmul FLOPs per frame and a measured fp32 matmul rate for scale.
+
+    python benchmarks/bench_siglip.py [--frames 96] [--batch 16] [--layers 12] [--xnn] [--demo]
+
+``--xnn`` compiles the JAX encoder with XLA:CPU's XNNPACK dot kernels
+(``xla_cpu_experimental_xnn_fusion_type``, per function, see ``SiglipBackbone.compiler_options``).
+``--demo`` times ``siglip.demo_config()`` (JAX only, includes resizing 640x360 frames).
 """
 
 from __future__ import annotations
@@ -21,37 +29,62 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+XNN = {"xla_cpu_experimental_xnn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
 
 def flops_per_frame(cfg) -> float:
-    """Multiply-adds x 2 of the matmuls (patch embedding, encoder, MAP head); softmax/LN/GELU ignored."""
+    """2 x multiply-adds of the matmuls (patch embedding, encoder, MAP head); softmax/LN/GELU ignored."""
     d, f, n = cfg.hidden_size, cfg.intermediate_size, cfg.num_positions
     k = cfg.patch_size**2 * cfg.num_channels
-    layer = 2 * n * (4 * d * d + 2 * d * f) + 2 * 2 * n * n * d  # qkv+out, mlp; q k^T and a v
+    layer = 2 * n * (4 * d * d + 2 * d * f) + 2 * 2 * n * n * d  # q/k/v/out, MLP; q k^T and weights @ v
     head = 2 * (n * 2 * d * d + 2 * d * d + 2 * d * f + 2 * n * d)
     return 2 * n * k * d + cfg.num_hidden_layers * layer + head
 
 
-def matmul_peak_gflops(size: int = 1024, reps: int = 10) -> float:
+def matmul_gflops(size: int = 2048, reps: int = 5) -> tuple[float, float]:
+    """fp32 ``size^3`` matmul rate of jitted JAX and of torch (GFLOP/s, best of ``reps``)."""
     import jax
-    import jax.numpy as jnp
+    import torch
 
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((size, size), np.float32))
+    a = np.random.default_rng(0).standard_normal((size, size), np.float32)
+    aj, at = jax.numpy.asarray(a), torch.from_numpy(a)
     f = jax.jit(lambda x, y: x @ y)
-    f(a, a).block_until_ready()
-    t = time.perf_counter()
+    f(aj, aj).block_until_ready()
+    best_j = best_t = float("inf")
     for _ in range(reps):
-        out = f(a, a)
-    out.block_until_ready()
-    return 2 * size**3 * reps / (time.perf_counter() - t) / 1e9
+        t = time.perf_counter()
+        f(aj, aj).block_until_ready()
+        best_j = min(best_j, time.perf_counter() - t)
+        t = time.perf_counter()
+        at @ at
+        best_t = min(best_t, time.perf_counter() - t)
+    return 2 * size**3 / best_j / 1e9, 2 * size**3 / best_t / 1e9
+
+
+def bench_demo(frames_n: int) -> int:
+    from jaxadapter import siglip
+
+    bb = siglip.SiglipBackbone.random(siglip.demo_config())
+    frames = np.random.default_rng(0).integers(0, 256, (frames_n, 360, 640, 3), dtype=np.uint8)
+    bb.encode(frames[: bb.batch_size])
+    t = time.perf_counter()
+    bb.encode(frames)
+    fps = frames_n / (time.perf_counter() - t)
+    print(f"demo_config {bb}: {fps:.0f} frames/s on 640x360 uint8 frames (resize included)")
+    return 0
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=64, help="frames per timed run (default 64)")
-    ap.add_argument("--batch", type=int, default=32, help="frames per forward call (default 32)")
+    ap.add_argument("--frames", type=int, default=96, help="frames per timed run (default 96)")
+    ap.add_argument("--batch", type=int, default=16, help="frames per forward call, both sides (default 16)")
     ap.add_argument("--layers", type=int, default=12, help="encoder depth (12 = real B/16)")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads (default: all cores)")
+    ap.add_argument("--xnn", action="store_true", help="JAX with XNNPACK dot kernels")
+    ap.add_argument("--demo", action="store_true", help="time demo_config() instead")
     args = ap.parse_args(argv)
+    if args.demo:
+        return bench_demo(args.frames * 4)
 
     import jax
     import torch
@@ -68,44 +101,49 @@ def main(argv=None) -> int:
         hf.save_pretrained(os.path.join(tmp, "hf"))
         kind, config, params, _ = siglip.convert_checkpoint(os.path.join(tmp, "hf"))
         save_converted(os.path.join(tmp, "jax"), kind, config, params)
+        del params
         bb = load_backbone(os.path.join(tmp, "jax"))
     bb.batch_size = args.batch
+    if args.xnn:
+        bb.compiler_options = XNN
     cfg = bb.config
     frames = np.random.default_rng(0).integers(0, 256, (args.frames, 224, 224, 3), dtype=np.uint8)
 
-    # JAX: first call compiles; time the second.
+    def torch_encode(x_u8):
+        with torch.inference_mode():
+            x = torch.from_numpy(x_u8).permute(0, 3, 1, 2).float()
+            return hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.numpy()
+
     t = time.perf_counter()
     bb.encode(frames[: args.batch])
     compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    feats_jax = bb.encode(frames)
-    jax_fps = args.frames / (time.perf_counter() - t)
-
-    # PyTorch: same frames, same normalisation, one warm-up batch.
-    def torch_encode(x_u8):
-        outs = []
-        with torch.inference_mode():
-            for s in range(0, len(x_u8), args.batch):
-                x = torch.from_numpy(x_u8[s : s + args.batch]).permute(0, 3, 1, 2).float()
-                outs.append(hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.numpy())
-        return np.concatenate(outs)
-
     torch_encode(frames[: args.batch])
-    t = time.perf_counter()
-    feats_torch = torch_encode(frames)
-    torch_fps = args.frames / (time.perf_counter() - t)
 
+    t_jax = t_torch = 0.0
+    feats_jax, feats_torch = [], []
+    for s in range(0, args.frames, args.batch):
+        chunk = frames[s : s + args.batch]
+        t = time.perf_counter()
+        feats_jax.append(bb.encode(chunk))
+        t_jax += time.perf_counter() - t
+        t = time.perf_counter()
+        feats_torch.append(torch_encode(chunk))
+        t_torch += time.perf_counter() - t
+    jax_fps, torch_fps = args.frames / t_jax, args.frames / t_torch
+    feats_jax, feats_torch = np.concatenate(feats_jax), np.concatenate(feats_torch)
     err = float(np.abs(feats_jax - feats_torch).max() / np.abs(feats_torch).max())
+
     flops = flops_per_frame(cfg)
-    peak = matmul_peak_gflops()
+    mm_jax, mm_torch = matmul_gflops()
+    opts = " (XNNPACK dots)" if args.xnn else ""
     print(f"SigLIP2-B/16-224 FixRes, {cfg.num_hidden_layers} layers, {bb.num_params / 1e6:.1f}M params, "
-          f"{args.frames} frames, batch {args.batch}, {args.threads} torch threads, jax {jax.__version__}, "
-          f"torch {torch.__version__}")
-    print(f"  jax   : {jax_fps:8.2f} frames/s  (first call incl. compile {compile_s:.1f} s)")
-    print(f"  torch : {torch_fps:8.2f} frames/s")
-    print(f"  ratio jax/torch: {jax_fps / torch_fps:.2f}   pooled rel. error vs torch: {err:.1e}")
+          f"{args.frames} frames in batches of {args.batch}, {os.cpu_count()} cores, {args.threads} torch threads; "
+          f"jax {jax.__version__}{opts}, torch {torch.__version__}")
+    print(f"  jax   : {jax_fps:7.2f} frames/s   (first batch incl. compile {compile_s:.1f} s)")
+    print(f"  torch : {torch_fps:7.2f} frames/s")
+    print(f"  ratio jax/torch: {jax_fps / torch_fps:.2f}    pooled rel. error jax vs torch: {err:.1e}")
     print(f"  {flops / 1e9:.1f} GFLOP/frame -> jax {jax_fps * flops / 1e9:.0f} GFLOP/s, torch "
-          f"{torch_fps * flops / 1e9:.0f} GFLOP/s; measured jit matmul peak (1024^3 fp32) {peak:.0f} GFLOP/s")
+          f"{torch_fps * flops / 1e9:.0f} GFLOP/s; 2048^3 fp32 matmul alone: jax {mm_jax:.0f}, torch {mm_torch:.0f} GFLOP/s")
     return 0
 
 

@@ -786,27 +786,31 @@ def _next_pow2(n: int) -> int:
     return 1 << (n - 1).bit_length()
 
 
-# Options for the jitted encoders (per function, not global XLA_FLAGS); see benchmarks/bench_siglip.py.
-_COMPILER_OPTIONS: dict = {}
-
-
 def _features(last_bnd, pooled_bd, hidden: bool):
     if hidden:
         return last_bnd
     return pooled_bd if pooled_bd is not None else jnp.mean(last_bnd, axis=1)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 3), compiler_options=_COMPILER_OPTIONS)
 def _encode_fixres_u8(prepared, cfg, frames_u8, hidden):
     """uint8 ``[B, S, S, 3]`` -> pooled ``[B, D]`` (or last hidden states ``[B, N, D]`` when ``hidden``)."""
     return _features(*_tower(prepared, cfg, embed_fixres(prepared, cfg, normalize(frames_u8)), None), hidden)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 4), compiler_options=_COMPILER_OPTIONS)
 def _encode_naflex_u8(prepared, cfg, patches_u8, pos_weights_bnk, hidden):
     """uint8 patches ``[B, N, p*p*3]`` (no padding) -> pooled ``[B, D]`` (or ``[B, N, D]`` when ``hidden``)."""
     x_bnd = embed_naflex(prepared, cfg, normalize(patches_u8), pos_weights_bnk)
     return _features(*_tower(prepared, cfg, x_bnd, None), hidden)
+
+
+@functools.lru_cache(maxsize=None)
+def _encoders(compiler_options: tuple) -> tuple:
+    """The jitted encoders for one set of XLA compiler options (kept per process, shared by backbones)."""
+    opts = dict(compiler_options) or None
+    return (
+        jax.jit(_encode_fixres_u8, static_argnums=(1, 3), compiler_options=opts),
+        jax.jit(_encode_naflex_u8, static_argnums=(1, 4), compiler_options=opts),
+    )
 
 
 class SiglipBackbone:
@@ -821,6 +825,9 @@ class SiglipBackbone:
     The weights are held once, in :func:`prepare`'s compute layout; ``params`` rebuilds the
     checkpoint-mirroring tree on access.
     """
+
+    #: XLA options for the jitted encoder (per function: no global ``XLA_FLAGS``); see benchmarks/bench_siglip.py.
+    compiler_options: dict = {}
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
                  batch_size: int = 16):
@@ -882,6 +889,7 @@ class SiglipBackbone:
         frames = _check_frames(frames)
         t, h, w, _ = frames.shape
         cfg = self.config
+        fixres_fn, naflex_fn = _encoders(tuple(sorted(self.compiler_options.items())))
         if self.kind == "siglip2":
             th, tw = naflex_size(h, w, cfg.patch_size, cfg.max_num_patches)
             p = cfg.patch_size
@@ -899,10 +907,10 @@ class SiglipBackbone:
             if b != n:
                 x = np.concatenate([x, np.zeros((b - n, *x.shape[1:]), np.uint8)])
             if self.kind == "siglip":
-                yield _encode_fixres_u8(self.prepared, cfg, jnp.asarray(x), hidden), n
+                yield fixres_fn(self.prepared, cfg, jnp.asarray(x), hidden), n
             else:
                 pos_b = np.broadcast_to(pos, (b, *pos.shape))
-                yield _encode_naflex_u8(self.prepared, cfg, jnp.asarray(x), jnp.asarray(pos_b), hidden), n
+                yield naflex_fn(self.prepared, cfg, jnp.asarray(x), jnp.asarray(pos_b), hidden), n
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory)."""
