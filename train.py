@@ -1,0 +1,128 @@
+#!/usr/bin/env python
+"""Train adapters over frozen backbones to predict a Minecraft player's next action.
+
+    python train.py                                  # the embedded demo: synthetic data, random small
+                                                     # VPT- and SigLIP2-shaped backbones, 2x2 grid, 4 epochs
+    python train.py --data DIR --backbone weights/vpt-1x --adapter transformer
+    python train.py --data DIR --backbone weights/vpt-1x --backbone weights/siglip2-b16 --compare
+
+Features are extracted into the cache first when missing (resuming a partial cache); every run writes
+``runs/NAME/summary.json`` and per-run ``metrics.jsonl``, ``curves.png`` and checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+DEMO_DATA = Path("data/synthetic-demo")
+DEMO_WEIGHTS = Path("weights")
+DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, help="folder of recordings (NAME.mp4 + NAME.jsonl, searched recursively)")
+    p.add_argument("--backbone", type=Path, action="append", help="converted backbone folder (repeat with --compare)")
+    p.add_argument("--adapter", choices=["transformer", "film"], default="transformer")
+    p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
+    p.add_argument("--name", help="run name under runs/ (default: from backbone and adapter, or 'compare')")
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written (default runs/)")
+    p.add_argument("--cache", type=Path, help="feature cache root (default: cache/<data>-<backbone>-<hash>)")
+    p.add_argument("--dtype", choices=["float16", "float32"], default="float16", help="feature cache dtype")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch", type=int)
+    p.add_argument("--window", type=int, help="window length T (frames o_1..o_T, actions a_1..a_{T-1}, target a_T)")
+    p.add_argument("--stride", type=int, help="take a window every STRIDE steps")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
+    p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    return p.parse_args(argv)
+
+
+def train_config_factory(args):
+    from jaxadapter.training import TrainConfig
+
+    overrides = {
+        k: v
+        for k, v in {
+            "epochs": args.epochs, "batch": args.batch, "window": args.window, "stride": args.stride,
+            "lr": args.lr, "seed": args.seed, "balance_power": args.balance_power,
+        }.items()
+        if v is not None
+    }
+    return lambda adapter: dataclasses.replace(TrainConfig(), adapter=adapter, **overrides)
+
+
+def prepare_demo(log=print) -> tuple[Path, tuple[Path, Path]]:
+    """Synthetic episodes and two random small backbones, made once and reused."""
+    import jax
+
+    from jaxadapter import siglip, synthetic, vpt
+    from jaxadapter.convert import save_converted
+
+    log(f"demo: synthetic world, {DEMO_EPISODES} episodes x {DEMO_FRAMES} frames in {DEMO_DATA} (made once)")
+    synthetic.write_dataset(DEMO_DATA, DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED)
+    paths = []
+    makers = (
+        ("demo-vpt", "vpt", vpt.demo_config(), vpt.init, lambda c: c.to_json()),
+        ("demo-siglip2", "siglip", siglip.demo_config(), siglip.init, siglip.config_to_dict),
+    )
+    for name, kind, cfg, init, to_json in makers:
+        out = DEMO_WEIGHTS / name
+        if not (out / "config.json").is_file():
+            params = init(jax.random.PRNGKey(0), cfg)
+            save_converted(out, kind, to_json(cfg), params, source={"random_init": True, "seed": 0})
+        paths.append(out)
+    log("demo: the backbones are small VPT- and SigLIP2-shaped networks with RANDOM weights, so the numbers "
+        "below show the machinery working, not the paper's result. Convert the released checkpoints with "
+        "convert_weights.py for that.")
+    return DEMO_DATA, tuple(paths)
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    from jaxadapter import contractor, experiment, features, training
+    from jaxadapter.convert import CheckpointError
+
+    start = time.perf_counter()
+    try:
+        demo = args.data is None and args.backbone is None
+        if demo:
+            data, backbones = prepare_demo()
+            adapters, name = ("transformer", "film"), args.name or "default"
+        else:
+            if args.data is None or not args.backbone:
+                raise SystemExit("error: give both --data and --backbone (or neither, for the demo)")
+            data, backbones = args.data, tuple(args.backbone)
+            if len(backbones) > 1 and not args.compare:
+                raise SystemExit("error: several --backbone values need --compare")
+            adapters = ("transformer", "film") if args.compare else (args.adapter,)
+            name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
+        if not data.is_dir():
+            raise SystemExit(f"error: {data}: no such data folder")
+        episodes, problems = contractor.find_episodes(data)
+        for p in problems:
+            print(f"warning: {p}", file=sys.stderr)
+        if not episodes:
+            raise SystemExit(f"error: {data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
+        spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume)
+        summary = experiment.run_grid(spec, train_config_factory(args))
+    except (CheckpointError, features.CacheError, training.TrainError, contractor.EpisodeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print()
+    print(experiment.format_table(summary))
+    print()
+    for run in summary["runs"]:
+        print(f"curves: {spec.run_dir / run['name'] / 'curves.png'}")
+    print(f"summary: {spec.run_dir / 'summary.json'}  ({time.perf_counter() - start:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
