@@ -14,7 +14,7 @@ For each backbone (the demo VPT and demo SigLIP by default; ``--backbone weights
 The reader must run faster than the encoder, or extraction waits on decoding. Recordings are synthetic
 (640x360, 20 fps, contractor format) unless ``--data`` names a folder.
 
-    python benchmarks/bench_reader.py [--episodes 2] [--frames 256] [--full] [--backbone weights/NAME ...]
+    python benchmarks/bench_reader.py [--episodes 2] [--frames 256] [--full | --only-full] [--backbone weights/NAME ...]
 """
 
 from __future__ import annotations
@@ -84,8 +84,7 @@ def bench_reader(contractor, episodes, size, options, chunk) -> tuple[float, lis
 
 
 def bench_encode(bb, chunks) -> float:
-    s = bb.stream()
-    s.encode(chunks[0])  # compile the full chunk shape
+    bb.stream().encode(chunks[0])  # compile the full chunk shape
     if len(chunks[-1]) != len(chunks[0]):
         bb.stream().encode(chunks[-1])  # and the tail shape
     t0 = time.perf_counter()
@@ -118,13 +117,18 @@ def bench_windows(cache_dir, steps=128, draws=2000, seed=0) -> tuple[float, floa
     return draws / dt, nbytes / dt / 2**20
 
 
+HEAD = (f"{'backbone':<24}{'kind':<8}{'input':>9}{'D':>6}{'reader f/s':>12}{'encode f/s':>12}"
+        f"{'extract f/s':>13}{'reader/enc':>12}{'windows/s':>11}{'MB/s':>8}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default=None, help="recordings folder (default: synthetic episodes in a temp folder)")
     ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=256)
+    ap.add_argument("--frames", type=int, default=256, help="frames per synthetic episode (a multiple of --chunk)")
     ap.add_argument("--backbone", action="append", default=[], help="converted backbone folder (repeatable)")
     ap.add_argument("--full", action="store_true", help="also full-size random VPT 1x and SigLIP2 B/16-224")
+    ap.add_argument("--only-full", action="store_true", help="only the full-size ones")
     ap.add_argument("--chunk", type=int, default=64)
     args = ap.parse_args(argv)
 
@@ -134,7 +138,8 @@ def main(argv=None) -> int:
     from jaxadapter.backbone import load_backbone
     from jaxadapter.extract import extract
 
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores")
+    quiet = lambda *a: None  # noqa: E731
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores", flush=True)
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
         data = Path(args.data) if args.data else tmp / "data"
@@ -142,30 +147,31 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             synthetic.write_dataset(data, episodes=args.episodes, frames=args.frames, seed=0, progress=False)
             print(f"synthetic data: {args.episodes} episodes x {args.frames} frames in {time.perf_counter() - t0:.1f}s")
-        options = contractor.ReaderOptions()
+        # Null rows kept: every chunk is full, so no tail shape compiles in the middle of a measurement.
+        options = contractor.ReaderOptions(drop_null=False)
         episodes, problems = contractor.find_episodes(data, options)
         if problems:
             print("problems:", *problems, sep="\n  ")
-        backbones = [(Path(p).name, Path(p)) for p in args.backbone] or make_backbones(tmp, args.full)
-        rows = []
+        warm = tmp / "warm"  # one chunk-long episode: compiles what extraction needs beyond encode
+        synthetic.write_dataset(warm, episodes=1, frames=args.chunk, seed=1, progress=False)
+        backbones = [(Path(p).name, Path(p)) for p in args.backbone] or make_backbones(tmp, args.full or args.only_full)
+        if args.only_full and not args.backbone:
+            backbones = [b for b in backbones if "random" in b[0]]
+        print(HEAD)
+        print("-" * len(HEAD), flush=True)
         for name, path in backbones:
             bb = load_backbone(path)
             size = tuple(bb.input_size)
             read_fps, chunks = bench_reader(contractor, episodes, size, options, args.chunk)
             enc_fps = bench_encode(bb, chunks)
+            del chunks
+            extract(bb, warm, tmp / f"warm-{name}", options=options, progress=False, log=quiet, chunk=args.chunk)
             cache = tmp / f"cache-{name}"
-            # The first run compiles the shapes encode did not need (the zero-shot head, tail chunks).
-            extract(bb, data, tmp / f"warmup-{name}", progress=False, log=lambda *a: None, chunk=args.chunk)
-            summary = extract(bb, data, cache, progress=False, log=lambda *a: None, chunk=args.chunk)
+            summary = extract(bb, data, cache, options=options, progress=False, log=quiet, chunk=args.chunk)
             ext_fps = summary["frames"] / summary["seconds"]
             win_s, win_mb = bench_windows(cache)
-            rows.append((name, bb.kind, "x".join(map(str, size)), bb.feature_dim, read_fps, enc_fps, ext_fps, win_s, win_mb))
-            del chunks
-        head = f"{'backbone':<24}{'kind':<8}{'input':>9}{'D':>6}{'reader f/s':>12}{'encode f/s':>12}{'extract f/s':>13}{'reader/enc':>12}{'windows/s':>11}{'MB/s':>8}"
-        print(head)
-        print("-" * len(head))
-        for name, kind, size, d, r, e, x, ws, wmb in rows:
-            print(f"{name:<24}{kind:<8}{size:>9}{d:>6}{r:>12.1f}{e:>12.1f}{x:>13.1f}{r / e:>11.1f}x{ws:>11.0f}{wmb:>8.0f}")
+            print(f"{name:<24}{bb.kind:<8}{'x'.join(map(str, size)):>9}{bb.feature_dim:>6}{read_fps:>12.1f}{enc_fps:>12.1f}"
+                  f"{ext_fps:>13.1f}{read_fps / enc_fps:>11.1f}x{win_s:>11.0f}{win_mb:>8.0f}", flush=True)
         print("(reader/enc > 1: decoding keeps up with encoding; windows: 128-step random reads of the memmapped cache)")
     return 0
 

@@ -9,7 +9,9 @@ Layout of a cache folder::
 
     CACHE/
       manifest.json              header (backbone identity, kind, feature_dim, input size, preprocessing,
-                                 dtype, reader options) + one entry per finished episode + failures
+                                 dtype, reader options; backbone path and data folder for information),
+                                 episodes_found (every episode name in the data folder at the last run),
+                                 totals, one entry per finished episode ("episodes") and "failed"
       .lock                      empty; flock'd while the manifest is created or rebuilt
       episodes/NAME/             one folder per finished episode, renamed into place when complete
         features.npy             [T, D] float16 or float32
@@ -286,7 +288,8 @@ class CacheWriter:
                     rec = _read_json(p, "failure record")
                     if rec.get("name") not in done:
                         failed.append(rec)
-            sources = sorted(set(old.get("episodes_found", [])) | set(self.sources or []))
+            # Every shard sees the whole data folder, so the latest writer's list is the folder's list.
+            sources = self.sources if self.sources is not None else old.get("episodes_found", [])
             manifest = self._manifest(episodes, sorted(failed, key=lambda r: r["name"]), sources)
             atomic_write_json(self.dir / MANIFEST, manifest)
         return manifest
