@@ -28,19 +28,23 @@ in JAX layouts:
   ``head/attention/in_proj_weight`` is ``[D, 3D]`` (HF ``[3D, D]`` transposed; columns are q, k, v) and
   ``head/attention/in_proj_bias`` is ``[3D]``, so the tree still reads like the checkpoint.
 
-The encoder fuses q/k/v into one matmul and runs its identical layers with ``jax.lax.scan`` over
-parameters stacked inside the jitted function (compile time stays flat in depth; the stored tree keeps one
-entry per layer, as in the checkpoint).
+The encoder fuses q/k/v into one matmul. On the checkpoint-shaped tree its layers are unrolled;
+:func:`prepare` (done once by :class:`SiglipBackbone` at load) stacks the layers with q/k/v pre-fused so the
+encoder runs as one ``jax.lax.scan`` (compile time flat in depth, no per-call weight copies). Attention runs
+in ``[B, H, T, K]`` layout, where XLA:CPU's batched matmuls are fastest.
 
 Preprocessing (numpy + OpenCV) and how it differs from HF's processors:
 
 * FixRes: frames are resized to ``image_size x image_size`` (aspect ratio not kept, like HF's
   ``SiglipImageProcessor``), then ``x / 255``, then ``(x - 0.5) / 0.5``. HF resizes with PIL / torchvision
-  bilinear *with antialiasing* when downscaling. We use ``cv2.INTER_AREA`` when shrinking (the closest cheap
-  OpenCV match: a box filter over the source footprint, where HF uses a triangle filter over twice that
-  footprint, so our result is slightly sharper: typically a few grey levels of 255 per pixel apart on natural
-  frames) and ``cv2.INTER_LINEAR`` when enlarging (no antialiasing is involved then, so this matches HF's
-  bilinear up to rounding). The model itself is exact; only this resize differs.
+  bilinear *with antialiasing* when downscaling (a triangle filter as wide as twice the scale factor). We use
+  ``cv2.INTER_AREA`` when shrinking (a box filter over each output pixel's footprint: the closest cheap
+  OpenCV match, slightly sharper) and ``cv2.INTER_LINEAR`` when enlarging (no antialiasing is involved then,
+  so it matches HF's bilinear up to rounding). Measured against torch's antialiased bilinear (the kernel
+  torchvision uses; PIL's is the same filter) for 640x360 -> 224x224: mean |difference| 0.3 grey levels (of
+  255) on smooth content, 3.1 on a Minecraft-like texture of 8-pixel blocks (up to 45 at block edges), 7.8 on
+  pure noise; plain ``INTER_LINEAR`` would be 0.3 / 8.7 / 29 (aliasing). The model itself is exact; only
+  this resize differs from HF's pipeline.
 * NaFlex: the target size follows HF's ``get_image_size_for_max_num_patches`` (same binary search on the
   scale, sides rounded up to multiples of the patch size), resized with the same OpenCV rule, rescaled and
   normalised as above, cut into patches in ``(py, px, c)`` order. :func:`preprocess_naflex` pads to
@@ -232,6 +236,10 @@ def read_hf_config(folder: str | os.PathLike) -> AnyConfig:
     Hub ``config.json`` files are sparse; absent keys take transformers' class defaults. For NaFlex,
     ``max_num_patches`` comes from ``preprocessor_config.json`` when the folder has one (else 256).
     """
+    return _read_hf_config(folder)[0]
+
+
+def _read_hf_config(folder: str | os.PathLike) -> tuple[AnyConfig, str]:
     folder = Path(folder)
     path = folder / "config.json"
     if not path.is_file():
@@ -264,7 +272,7 @@ def read_hf_config(folder: str | os.PathLike) -> AnyConfig:
                 raise CheckpointError(f"{pre}: not a valid preprocessor config ({e})") from None
             if mnp is not None:
                 vision["max_num_patches"] = mnp
-    return config_from_dict(kind, vision, where)
+    return config_from_dict(kind, vision, where), model_type
 
 
 # ----------------------------------------------------------------------------------------------- init
@@ -504,7 +512,7 @@ def embed_fixres(params: Params, cfg: SiglipVisionConfig, pixels_bhwc: jax.Array
     emb = params["embeddings"]
     w_kd = emb["patch_embedding"]["weight"].reshape(p * p * cfg.num_channels, cfg.hidden_size)
     x_bnd = jnp.matmul(_patchify(pixels_bhwc, p), w_kd) + emb["patch_embedding"]["bias"]
-    return x_bnd + emb["position_embedding"]["weight"]
+    return x_bnd + emb["position_embedding"]["weight"][None]
 
 
 def _tower(params: Params, cfg: AnyConfig, x_bnd: jax.Array, mask_bn):
@@ -771,11 +779,11 @@ def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, di
     :class:`~jaxadapter.convert.CheckpointError` naming the file and key on any mismatch.
     """
     folder = Path(folder)
-    cfg = read_hf_config(folder)
+    cfg, model_type = _read_hf_config(folder)
     kind = KIND_OF[type(cfg)]
     source, described = read_hf_state_dict(folder)
     flat, summary = assign_strict(source, param_shapes(cfg), _rule_for(kind), _ignored, described)
-    summary = dict(summary, kind=kind, read=described, model_type=json.loads((folder / "config.json").read_text())["model_type"])
+    summary = dict(summary, kind=kind, model_type=model_type, read=described)
     return kind, config_to_dict(cfg), unflatten(flat), summary
 
 

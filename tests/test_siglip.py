@@ -238,6 +238,21 @@ def test_vision_tower_hub_layouts(tmp_path):
         assert all(np.array_equal(other[k], flats[0][k]) for k in flats[0])
 
 
+def test_fixres_image_size_not_a_multiple_of_patch(tmp_path):
+    """Like So400m/14-384 (384 = 27*14 + 6): the stride-p conv drops the last pixels; so must we."""
+    hf = _hf_fixres(layers=1, seed=11, hidden_size=64, intermediate_size=128, num_attention_heads=2,
+                    image_size=40, patch_size=16)
+    hf.save_pretrained(tmp_path / "hf")
+    bb, _ = _convert_and_load(tmp_path / "hf", tmp_path / "jax")
+    pixels = np.random.default_rng(12).uniform(-1, 1, (3, 40, 40, 3)).astype(np.float32)
+    with torch.no_grad():
+        ref = hf(pixel_values=_t(pixels.transpose(0, 3, 1, 2)))
+    last, pooled = S.apply(bb.params, bb.config, pixels)
+    assert last.shape == (3, 4, 64)
+    assert rel_err(last, ref.last_hidden_state.numpy()) <= 1e-5
+    assert rel_err(pooled, ref.pooler_output.numpy()) <= 1e-5
+
+
 # ---------------------------------------------------------------------------------------------- NaFlex
 
 
