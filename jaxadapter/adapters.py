@@ -152,23 +152,38 @@ def config_from_dict(d: dict) -> AdapterConfig:
 # ---------------------------------------------------------------------------------------------- init
 
 
-def _normal(key, shape, std=0.02):
-    return std * jax.random.normal(key, shape, jnp.float32)
+class _Draws:
+    """Random numbers for a whole parameter tree from one uniform and one normal draw.
+
+    Compiling one threefry call per tensor costs seconds on XLA:CPU (40 small draws: ~4 s; one big
+    draw: ~0.3 s), so the builders below run twice: once to count how many numbers they need (``plan``),
+    then to slice them, in the same order, out of two big draws.
+    """
+
+    def __init__(self, uniform=None, normal=None):
+        self.u, self.n = uniform, normal
+        self.nu = self.nn = 0
+
+    def uniform(self, shape, bound: float):
+        size = math.prod(shape)
+        out = jnp.zeros(shape, jnp.float32) if self.u is None else bound * self.u[self.nu : self.nu + size].reshape(shape)
+        self.nu += size
+        return out
+
+    def normal(self, shape, std: float):
+        size = math.prod(shape)
+        out = jnp.zeros(shape, jnp.float32) if self.n is None else std * self.n[self.nn : self.nn + size].reshape(shape)
+        self.nn += size
+        return out
+
+    def dense(self, d_in: int, d_out: int) -> dict:
+        """PyTorch ``nn.Linear``'s default: weight and bias U(-1/sqrt(in), 1/sqrt(in)), weight ``[in, out]``."""
+        bound = 1.0 / math.sqrt(d_in)
+        return {"weight": self.uniform((d_in, d_out), bound), "bias": self.uniform((d_out,), bound)}
 
 
-def _attn_init(key, d: int) -> dict:
-    kq, kk, kv, ko = jax.random.split(key, 4)
-    return {
-        "q": nn.dense_init(kq, d, d),
-        "k": nn.dense_init(kk, d, d),
-        "v": nn.dense_init(kv, d, d),
-        "o": nn.dense_init(ko, d, d),
-    }
-
-
-def _mlp_init(key, d: int, hidden: int) -> dict:
-    k1, k2 = jax.random.split(key)
-    return {"fc1": nn.dense_init(k1, d, hidden), "fc2": nn.dense_init(k2, hidden, d)}
+def _attn_init(r: _Draws, d: int) -> dict:
+    return {"q": r.dense(d, d), "k": r.dense(d, d), "v": r.dense(d, d), "o": r.dense(d, d)}
 
 
 def _recency_init(heads: int) -> jax.Array:
@@ -176,76 +191,92 @@ def _recency_init(heads: int) -> jax.Array:
     return jnp.asarray([2.0 ** -h for h in range(heads)], jnp.float32)
 
 
-def _heads_init(key, d: int, cfg) -> dict:
-    k1, k2 = jax.random.split(key)
+def _heads_init(r: _Draws, d: int, cfg) -> dict:
     return {
-        "buttons": {"weight": _normal(k1, (d, cfg.n_button_classes), 0.01), "bias": jnp.zeros((cfg.n_button_classes,))},
-        "camera": {"weight": _normal(k2, (d, cfg.n_camera_classes), 0.01), "bias": jnp.zeros((cfg.n_camera_classes,))},
+        "buttons": {"weight": r.normal((d, cfg.n_button_classes), 0.01), "bias": jnp.zeros((cfg.n_button_classes,))},
+        "camera": {"weight": r.normal((d, cfg.n_camera_classes), 0.01), "bias": jnp.zeros((cfg.n_camera_classes,))},
     }
 
 
-def transformer_init(key, cfg: TransformerAdapterConfig) -> dict:
+def _transformer_build(r: _Draws, cfg: TransformerAdapterConfig) -> dict:
     d, t = cfg.width, cfg.window
-    keys = jax.random.split(key, 7 + cfg.depth)
-    blocks = []
-    for i in range(cfg.depth):
-        ks, kc, km = jax.random.split(keys[7 + i], 3)
-        blocks.append(
+    params = {
+        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": r.dense(cfg.feature_dim, d)},
+        "pos_visual": r.normal((t, d), 0.02),
+        "action_embed": r.dense(cfg.action_dim, d),
+        "query": r.normal((d,), 0.02),
+        "pos_action": r.normal((t, d), 0.02),
+        "blocks": [],
+        "final_norm": nn.norm_init(d),
+        "head": _heads_init(r, d, cfg),
+    }
+    for _ in range(cfg.depth):
+        params["blocks"].append(
             {
                 "self_norm": nn.norm_init(d),
-                "self_attn": _attn_init(ks, d),
+                "self_attn": _attn_init(r, d),
                 "self_recency": _recency_init(cfg.heads),
                 "cross_norm": nn.norm_init(d),
                 "cross_kv_norm": nn.norm_init(d),
-                "cross_attn": _attn_init(kc, d),
+                "cross_attn": _attn_init(r, d),
                 "cross_recency": _recency_init(cfg.heads),
                 "gate": jnp.zeros((1,), jnp.float32),
                 "mlp_norm": nn.norm_init(d),
-                "mlp": _mlp_init(km, d, cfg.mlp_ratio * d),
+                "mlp": {"fc1": r.dense(d, cfg.mlp_ratio * d), "fc2": r.dense(cfg.mlp_ratio * d, d)},
             }
         )
-    return {
-        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": nn.dense_init(keys[0], cfg.feature_dim, d)},
-        "pos_visual": _normal(keys[1], (t, d)),
-        "action_embed": nn.dense_init(keys[2], cfg.action_dim, d),
-        "query": _normal(keys[3], (d,)),
-        "pos_action": _normal(keys[4], (t, d)),
-        "blocks": blocks,
-        "final_norm": nn.norm_init(d),
-        "head": _heads_init(keys[5], d, cfg),
-    }
+    return params
 
 
-def film_init(key, cfg: FilmAdapterConfig) -> dict:
+def _film_build(r: _Draws, cfg: FilmAdapterConfig) -> dict:
     d, t = cfg.width, cfg.window
-    keys = jax.random.split(key, 4 + cfg.depth)
-    mlp = []
-    d_in = t * d
-    for i in range(cfg.depth):
-        mlp.append(nn.dense_init(keys[4 + i], d_in, cfg.hidden))
-        d_in = cfg.hidden
-    return {
-        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": nn.dense_init(keys[0], cfg.feature_dim, d)},
-        "history": nn.dense_init(keys[1], (t - 1) * cfg.action_dim, cfg.context),
+    params = {
+        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": r.dense(cfg.feature_dim, d)},
+        "history": r.dense((t - 1) * cfg.action_dim, cfg.context),
         "film": {"weight": jnp.zeros((cfg.context, 2 * d)), "bias": jnp.zeros((2 * d,))},
-        "mlp": mlp,
+        "mlp": [],
         "final_norm": nn.norm_init(cfg.hidden),
-        "head": _heads_init(keys[2], cfg.hidden, cfg),
+        "head": _heads_init(r, cfg.hidden, cfg),
     }
+    d_in = t * d
+    for _ in range(cfg.depth):
+        params["mlp"].append(r.dense(d_in, cfg.hidden))
+        d_in = cfg.hidden
+    return params
 
 
 def _init(key, cfg):
-    return transformer_init(key, cfg) if isinstance(cfg, TransformerAdapterConfig) else film_init(key, cfg)
+    build = _transformer_build if isinstance(cfg, TransformerAdapterConfig) else _film_build
+    plan = _Draws()
+    build(plan, cfg)
+    k_u, k_n = jax.random.split(key)
+    draws = _Draws(
+        jax.random.uniform(k_u, (plan.nu,), jnp.float32, -1.0, 1.0), jax.random.normal(k_n, (plan.nn,), jnp.float32)
+    )
+    return build(draws, cfg)
 
 
 _init_jit = jax.jit(_init, static_argnums=1)
 
 
 def init(key, cfg: AdapterConfig) -> dict:
-    """Fresh parameters for either adapter (float32 pytree of dicts and lists), in one jitted call."""
+    """Fresh parameters for either adapter (float32 pytree of dicts and lists), in one jitted call.
+
+    Dense layers start as PyTorch's ``nn.Linear`` does (U(+-1/sqrt(in))), learned positions and the
+    query N(0, 0.02), head weights N(0, 0.01), norms 1 / 0, the gate and the FiLM generator 0, the
+    recency slopes 1, 1/2, 1/4, ...
+    """
     if not isinstance(cfg, (TransformerAdapterConfig, FilmAdapterConfig)):
         raise AdapterError(f"not an adapter config: {type(cfg).__name__}")
     return _init_jit(key, cfg)
+
+
+def transformer_init(key, cfg: TransformerAdapterConfig) -> dict:
+    return init(key, cfg)
+
+
+def film_init(key, cfg: FilmAdapterConfig) -> dict:
+    return init(key, cfg)
 
 
 def abstract(cfg: AdapterConfig) -> dict:
@@ -274,18 +305,34 @@ def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
 # --------------------------------------------------------------------------------------------- apply
 
 
+def _dense(p: dict, x) -> jax.Array:
+    """``x @ weight + bias`` as one 2-D matmul: ``[..., in] -> [..., out]``.
+
+    XLA:CPU emits the weight gradient of a 3-D ``[B, T, in] @ [in, out]`` as a slower batched
+    contraction; folding the leading axes first makes forward and backward plain GEMMs (~1.4x faster).
+    """
+    lead = x.shape[:-1]
+    y = x.reshape(-1, x.shape[-1]) @ p["weight"] + p["bias"]
+    return y.reshape(*lead, y.shape[-1])
+
+
+def _gelu(x) -> jax.Array:
+    """Exact (erf) GELU: on XLA:CPU it costs a third of the tanh approximation's time, forward and back."""
+    return jax.nn.gelu(x, approximate=False)
+
+
 def _mha(p: dict, x_btd, kv_bsd, heads: int, mask_ts, slopes_h, dist_ts) -> jax.Array:
-    q = nn.split_heads(nn.dense(p["q"], x_btd), heads)
-    k = nn.split_heads(nn.dense(p["k"], kv_bsd), heads)
-    v = nn.split_heads(nn.dense(p["v"], kv_bsd), heads)
+    q = nn.split_heads(_dense(p["q"], x_btd), heads)
+    k = nn.split_heads(_dense(p["k"], kv_bsd), heads)
+    v = nn.split_heads(_dense(p["v"], kv_bsd), heads)
     scale = 1.0 / math.sqrt(q.shape[-1])
     bias_hts = -slopes_h[:, None, None] * dist_ts
     out_bhtd = nn.attention(q, k, v, scale, mask_bhts=mask_ts[None, None], bias_bhts=bias_hts[None])
-    return nn.dense(p["o"], nn.merge_heads(out_bhtd))
+    return _dense(p["o"], nn.merge_heads(out_bhtd))
 
 
 def _mlp(p: dict, x):
-    return nn.dense(p["fc2"], nn.gelu_tanh(nn.dense(p["fc1"], x)))
+    return _dense(p["fc2"], _gelu(_dense(p["fc1"], x)))
 
 
 def _check_inputs(cfg, feats_btd, prev_bsa):
@@ -299,40 +346,50 @@ def _check_inputs(cfg, feats_btd, prev_bsa):
 
 
 def _visual_tokens(p: dict, cfg, feats_btd):
-    return nn.dense(p["proj"], nn.layer_norm(p["norm"], feats_btd.astype(jnp.float32), cfg.ln_eps))
+    return _dense(p["proj"], nn.layer_norm(p["norm"], feats_btd.astype(jnp.float32), cfg.ln_eps))
 
 
-def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa) -> jax.Array:
-    """Final (normed) action-token states ``[B, T, width]``: a_1..a_{T-1}, then the query for step T."""
+def _transformer_forward(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa, query_only: bool):
     _check_inputs(cfg, feats_btd, prev_bsa)
     b, t = feats_btd.shape[0], cfg.window
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd) + params["pos_visual"]
-    act_bsd = nn.dense(params["action_embed"], prev_bsa.astype(jnp.float32))
+    act_bsd = _dense(params["action_embed"], prev_bsa.astype(jnp.float32))
     query_b1d = jnp.broadcast_to(params["query"], (b, 1, cfg.width))
     a_btd = jnp.concatenate([act_bsd, query_b1d], axis=1) + params["pos_action"]
     # One mask and one distance serve both attentions: token t may see tokens and frames s <= t.
     causal_tt = jnp.tril(jnp.ones((t, t), bool))
     dist_tt = (jnp.arange(t)[:, None] - jnp.arange(t)[None, :]).astype(jnp.float32)
-    for blk in params["blocks"]:
+    last = len(params["blocks"]) - 1
+    for i, blk in enumerate(params["blocks"]):
         h = nn.layer_norm(blk["self_norm"], a_btd, cfg.ln_eps)
-        a_btd = a_btd + _mha(blk["self_attn"], h, h, cfg.heads, causal_tt, blk["self_recency"], dist_tt)
+        mask, dist = causal_tt, dist_tt
+        if query_only and i == last:
+            # Only the query's output is read: in the last block the other tokens serve as keys and
+            # values of the self-attention and need no update (the same numbers, ~1/3 less work).
+            a_btd, mask, dist = a_btd[:, -1:], causal_tt[-1:], dist_tt[-1:]
+        a_btd = a_btd + _mha(blk["self_attn"], h[:, -a_btd.shape[1]:], h, cfg.heads, mask, blk["self_recency"], dist)
         h = nn.layer_norm(blk["cross_norm"], a_btd, cfg.ln_eps)
         kv = nn.layer_norm(blk["cross_kv_norm"], v_btd, cfg.ln_eps)
         gate = jnp.tanh(cfg.gate_scale * blk["gate"][0])
-        a_btd = a_btd + gate * _mha(blk["cross_attn"], h, kv, cfg.heads, causal_tt, blk["cross_recency"], dist_tt)
+        a_btd = a_btd + gate * _mha(blk["cross_attn"], h, kv, cfg.heads, mask, blk["cross_recency"], dist)
         h = nn.layer_norm(blk["mlp_norm"], a_btd, cfg.ln_eps)
         a_btd = a_btd + _mlp(blk["mlp"], h)
     return nn.layer_norm(params["final_norm"], a_btd, cfg.ln_eps)
 
 
+def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa) -> jax.Array:
+    """Final (normed) action-token states ``[B, T, width]``: a_1..a_{T-1}, then the query for step T."""
+    return _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=False)
+
+
 def _heads(p: dict, h_bd):
-    return nn.dense(p["buttons"], h_bd), nn.dense(p["camera"], h_bd)
+    return _dense(p["buttons"], h_bd), _dense(p["camera"], h_bd)
 
 
 def transformer_apply(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa):
     """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
-    h_btd = transformer_tokens(params, cfg, feats_btd, prev_bsa)
-    return _heads(params["head"], h_btd[:, -1])
+    h_b1d = _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=True)
+    return _heads(params["head"], h_b1d[:, -1])
 
 
 def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
@@ -340,12 +397,12 @@ def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
     _check_inputs(cfg, feats_btd, prev_bsa)
     b = feats_btd.shape[0]
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd)
-    ctx_bc = nn.gelu_tanh(nn.dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
-    gamma_bd, beta_bd = jnp.split(nn.dense(params["film"], ctx_bc), 2, axis=-1)
+    ctx_bc = _gelu(_dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
+    gamma_bd, beta_bd = jnp.split(_dense(params["film"], ctx_bc), 2, axis=-1)
     v_btd = v_btd * (1.0 + gamma_bd[:, None, :]) + beta_bd[:, None, :]
     h = v_btd.reshape(b, -1)
     for layer in params["mlp"]:
-        h = nn.gelu_tanh(nn.dense(layer, h))
+        h = _gelu(_dense(layer, h))
     return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps))
 
 

@@ -551,6 +551,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         pending: list = []  # (step, device loss) not yet checked
         epoch_losses: list[float] = []
         n_done = 0
+        wait = 0.0  # time the step loop spent waiting for the loader
 
         def flush(final: bool):
             nonlocal pending
@@ -576,8 +577,14 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
 
         with Progress(steps_per_epoch * batch, f"[{name}] epoch {epoch}/{cfg.epochs}", unit="samples") as bar, \
                 Prefetcher(data.train, order, cfg.prefetch) as pf:
-            for b, _ in pf:
-                params, opt_state, loss = train_step(params, opt_state, b)
+            it = iter(pf)
+            while True:
+                tw = time.perf_counter()
+                item = next(it, None)
+                wait += time.perf_counter() - tw
+                if item is None:
+                    break
+                params, opt_state, loss = train_step(params, opt_state, item[0])
                 step += 1
                 n_done += 1
                 pending.append((step, loss))
@@ -586,10 +593,13 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
                     flush(False)
             flush(True)
         train_time = time.perf_counter() - t0
+        te = time.perf_counter()
         m = evaluate(params, acfg, data.val, ratio, cfg.eval_batch, cfg.prefetch, eval_step)
+        eval_time = time.perf_counter() - te
         rec = {"kind": "epoch", "epoch": epoch, "step": step, "train_loss": float(np.mean(epoch_losses)),
                **{k: _json_float(v) for k, v in _val_record(m).items()},
-               "seconds": time.perf_counter() - t0, "train_samples_per_s": steps_per_epoch * batch / train_time}
+               "seconds": time.perf_counter() - t0, "train_seconds": train_time, "eval_seconds": eval_time,
+               "loader_wait_seconds": wait, "train_samples_per_s": steps_per_epoch * batch / train_time}
         save_checkpoint(ckpt_path, params, opt_state, step, epoch, cfg, acfg, ratio_np)
         last_good = epoch
         _append_metrics(metrics_path, [rec])
@@ -611,7 +621,8 @@ def _f(v, digits: int = 4) -> str:
 
 def _public_epoch(r: dict) -> dict:
     keys = ("epoch", "train_loss", "val_ce", "val_ce_buttons", "val_ce_camera", "val_ce_camera_on", "val_mae",
-            "val_acc_buttons", "val_acc_camera", "step", "seconds")
+            "val_acc_buttons", "val_acc_camera", "step", "seconds", "train_seconds", "eval_seconds",
+            "loader_wait_seconds")
     return {k: r.get(k) for k in keys}
 
 

@@ -139,7 +139,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     assert sorted(a) == sorted(b)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    strip = lambda eps: [{k: v for k, v in e.items() if k != "seconds"} for e in eps]  # noqa: E731
+    strip = lambda eps: [{k: v for k, v in e.items() if "seconds" not in k} for e in eps]  # noqa: E731
     assert strip(resumed["epochs"]) == strip(full["epochs"])
     kinds = [json.loads(line)["kind"] for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert kinds.count("epoch") == 2

@@ -55,7 +55,7 @@ class Block(nn.Module):
         a = a + self.self_attn(h, h, mask, -self.self_recency[:, None, None] * dist)
         cross = self.cross_attn(self.cross_norm(a), self.cross_kv_norm(v), mask, -self.cross_recency[:, None, None] * dist)
         a = a + torch.tanh(self.gate_scale * self.gate) * cross
-        return a + self.fc2(F.gelu(self.fc1(self.mlp_norm(a)), approximate="tanh"))
+        return a + self.fc2(F.gelu(self.fc1(self.mlp_norm(a))))
 
 
 class TransformerAdapterTorch(nn.Module):
@@ -108,11 +108,11 @@ class FilmAdapterTorch(nn.Module):
     def forward(self, feats, prev):
         b = feats.shape[0]
         v = self.in_proj(self.in_norm(feats))
-        ctx = F.gelu(self.history(prev.reshape(b, -1)), approximate="tanh")
+        ctx = F.gelu(self.history(prev.reshape(b, -1)))
         gamma, beta = self.film(ctx).chunk(2, dim=-1)
         h = (v * (1 + gamma[:, None]) + beta[:, None]).reshape(b, -1)
         for layer in self.mlp:
-            h = F.gelu(layer(h), approximate="tanh")
+            h = F.gelu(layer(h))
         h = self.final_norm(h)
         return self.head_buttons(h), self.head_camera(h)
 
