@@ -62,7 +62,7 @@ N_BASIS = 10  # relative-attention basis functions (xf.AttentionLayerBase)
 CNN_OUTSIZE = 256  # ImgObsProcess(cnn_outsize=256)
 N_BLOCK_PER_STACK = 2  # ImpalaCNN(nblock=2)
 DEFAULT_CHUNK = 128  # frames per jitted call; bounds attention and activation memory
-CNN_MICROBATCH = 16  # frames per CNN step inside a chunk: keeps the conv activations in cache
+CNN_MICROBATCH = 4  # frames per CNN step inside a chunk: keeps the conv activations in cache
 
 # ------------------------------------------------------------------------------------------- config
 
@@ -274,15 +274,31 @@ def _check_config(cfg: VPTConfig, filename: str) -> None:
 # --------------------------------------------------------------------------------------------- init
 
 
-class _Keys:
-    """Deterministic key stream: ``next(keys)`` folds an increasing counter into one root key."""
+class _Draws:
+    """Random numbers for :func:`init`, sliced from one flat uniform draw.
 
-    def __init__(self, key):
-        self.key, self.i = key, 0
+    XLA:CPU compiles a threefry kernel per distinct shape (seconds each); one draw of every number the
+    model needs compiles once. A first pass with ``key=None`` only counts (under ``jax.eval_shape``).
+    """
 
-    def __next__(self):
-        self.i += 1
-        return jax.random.fold_in(self.key, self.i)
+    def __init__(self, key=None, total: int = 0):
+        self.used = 0
+        self.buf = None if key is None else jax.random.uniform(key, (max(total, 1),), jnp.float32, -1.0, 1.0)
+
+    def _take(self, shape):
+        n = math.prod(shape)
+        start, self.used = self.used, self.used + n
+        if self.buf is None:
+            return jnp.zeros(shape, jnp.float32)
+        return jax.lax.dynamic_slice_in_dim(self.buf, start, n).reshape(shape)
+
+    def uniform(self, shape, bound):
+        """U(-bound, bound), PyTorch's default for Linear / Conv2d (bound = 1/sqrt(fan_in))."""
+        return bound * self._take(shape)
+
+    def normal(self, shape, std):
+        u = jnp.clip(self._take(shape), -1.0 + 1e-7, 1.0 - 1e-7)
+        return std * math.sqrt(2.0) * jax.scipy.special.erfinv(u)
 
 
 def _fan_in_normalise(w, axes, scale):
@@ -290,36 +306,37 @@ def _fan_in_normalise(w, axes, scale):
     return w * (scale / jnp.sqrt(jnp.sum(jnp.square(w), axis=axes, keepdims=True)))
 
 
-def _fan_in_conv(key, c_in, c_out, norm_groups, scale=1.0):
+def _linear(rng: _Draws, d_in, d_out, bias=True):
+    """``nn.Linear`` default init, ``[in, out]``."""
+    bound = 1.0 / math.sqrt(d_in)
+    p = {"weight": rng.uniform((d_in, d_out), bound)}
+    if bias:
+        p["bias"] = rng.uniform((d_out,), bound)
+    return p
+
+
+def _fan_in_conv(rng: _Draws, c_in, c_out, norm_groups, scale=1.0):
     p = {}
     if norm_groups is not None:
         p["norm"] = nn.norm_init(c_in)
-    layer = nn.conv_init(key, 3, 3, c_in, c_out, bias=norm_groups is None)
-    layer["weight"] = _fan_in_normalise(layer["weight"], (0, 1, 2), scale)
-    if "bias" in layer:
-        layer["bias"] = jnp.zeros_like(layer["bias"])
+    layer = {"weight": _fan_in_normalise(rng.uniform((3, 3, c_in, c_out), 1.0), (0, 1, 2), scale)}
+    if norm_groups is None:
+        layer["bias"] = jnp.zeros((c_out,), jnp.float32)
     p["layer"] = layer
     return p
 
 
-def _fan_in_dense(key, d_in, d_out, layer_norm, scale=1.0):
-    p = {}
-    if layer_norm:
-        p["norm"] = nn.norm_init(d_in)
-    layer = nn.dense_init(key, d_in, d_out, bias=not layer_norm)
-    layer["weight"] = _fan_in_normalise(layer["weight"], (0,), scale)
-    if "bias" in layer:
-        layer["bias"] = jnp.zeros_like(layer["bias"])
-    p["layer"] = layer
-    return p
-
-
-def _normed_linear(key, d_in, d_out, scale, bias=True):
-    layer = nn.dense_init(key, d_in, d_out, bias=bias)
-    layer["weight"] = _fan_in_normalise(layer["weight"], (0,), scale)
+def _normed_linear(rng: _Draws, d_in, d_out, scale, bias=True):
+    layer = {"weight": _fan_in_normalise(rng.uniform((d_in, d_out), 1.0), (0,), scale)}
     if bias:
-        layer["bias"] = jnp.zeros_like(layer["bias"])
+        layer["bias"] = jnp.zeros((d_out,), jnp.float32)
     return layer
+
+
+def _fan_in_dense(rng: _Draws, d_in, d_out, layer_norm, scale=1.0):
+    p = {"norm": nn.norm_init(d_in)} if layer_norm else {}
+    p["layer"] = _normed_linear(rng, d_in, d_out, scale, bias=not layer_norm)
+    return p
 
 
 def init(key: jax.Array, cfg: VPTConfig) -> dict:
@@ -327,7 +344,12 @@ def init(key: jax.Array, cfg: VPTConfig) -> dict:
 
     Returns the full policy tree: ``{"net": ..., "pi_head": ..., "value_head": ...}``.
     """
-    keys = _Keys(key)
+    counter = _Draws()
+    jax.eval_shape(lambda: _build(counter, cfg))
+    return _build(_Draws(key, counter.used), cfg)
+
+
+def _build(rng: _Draws, cfg: VPTConfig) -> dict:
     chans = cfg.chans
     n_stacks = len(chans)
     stacks = []
@@ -335,22 +357,22 @@ def init(key: jax.Array, cfg: VPTConfig) -> dict:
     stack_scale = math.sqrt(n_stacks)  # ImpalaCNN passes init_scale=sqrt(len(chans)) to each stack
     for i, c in enumerate(chans):
         first_norm = cfg.conv_norm_groups if (i > 0 or cfg.first_conv_norm) else None
-        stack: dict[str, Any] = {"firstconv": _fan_in_conv(next(keys), c_in, c, first_norm)}
+        stack: dict[str, Any] = {"firstconv": _fan_in_conv(rng, c_in, c, first_norm)}
         if cfg.post_pool_groups is not None:
             stack["n"] = nn.norm_init(c)
         s = math.sqrt(stack_scale / math.sqrt(N_BLOCK_PER_STACK))
         stack["blocks"] = [
-            {f"conv{j}": _fan_in_conv(next(keys), c, c, cfg.conv_norm_groups, s) for j in range(2)}
+            {f"conv{j}": _fan_in_conv(rng, c, c, cfg.conv_norm_groups, s) for j in range(2)}
             for _ in range(N_BLOCK_PER_STACK)
         ]
         stacks.append(stack)
         c_in = c
-    cnn = {"stacks": stacks, "dense": _fan_in_dense(next(keys), math.prod(cfg.cnn_out_shape), CNN_OUTSIZE, cfg.dense_layer_norm, 1.4)}
+    cnn = {"stacks": stacks, "dense": _fan_in_dense(rng, math.prod(cfg.cnn_out_shape), CNN_OUTSIZE, cfg.dense_layer_norm, 1.4)}
     net: dict[str, Any] = {}
     if cfg.img_statistics is not None:
         shape = cfg.img_stats_shape or tuple(cfg.img_shape)
         net["img_preprocess"] = {"img_mean": jnp.zeros(shape, jnp.float32), "img_std": jnp.ones(shape, jnp.float32)}
-    net["img_process"] = {"cnn": cnn, "linear": _fan_in_dense(next(keys), CNN_OUTSIZE, cfg.hidsize, cfg.dense_layer_norm)}
+    net["img_process"] = {"cnn": cnn, "linear": _fan_in_dense(rng, CNN_OUTSIZE, cfg.hidsize, cfg.dense_layer_norm)}
     if cfg.use_pre_lstm_ln:
         net["pre_lstm_ln"] = nn.norm_init(cfg.hidsize)
 
@@ -361,34 +383,33 @@ def init(key: jax.Array, cfg: VPTConfig) -> dict:
         s = block_scale * (2**-0.5 if (cfg.use_pointwise_layer and cfg.recurrence_is_residual) else 1.0)
         b: dict[str, Any] = {}
         if cfg.use_pointwise_layer:
-            b["mlp0"] = _fan_in_dense(next(keys), d, d * cfg.pointwise_ratio, True, 1.0)
-            mlp1 = _fan_in_dense(next(keys), d * cfg.pointwise_ratio, d, False, s)
-            b["mlp1"] = mlp1
+            b["mlp0"] = _fan_in_dense(rng, d, d * cfg.pointwise_ratio, True, 1.0)
+            b["mlp1"] = _fan_in_dense(rng, d * cfg.pointwise_ratio, d, False, s)
         b["pre_r_ln"] = nn.norm_init(d)
         sq = math.sqrt(s)  # AttentionLayerBase: s = sqrt(scale)
         b["r"] = {
             "orc_block": {
-                "q_layer": _normed_linear(next(keys), d, d, 0.1),
-                "k_layer": _normed_linear(next(keys), d, d, 0.2, bias=False),
-                "v_layer": _normed_linear(next(keys), d, d, 1.0 * sq, bias=False),
-                "proj_layer": _normed_linear(next(keys), d, d, 1.0 * sq),
-                "r_layer": _normed_linear(next(keys), d, N_BASIS * cfg.attention_heads, 0.1),
-                "b_nd": 0.2 * jax.random.normal(next(keys), (N_BASIS, cfg.maxlen), jnp.float32),
+                "q_layer": _normed_linear(rng, d, d, 0.1),
+                "k_layer": _normed_linear(rng, d, d, 0.2, bias=False),
+                "v_layer": _normed_linear(rng, d, d, 1.0 * sq, bias=False),
+                "proj_layer": _normed_linear(rng, d, d, 1.0 * sq),
+                "r_layer": _normed_linear(rng, d, N_BASIS * cfg.attention_heads, 0.1),
+                "b_nd": rng.normal((N_BASIS, cfg.maxlen), 0.2),
             }
         }
         blocks.append(b)
     net["recurrent_layer"] = {"blocks": blocks}
-    net["lastlayer"] = _fan_in_dense(next(keys), d, d, cfg.dense_layer_norm)
+    net["lastlayer"] = _fan_in_dense(rng, d, d, cfg.dense_layer_norm)
     net["final_ln"] = nn.norm_init(d)
 
     return {
         "net": net,
         "pi_head": {
-            "buttons": {"linear_layer": nn.dense_init(next(keys), d, N_BUTTON_CLASSES)},
-            "camera": {"linear_layer": nn.dense_init(next(keys), d, N_CAMERA_CLASSES)},
+            "buttons": {"linear_layer": _linear(rng, d, N_BUTTON_CLASSES)},
+            "camera": {"linear_layer": _linear(rng, d, N_CAMERA_CLASSES)},
         },
         "value_head": {
-            "linear": nn.dense_init(next(keys), d, 1),
+            "linear": _linear(rng, d, 1),
             "normalizer": {
                 "running_mean": jnp.zeros((1,), jnp.float32),
                 "running_mean_sq": jnp.zeros((1,), jnp.float32),
@@ -396,6 +417,9 @@ def init(key: jax.Array, cfg: VPTConfig) -> dict:
             },
         },
     }
+
+
+_init_jit = jax.jit(init, static_argnums=(1,))
 
 
 def param_shapes(cfg: VPTConfig) -> dict[str, tuple[int, ...]]:
@@ -422,10 +446,44 @@ def initial_state(cfg: VPTConfig, batch: int) -> dict:
 # ------------------------------------------------------------------------------------------ forward
 
 
+def _width_fold(c_in: int, c_out: int, width: int) -> int:
+    # XLA:CPU's convolution is slow when the input has very few channels (the RGB input): folding pairs of
+    # pixels into channels makes a 3->16 conv ~4x faster; from 64 output channels on it no longer pays.
+    return 2 if c_in < 8 and c_out < 64 and width % 2 == 0 else 1
+
+
+def _folded_weight(w_hwio: jax.Array, f: int) -> jax.Array:
+    """3x3 HWIO weight -> the block-Toeplitz weight of the same conv on ``f`` pixels folded into channels.
+
+    Input block ``J + kb - 1`` phase ``a`` meets output block ``J`` phase ``p`` at kernel column
+    ``dw = f (kb - 1) + a - p + 1`` (zero when outside 0..2). Returns ``[3, 3, f*C, f*Co]``.
+    """
+    kh, kw, c, co = w_hwio.shape
+    kb, a, p = np.meshgrid(np.arange(3), np.arange(f), np.arange(f), indexing="ij")
+    dw = f * (kb - 1) + a - p + 1
+    inside = jnp.asarray(((dw >= 0) & (dw < kw))[None, :, :, None, :, None])
+    w = w_hwio[:, np.clip(dw, 0, kw - 1)]  # [3, kb, a, p, C, Co]
+    w = jnp.where(inside.reshape(1, 3, f, f, 1, 1), w, 0.0).transpose(0, 1, 2, 4, 3, 5)  # [3, kb, a, C, p, Co]
+    return w.reshape(kh, 3, f * c, f * co)
+
+
+def conv3x3(layer: dict, x_nhwc: jax.Array) -> jax.Array:
+    """3x3 conv, stride 1, padding 1 (``nn.Conv2d(..., 3, padding=1)``), NHWC / HWIO."""
+    n, h, w, c = x_nhwc.shape
+    co = layer["weight"].shape[-1]
+    f = _width_fold(c, co, w)
+    if f == 1:
+        return nn.conv2d(layer, x_nhwc, padding=1)
+    folded = {"weight": _folded_weight(layer["weight"], f)}
+    if "bias" in layer:
+        folded["bias"] = jnp.tile(layer["bias"], f)
+    return nn.conv2d(folded, x_nhwc.reshape(n, h, w // f, f * c), padding=1).reshape(n, h, w, co)
+
+
 def _fan_in_conv_apply(p, x_nhwc, groups):
     if "norm" in p:
         x_nhwc = nn.group_norm(p["norm"], x_nhwc, groups)
-    return jax.nn.relu(nn.conv2d(p["layer"], x_nhwc, padding=1))
+    return jax.nn.relu(conv3x3(p["layer"], x_nhwc))
 
 
 def _fan_in_dense_apply(p, x, activation=True):
@@ -444,11 +502,34 @@ def preprocess(params: dict, cfg: VPTConfig, frames_nhwc: jax.Array) -> jax.Arra
     return x / 255.0 if cfg.scale_input_img else x
 
 
+def _pool_axis(x, axis):
+    # out[i] = max(x[2i-1], x[2i], x[2i+1]) with x[-1] = -inf, for an even length along ``axis``
+    n = x.shape[axis]
+    pairs = x.reshape(x.shape[:axis] + (n // 2, 2) + x.shape[axis + 1 :])
+    even = jax.lax.index_in_dim(pairs, 0, axis + 1, keepdims=False)
+    odd = jax.lax.index_in_dim(pairs, 1, axis + 1, keepdims=False)
+    pad = [(0, 0)] * odd.ndim
+    pad[axis] = (1, 0)
+    odd_before = jax.lax.slice_in_dim(jnp.pad(odd, pad, constant_values=-jnp.inf), 0, n // 2, axis=axis)
+    return jnp.maximum(jnp.maximum(even, odd), odd_before)
+
+
+def max_pool_3_2_1(x_nhwc: jax.Array) -> jax.Array:
+    """``F.max_pool2d(x, 3, stride=2, padding=1)`` on NHWC.
+
+    For even sizes it is two element-wise passes over strided views, which XLA fuses (about twice as fast
+    on CPU as ``reduce_window``); odd sizes fall back to :func:`jaxadapter.nn.max_pool`.
+    """
+    if x_nhwc.shape[1] % 2 or x_nhwc.shape[2] % 2:
+        return nn.max_pool(x_nhwc, 3, 2, 1)
+    return _pool_axis(_pool_axis(x_nhwc, 1), 2)
+
+
 def impala_cnn(cnn: dict, cfg: VPTConfig, x_nhwc: jax.Array) -> jax.Array:
     """``ImpalaCNN`` on preprocessed frames: ``[N, H, W, C]`` float -> ``[N, 256]``."""
     for stack in cnn["stacks"]:
         x_nhwc = _fan_in_conv_apply(stack["firstconv"], x_nhwc, cfg.conv_norm_groups)
-        x_nhwc = nn.max_pool(x_nhwc, 3, 2, 1)
+        x_nhwc = max_pool_3_2_1(x_nhwc)
         if "n" in stack:
             x_nhwc = nn.group_norm(stack["n"], x_nhwc, cfg.post_pool_groups)
         for block in stack["blocks"]:
@@ -826,7 +907,7 @@ class VPTBackbone:
     def random(cls, cfg: VPTConfig | None = None, seed: int = 0) -> "VPTBackbone":
         """Random weights (for demos): ``demo_config()`` unless told otherwise."""
         cfg = cfg or demo_config()
-        return cls(cfg, init(jax.random.key(seed), cfg), source={"random": seed})
+        return cls(cfg, _init_jit(jax.random.key(seed), cfg), source={"random": seed})
 
     def _prepare(self, frames) -> np.ndarray:
         frames = np.asarray(frames)
