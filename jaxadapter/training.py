@@ -532,6 +532,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         "adapter_config": adapters.config_to_dict(acfg),
         "backbone": bb,
         "feature_dim": int(cache.feature_dim),
+        "reader_options": (getattr(cache, "manifest", None) or {}).get("reader_options"),
         "params": n_params,
         "split": {"seed": cfg.seed, "val_fraction": cfg.val_fraction, "train": data.train_names, "val": data.val_names},
         "windows": {"train": len(data.train), "val": len(data.val), "skipped_train": list(data.train.skipped),

@@ -1,0 +1,161 @@
+"""jaxadapter.agent and jaxadapter.predict on a tiny random SigLIP-shaped backbone (and VPT for its state)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from jaxadapter import actions, adapters, siglip, training, vpt
+from jaxadapter.agent import Agent, AgentError
+from jaxadapter.backbone import load_backbone
+from jaxadapter.convert import save_converted
+from tests.conftest import rel_err
+from tests.test_training import CFG, make_standin
+
+# A 16-d backbone so that the adapter has the shape test_training compiles for.
+TINY = siglip.SiglipVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                 image_size=32, patch_size=16)
+
+
+def _backbone(folder, cfg=TINY, seed=0):
+    save_converted(folder, "siglip", siglip.config_to_dict(cfg), siglip.init(jax.random.PRNGKey(seed), cfg),
+                   source={"random_init": True})
+    return load_backbone(folder)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("agent")
+    bb = _backbone(root / "bb")
+    cache = make_standin()  # same shapes as test_training, so the train step is compiled once
+    cache.kind, cache.identity = bb.kind, bb.identity
+    cache.manifest = {**cache.manifest, "kind": bb.kind, "identity": bb.identity, "backbone_path": str(root / "bb")}
+    training.train(cache, root / "run", CFG, log=lambda m: None)
+    return root, bb
+
+
+def _frames(n, seed=0, size=(48, 40)):
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, (n, *size, 3), dtype=np.uint8)
+
+
+def test_act_returns_env_actions_and_matches_a_direct_computation(trained):
+    root, bb = trained
+    agent = Agent(root / "bb", root / "run")
+    frames = _frames(9)
+    got = [agent.act(f) for f in frames]
+    assert all(sorted(a) == sorted(actions.ENV_KEYS) for a in got)
+    assert all(np.shape(a["camera"]) == (2,) for a in got)
+    # replay by hand: the backbone on the resized frames, padded windows, the agent's own actions as history
+    import cv2
+
+    small = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_LINEAR) for f in frames])
+    feats = bb.encode(small)
+    run = training.load_run(root / "run")
+    acfg, params, (rb, rc) = run["adapter_config"], run["params"], run["ratio"]
+    t = acfg.window
+    null = actions.binary_vector(*actions.classes_to_factored([0], [60]))[0]
+    history = []
+    agent.reset()
+    forward = jax.jit(lambda p, f, a: adapters.apply(p, acfg, f, a))
+    for k, f in enumerate(frames):
+        p = agent.predict(f)
+        win = [feats[0]] * max(t - 1 - k, 0) + list(feats[max(k - t + 1, 0) : k + 1])
+        prev = [null] * max(t - 1 - k, 0) + history[max(k - t + 1, 0) :]
+        bl, cl = forward(params, np.stack(win)[None], np.stack(prev)[None].astype(np.float32))
+        lb = np.asarray(jax.nn.log_softmax(bl[0] + rb))
+        lc = np.asarray(jax.nn.log_softmax(cl[0] + rc))
+        assert rel_err(p["button_logp"], lb) <= 1e-5 and rel_err(p["camera_logp"], lc) <= 1e-5
+        assert p["button_class"] == int(np.argmax(lb))
+        agent.record(p["button_class"], p["camera_class"])
+        history.append(actions.binary_vector(*actions.classes_to_factored([p["button_class"]], [p["camera_class"]]))[0])
+        env = got[k]
+        buttons, _ = actions.classes_to_factored([p["button_class"]], [p["camera_class"]])
+        assert [env[b] for b in actions.BUTTONS] == buttons[0].tolist()
+
+
+def test_reset_and_sampling_are_reproducible(trained):
+    root, _ = trained
+    frames = _frames(6, seed=1)
+    a = Agent(None, root / "run", sample=True, seed=3)  # the backbone folder recorded in run.json
+    first = [a.act(f) for f in frames]
+    a.reset()
+    again = [a.act(f) for f in frames]
+    assert json.dumps(first, default=lambda x: x.tolist()) == json.dumps(again, default=lambda x: x.tolist())
+    # sampling draws from the distribution: over many steps it does not always take the argmax
+    a.reset()
+    argmax_hits = 0
+    for f in _frames(40, seed=4):
+        p = a.predict(f)
+        argmax_hits += p["button_class"] == int(np.argmax(p["button_logp"]))
+        a.record(p["button_class"], p["camera_class"])
+    assert argmax_hits < 40
+
+
+def test_wrong_backbone_is_refused(trained, tmp_path):
+    root, _ = trained
+    _backbone(tmp_path / "other", seed=1)
+    with pytest.raises(AgentError, match=r"but the adapter in .* was trained on features of"):
+        Agent(tmp_path / "other", root / "run")
+    _backbone(tmp_path / "wide", dataclasses.replace(TINY, hidden_size=32))
+    with pytest.raises(AgentError, match="gives 32-d features but the adapter .* was trained on 16-d ones"):
+        Agent(tmp_path / "wide", root / "run")
+    agent = Agent(root / "bb", root / "run")
+    with pytest.raises(AgentError, match=r"frame 0: expected uint8 RGB \[H, W, 3\]"):
+        agent.act(np.zeros((8, 8), np.uint8))
+
+
+def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):
+    """Frame-by-frame features of the agent equal the backbone's whole-episode encoding."""
+    root, _ = trained
+    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(32, 32, 3), hidsize=16, attention_heads=2,
+                              attention_memory_size=8, timesteps=4)
+    save_converted(tmp_path / "vpt", "vpt", cfg.to_json(), vpt.init(jax.random.PRNGKey(0), cfg))
+    bb = load_backbone(tmp_path / "vpt")
+    # the trained 16-d adapter, declared to come from this VPT (the adapter's weights do not matter here)
+    shutil.copytree(root / "run", tmp_path / "run")
+    rj = json.loads((tmp_path / "run" / "run.json").read_text())
+    rj["backbone"].update(kind="vpt", identity=bb.identity, path=str(tmp_path / "vpt"))
+    (tmp_path / "run" / "run.json").write_text(json.dumps(rj))
+    agent = Agent(tmp_path / "vpt", tmp_path / "run")
+    frames = _frames(7, seed=2, size=(32, 32))
+    feats = [agent.features(f) for f in frames]
+    whole = bb.encode(frames)
+    assert rel_err(np.stack(feats), whole) <= 1e-5
+    agent.reset()
+    assert rel_err(agent.features(frames[0]), whole[0]) <= 1e-5
+
+
+def test_predict_cli_writes_per_frame_comparison_and_metrics(trained, tmp_path, capsys):
+    from jaxadapter import contractor, predict, synthetic
+
+    root, _ = trained
+    ep = synthetic.write_episode(tmp_path / "data", seed=0, index=0, frames=30)
+    mp4, jsonl = ep.segments[0]
+    out = tmp_path / "pred.jsonl"
+    assert predict.main(["--run", str(root / "run"), "--video", str(mp4), "--jsonl", str(jsonl), "--out", str(out)]) == 0
+    rows = contractor.load_episode_actions(ep)
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(lines) == len(rows["button_class"]) > 0
+    assert [r["true_button_class"] for r in lines] == rows["button_class"].tolist()
+    m = json.loads(out.with_suffix(".metrics.json").read_text())
+    assert m["all_frames"]["frames"] == len(lines)
+    assert m["all_frames"]["ce"] == pytest.approx(np.mean([r["ce"] for r in lines]), rel=1e-9)
+    full = [r for r in lines if r["full_window"]]
+    assert m["full_windows"]["mae"] == pytest.approx(np.mean([r["abs_err"] for r in full]), rel=1e-9)
+    assert "CE" in capsys.readouterr().out
+    # without the actions: every frame of the video, the agent's own actions
+    out2 = tmp_path / "free.jsonl"
+    assert predict.main(["--run", str(root / "run"), "--video", str(mp4), "--out", str(out2)]) == 0
+    assert len(out2.read_text().splitlines()) == 30
+    # bad input: one line
+    assert predict.main(["--run", str(root / "run"), "--video", str(tmp_path / "none.mp4")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.mp4: no such video" in err[0]
+    assert predict.main(["--run", str(tmp_path / "norun"), "--video", str(mp4)]) == 2
+    assert "not a training run folder" in capsys.readouterr().err
