@@ -31,7 +31,7 @@ def parse_args(argv):
     p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
     p.add_argument("--name", help="run name under runs/ (default: from backbone and adapter, or 'compare')")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written (default runs/)")
-    p.add_argument("--cache", type=Path, help="feature cache root (default: cache/<data>-<backbone>-<hash>)")
+    p.add_argument("--cache", type=Path, help="feature cache folder, for one backbone (default: cache/<data>-<backbone>-<hash>)")
     p.add_argument("--dtype", choices=["float16", "float32"], default="float16", help="feature cache dtype")
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch", type=int)
@@ -58,22 +58,23 @@ def train_config_factory(args):
     return lambda adapter: dataclasses.replace(TrainConfig(), adapter=adapter, **overrides)
 
 
-def prepare_demo(log=print) -> tuple[Path, tuple[Path, Path]]:
+def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, episodes: int = DEMO_EPISODES,
+                 frames: int = DEMO_FRAMES, log=print) -> tuple[Path, tuple[Path, Path]]:
     """Synthetic episodes and two random small backbones, made once and reused."""
     import jax
 
     from jaxadapter import siglip, synthetic, vpt
     from jaxadapter.convert import save_converted
 
-    log(f"demo: synthetic world, {DEMO_EPISODES} episodes x {DEMO_FRAMES} frames in {DEMO_DATA} (made once)")
-    synthetic.write_dataset(DEMO_DATA, DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED)
+    log(f"demo: synthetic world, {episodes} episodes x {frames} frames in {data_dir} (made once)")
+    synthetic.write_dataset(data_dir, episodes, frames, DEMO_SEED)
     paths = []
     makers = (
         ("demo-vpt", "vpt", vpt.demo_config(), vpt.init, lambda c: c.to_json()),
         ("demo-siglip2", "siglip", siglip.demo_config(), siglip.init, siglip.config_to_dict),
     )
     for name, kind, cfg, init, to_json in makers:
-        out = DEMO_WEIGHTS / name
+        out = weights_dir / name
         if not (out / "config.json").is_file():
             params = init(jax.random.PRNGKey(0), cfg)
             save_converted(out, kind, to_json(cfg), params, source={"random_init": True, "seed": 0})
@@ -81,7 +82,7 @@ def prepare_demo(log=print) -> tuple[Path, tuple[Path, Path]]:
     log("demo: the backbones are small VPT- and SigLIP2-shaped networks with RANDOM weights, so the numbers "
         "below show the machinery working, not the paper's result. Convert the released checkpoints with "
         "convert_weights.py for that.")
-    return DEMO_DATA, tuple(paths)
+    return data_dir, tuple(paths)
 
 
 def main(argv=None) -> int:
@@ -101,6 +102,8 @@ def main(argv=None) -> int:
             data, backbones = args.data, tuple(args.backbone)
             if len(backbones) > 1 and not args.compare:
                 raise SystemExit("error: several --backbone values need --compare")
+            if len(backbones) > 1 and args.cache:
+                raise SystemExit("error: --cache names one backbone's cache; leave it out with several --backbone")
             adapters = ("transformer", "film") if args.compare else (args.adapter,)
             name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
         if not data.is_dir():

@@ -24,7 +24,7 @@ class GridSpec:
     backbones: tuple[Path, ...]
     adapters: tuple[str, ...]
     run_dir: Path
-    cache_root: Path | None = None  # None: features.default_cache_dir per backbone
+    cache_dir: Path | None = None  # one backbone's cache; None: features.default_cache_dir per backbone
     dtype: str = "float16"
     resume: bool = False
 
@@ -47,11 +47,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     names_seen: dict[str, int] = {}
     for bb_path in spec.backbones:
         backbone = load_backbone(bb_path)
-        cache_dir = (
-            Path(spec.cache_root) / f"{Path(bb_path).name}-{backbone.identity[:8]}"
-            if spec.cache_root
-            else features.default_cache_dir(spec.data_dir, backbone)
-        )
+        cache_dir = spec.cache_dir or features.default_cache_dir(spec.data_dir, backbone, dtype=spec.dtype)
         log(f"[{Path(bb_path).name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
             f"features {backbone.feature_dim}-d; cache {cache_dir}")
         features.extract(backbone, spec.data_dir, cache_dir, dtype=spec.dtype, log=log)
