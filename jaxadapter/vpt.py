@@ -1,6 +1,6 @@
 """OpenAI's VPT policy (Video PreTraining, Baker et al. 2022) in pure JAX: a frozen Minecraft backbone.
 
-The math follows OpenAI's ``Video-Pre-Training/lib`` line by line:
+The math follows OpenAI's ``Video-Pre-Training/lib``:
 
 * ``policy.py`` ``MinecraftPolicy``: image scaling (``ImgPreprocessing``), ``ImgObsProcess`` (ImpalaCNN then a
   linear layer to ``hidsize``), an optional pre-LN, the residual recurrent blocks, ReLU, ``lastlayer``,
@@ -24,6 +24,12 @@ identical across blocks, kept once). A ``first`` flag cuts everything before its
 inside equals running the frames one by one (which is what the original does online). Chunk outputs do not
 depend on the chunk length: chunks of 1, 7, 128 or 300 frames give the same latents.
 
+Speed on XLA:CPU (measured, see ``benchmarks/bench_vpt.py``): the CNN runs 4 frames at a time inside each jitted
+chunk (activations stay in cache), the 3/2/1 max-pool is two fused element-wise passes over strided views
+instead of ``reduce_window``, and a 3x3 conv on very few input channels (the RGB input) folds pixel pairs into
+channels (a block-Toeplitz weight), which XLA runs several times faster. All are exact rewrites of the same
+arithmetic.
+
 Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with ``.`` -> ``/``
 (``net/img_process/cnn/stacks/0/firstconv/layer/weight``); layouts follow :mod:`jaxadapter.nn` (dense
 ``[in, out]``, conv HWIO). The value normaliser's buffers sit under ``value_head/normalizer/`` with the rest
@@ -33,7 +39,6 @@ Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import re
 import warnings
@@ -461,9 +466,9 @@ def _folded_weight(w_hwio: jax.Array, f: int) -> jax.Array:
     kh, kw, c, co = w_hwio.shape
     kb, a, p = np.meshgrid(np.arange(3), np.arange(f), np.arange(f), indexing="ij")
     dw = f * (kb - 1) + a - p + 1
-    inside = jnp.asarray(((dw >= 0) & (dw < kw))[None, :, :, None, :, None])
+    inside_kap = (dw >= 0) & (dw < kw)
     w = w_hwio[:, np.clip(dw, 0, kw - 1)]  # [3, kb, a, p, C, Co]
-    w = jnp.where(inside.reshape(1, 3, f, f, 1, 1), w, 0.0).transpose(0, 1, 2, 4, 3, 5)  # [3, kb, a, C, p, Co]
+    w = jnp.where(inside_kap[None, :, :, :, None, None], w, 0.0).transpose(0, 1, 2, 4, 3, 5)  # [3, kb, a, C, p, Co]
     return w.reshape(kh, 3, f * c, f * co)
 
 
@@ -672,17 +677,19 @@ def _bucket(t: int, cap: int) -> int:
 def forward(params: dict, cfg: VPTConfig, frames_bthwc_uint8, first_bt, state, max_chunk: int = DEFAULT_CHUNK):
     """The policy network from frames to the latent after ``final_ln``, carrying the transformer state.
 
-    ``frames_bthwc_uint8``: uint8 ``[B, T, H, W, C]`` at ``cfg.img_shape``; ``first_bt``: bool ``[B, T]`` (True
-    where an episode starts); ``state``: from :func:`initial_state` or a previous call. Returns
-    ``(latent_btd [B, T, hidsize], new_state)``. Any T: the frames go through the jitted chunk function
-    ``max_chunk`` at a time, each piece padded to a power of two so few shapes are ever compiled.
+    ``frames_bthwc_uint8``: uint8 ``[B, T, H, W, C]`` at ``cfg.img_shape`` (numpy or jax); ``first_bt``: bool
+    ``[B, T]`` (True where an episode starts); ``state``: from :func:`initial_state` or a previous call.
+    Returns ``(latent_btd [B, T, hidsize], new_state)``. Any T: the frames go through the jitted chunk
+    function ``max_chunk`` at a time (only that piece is moved to the device), each piece padded to a power
+    of two so few shapes are ever compiled.
     """
-    frames = jnp.asarray(frames_bthwc_uint8)
-    first = jnp.asarray(first_bt, jnp.bool_)
+    xp = jnp if isinstance(frames_bthwc_uint8, jax.Array) else np
+    frames = xp.asarray(frames_bthwc_uint8)
+    first = np.asarray(first_bt, bool) if xp is np else jnp.asarray(first_bt, jnp.bool_)
     b, t = frames.shape[:2]
     if tuple(frames.shape[2:]) != tuple(cfg.img_shape):
         raise ValueError(f"VPT frames must be [B, T, {', '.join(map(str, cfg.img_shape))}], got {tuple(frames.shape)}")
-    if first.shape != (b, t):
+    if tuple(first.shape) != (b, t):
         raise ValueError(f"first flags must be [B, T] = {(b, t)}, got {tuple(first.shape)}")
     outs = []
     for start in range(0, t, max_chunk):
@@ -690,9 +697,9 @@ def forward(params: dict, cfg: VPTConfig, frames_bthwc_uint8, first_bt, state, m
         size = _bucket(n, max_chunk)
         f, fl = frames[:, start : start + n], first[:, start : start + n]
         if size > n:  # pad at the end with copies of the last frame (causal: earlier outputs unaffected)
-            f = jnp.concatenate([f, jnp.broadcast_to(f[:, -1:], (b, size - n, *f.shape[2:]))], axis=1)
-            fl = jnp.concatenate([fl, jnp.zeros((b, size - n), jnp.bool_)], axis=1)
-        latent, state = _forward_chunk_jit(params, cfg, f, fl, state, jnp.int32(n))
+            f = xp.concatenate([f, xp.broadcast_to(f[:, -1:], (b, size - n, *f.shape[2:]))], axis=1)
+            fl = xp.concatenate([fl, xp.zeros((b, size - n), bool)], axis=1)
+        latent, state = _forward_chunk_jit(params, cfg, jnp.asarray(f), jnp.asarray(fl), state, jnp.int32(n))
         outs.append(latent[:, :n])
     if not outs:
         return jnp.zeros((b, 0, cfg.hidsize), jnp.float32), state
@@ -846,6 +853,8 @@ def _resize(frames_thwc: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     h, w = size_hw
     if frames_thwc.shape[1:3] == (h, w):
         return frames_thwc
+    if len(frames_thwc) == 0:
+        return np.zeros((0, h, w, frames_thwc.shape[3]), frames_thwc.dtype)
     # VPT's agent.py: "do not resize with any function than INTER_LINEAR"
     return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) for f in frames_thwc])
 
@@ -925,13 +934,21 @@ class VPTBackbone:
         return self.stream().encode(frames)
 
     def action_log_probs(self, frames) -> dict[str, np.ndarray]:
-        """The policy head on ``encode``'s latents: ``{"buttons": [T, 8641], "camera": [T, 121]}`` log-probs."""
-        latent = self.stream().latents(frames)
-        return {k: np.asarray(v[0]) for k, v in heads(self.params, self.config, latent).items()}
+        """The policy head on ``encode``'s latents: ``{"buttons": [T, 8641], "camera": [T, 121]}`` log-probs
+        at the model's temperature, as the original ``pi_head`` gives them (causal, from a fresh state)."""
+        stream, out = self.stream(), {"buttons": [], "camera": []}
+        for s in range(0, max(len(frames), 1), self.chunk):
+            for k, v in heads(self.params, self.config, stream.latents(frames[s : s + self.chunk])).items():
+                out[k].append(np.asarray(v[0]))
+        return {k: np.concatenate(v) for k, v in out.items()}
 
     def values(self, frames) -> np.ndarray:
-        """The value head (de-normalised): ``[T]``."""
-        return np.asarray(value(self.params, self.config, self.stream().latents(frames))[0])
+        """The value head (de-normalised, as ``policy.v``): ``[T]``."""
+        stream = self.stream()
+        return np.concatenate(
+            [np.asarray(value(self.params, self.config, stream.latents(frames[s : s + self.chunk]))[0])
+             for s in range(0, max(len(frames), 1), self.chunk)]
+        )
 
 
 __all__ = [

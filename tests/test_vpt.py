@@ -123,6 +123,20 @@ def test_cnn_parity(tmp_path, seed):
     assert rel_err(got, want) <= 1e-5
 
 
+def test_cnn_rewrites_match_plain_ops():
+    """The width-folded conv and the strided-view max-pool equal the plain XLA ops (odd sizes included)."""
+    rng = np.random.default_rng(4)
+    for c_in, c_out, width in [(3, 16, 32), (3, 32, 10), (5, 8, 7), (3, 64, 8)]:
+        x = jnp.asarray(rng.standard_normal((2, 6, width, c_in)), jnp.float32)
+        layer = {"weight": jnp.asarray(rng.standard_normal((3, 3, c_in, c_out)), jnp.float32),
+                 "bias": jnp.asarray(rng.standard_normal(c_out), jnp.float32)}
+        assert rel_err(vpt.conv3x3(layer, x), vpt.nn.conv2d(layer, x, padding=1)) <= 1e-6
+    assert vpt._width_fold(3, 16, 32) == 2 and vpt._width_fold(3, 64, 32) == 1 and vpt._width_fold(3, 16, 7) == 1
+    for h, w in [(8, 6), (7, 6), (8, 5), (1, 2)]:
+        x = jnp.asarray(rng.standard_normal((2, h, w, 3)), jnp.float32)
+        np.testing.assert_array_equal(vpt.max_pool_3_2_1(x), vpt.nn.max_pool(x, 3, 2, 1))
+
+
 def test_transformer_block_parity_with_state(small):
     _, _, cfg, params, policy = small
     rng = np.random.default_rng(5)
