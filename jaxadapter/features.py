@@ -217,19 +217,30 @@ class CacheWriter:
     def __init__(self, cache_dir, header: dict, sources: list[str] | None = None):
         self.dir = Path(cache_dir)
         self.header = header
+        path = self.dir / MANIFEST
+        if self.dir.is_dir() and not path.exists():
+            self._refuse_foreign()  # before the lock file is put into someone else's folder
         with _locked(self.dir):
-            path = self.dir / MANIFEST
             if path.exists():
                 found = _read_json(path, "feature cache manifest")
                 diffs = header_differences(self.dir, found, {k: header[k] for k in _COMPARED})
                 if diffs:
                     raise CacheError("; ".join(diffs) + " (use another --out folder, or delete this one)")
             else:
-                if (self.dir / "episodes").exists():
-                    raise CacheError(f"{self.dir}: has an episodes/ folder but no {MANIFEST}; not a cache this tool made")
+                self._refuse_foreign()
                 atomic_write_json(path, self._manifest([], [], sources or []))
         (self.dir / "episodes").mkdir(exist_ok=True)
         self.sources = sources
+
+    def _refuse_foreign(self) -> None:
+        # Hidden names are ours (.lock, a manifest being written by a concurrent writer) or nobody's business.
+        other = sorted(p.name for p in self.dir.iterdir() if not p.name.startswith("."))
+        if other:
+            raise CacheError(
+                f"{self.dir}: not a feature cache (no {MANIFEST}) and not empty (holds {other[0]}"
+                + (f" and {len(other) - 1} more" if len(other) > 1 else "")
+                + "); choose another --out folder"
+            )
 
     # ---- state
 
@@ -491,6 +502,8 @@ def open_cache(cache_dir, expect: dict | None = None) -> FeatureCache:
     cache_dir = Path(cache_dir)
     if not cache_dir.is_dir():
         raise CacheError(f"{cache_dir}: no such feature cache (make one with python -m jaxadapter.extract)")
+    if not (cache_dir / MANIFEST).is_file():
+        raise CacheError(f"{cache_dir}: not a feature cache (no {MANIFEST}; make one with python -m jaxadapter.extract)")
     manifest = _read_json(cache_dir / MANIFEST, "feature cache manifest")
     missing = [k for k in ("format", "identity", "kind", "feature_dim", "input_size", "dtype") if k not in manifest]
     if missing:

@@ -236,6 +236,8 @@ def test_damaged_cache_file_names_the_file(work, siglip_cache):
     path.write_bytes(path.read_bytes()[:-100])
     with pytest.raises(CacheError, match="features.npy"):
         open_cache(out).episodes[0].features
+    with pytest.raises(CacheError, match="not a feature cache"):
+        open_cache(work)
 
 
 def test_cli_errors_are_one_line_exit_2(work, vpt_cache, siglip_bb, data_dir, capsys):
@@ -245,11 +247,12 @@ def test_cli_errors_are_one_line_exit_2(work, vpt_cache, siglip_bb, data_dir, ca
     not_bb.mkdir()
     cases = [
         ["--backbone", str(not_bb), "--data", str(data_dir), "--out", str(work / "x")],
+        ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--out", str(data_dir)],
         ["--backbone", str(work / "siglip-demo"), "--data", str(empty), "--out", str(work / "x")],
         ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--out", str(vpt_cache[0])],
         ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--shard", "3/2"],
     ]
-    wants = [str(not_bb), str(empty), "was made by backbone", "--shard"]
+    wants = [str(not_bb), "not a feature cache", str(empty), "was made by backbone", "--shard"]
     for argv, want in zip(cases, wants):
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
