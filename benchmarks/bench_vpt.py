@@ -48,32 +48,33 @@ def flops_per_frame(cfg: vpt.VPTConfig, chunk: int) -> dict[str, float]:
     return {"cnn": conv, "dense": dense, "transformer": per_block * cfg.n_recurrence_layers}
 
 
-def sgemm_peak(n: int = 4096, repeats: int = 5) -> dict[str, float]:
-    out = {}
-    a = np.random.default_rng(0).standard_normal((n, n), np.float32)
-    aj = jnp.asarray(a)
-    f = jax.jit(lambda x: x @ x)
-    f(aj).block_until_ready()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f(aj).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    out["jax"] = 2 * n**3 / min(ts) / 1e9
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ a
-        ts.append(time.perf_counter() - t)
-    out["numpy"] = 2 * n**3 / min(ts) / 1e9
-    return out
+class SgemmPeak:
+    """Best sgemm rate seen (JAX and numpy, fp32 n x n); sampled between the model runs so it sees the same load."""
+
+    def __init__(self, n: int = 2048):
+        self.n = n
+        self.a = np.random.default_rng(0).standard_normal((n, n), np.float32)
+        self.aj = jnp.asarray(self.a)
+        self.f = jax.jit(lambda x: x @ x)
+        self.f(self.aj).block_until_ready()
+        self.best = {"jax": 0.0, "numpy": 0.0}
+
+    def sample(self, repeats: int = 3) -> None:
+        flops = 2 * self.n**3
+        for _ in range(repeats):
+            t = time.perf_counter()
+            self.f(self.aj).block_until_ready()
+            self.best["jax"] = max(self.best["jax"], flops / (time.perf_counter() - t) / 1e9)
+            t = time.perf_counter()
+            self.a @ self.a
+            self.best["numpy"] = max(self.best["numpy"], flops / (time.perf_counter() - t) / 1e9)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=256)
     ap.add_argument("--chunk", type=int, default=128)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=4)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -106,20 +107,22 @@ def main() -> None:
 
     with torch.no_grad():
         policy.net(torch.from_numpy(frames[None, :8]), torch.zeros((1, 8), dtype=torch.bool), policy.initial_state(1))
+    peak = SgemmPeak()
     jax_times, torch_times = [], []
-    for _ in range(args.repeats):  # interleaved so both see the same background load
+    for _ in range(args.repeats):  # interleaved so all three see the same background load
         t = time.perf_counter()
         got = bb.encode(frames)
         jax_times.append(time.perf_counter() - t)
         t = time.perf_counter()
         want = run_torch()
         torch_times.append(time.perf_counter() - t)
+        peak.sample()
     err = float(np.abs(got - want).max() / np.abs(want).max())
 
     fps_jax, fps_torch = args.frames / min(jax_times), args.frames / min(torch_times)
     fl = flops_per_frame(cfg, args.chunk)
     total = sum(fl.values())
-    peak = sgemm_peak()
+    peak = peak.best
     print(f"frames {args.frames}, chunk {args.chunk}, best of {args.repeats}")
     print(f"jax     {fps_jax:7.1f} frames/s   (runs: {', '.join(f'{args.frames / x:.1f}' for x in jax_times)})")
     print(f"torch   {fps_torch:7.1f} frames/s   (runs: {', '.join(f'{args.frames / x:.1f}' for x in torch_times)})")
@@ -128,7 +131,7 @@ def main() -> None:
         f"FLOPs/frame {total / 1e9:.2f} G (cnn {fl['cnn'] / 1e9:.2f}, dense {fl['dense'] / 1e9:.3f}, "
         f"transformer {fl['transformer'] / 1e9:.3f})"
     )
-    print(f"sgemm peak: jax {peak['jax']:.0f} GFLOP/s, numpy {peak['numpy']:.0f} GFLOP/s")
+    print(f"sgemm peak (2048^2, best seen between runs): jax {peak['jax']:.0f} GFLOP/s, numpy {peak['numpy']:.0f} GFLOP/s")
     best = max(peak.values())
     for name, fps in (("jax", fps_jax), ("torch", fps_torch)):
         print(f"{name:6s} {fps * total / 1e9:6.0f} GFLOP/s = {100 * fps * total / 1e9 / best:4.0f}% of the sgemm peak")
