@@ -1,0 +1,230 @@
+#!/usr/bin/env python
+"""Training speed of the adapters: the jitted JAX step against the same adapter in PyTorch, on this CPU.
+
+For each adapter (transformer, FiLM) at the training defaults (``TrainConfig()``: width 128, 2 layers,
+4 heads, T = 16, batch 64) over ``--feature-dim``-d features (1024 = VPT 1x; 768 = SigLIP2 B/16):
+
+* ``jax``            : :func:`jaxadapter.training.make_train_step` (forward, hierarchical CE, gradients,
+  clip + AdamW, buffers donated), samples/s after compilation;
+* ``torch eager``    : ``tests/reference/adapters_torch.py`` with the same weights, the same loss,
+  ``clip_grad_norm_`` + ``torch.optim.AdamW``;
+* ``torch.compile``  : the same module through ``torch.compile`` (reported as unavailable if it fails);
+* ``MFU``            : the JAX step's FLOPs (XLA's cost analysis of the compiled step) per second over a
+  measured fp32 matmul peak (a jitted 2048 x 2048 matmul, best of several);
+* ``loader``         : windows/s that :class:`jaxadapter.training.Prefetcher` gathers from a memory-mapped
+  float16 cache on disk, against the windows/s the step consumes (it must keep the step fed).
+
+One run, numbers printed with the ratios (JAX / torch eager must be >= 2). Other processes on the machine
+change absolute numbers; the ratios are measured back to back.
+
+    python benchmarks/bench_train.py [--feature-dim 1024] [--steps 30] [--adapters transformer film] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+
+def _batch(rng, b, t, d):
+    return {
+        "feats": rng.normal(size=(b, t, d)).astype(np.float32),
+        "prev": (rng.random((b, t - 1, 42)) < 0.2).astype(np.float32),
+        "button": rng.integers(0, 8641, b).astype(np.int32),
+        "camera": rng.integers(0, 121, b).astype(np.int32),
+    }
+
+
+def _best(times):
+    return float(np.median(times))
+
+
+def bench_jax(cfg, acfg, batches, steps):
+    import jax
+
+    from jaxadapter import adapters, training
+
+    tx = training.make_optimizer(cfg, 1000)
+    step = training.make_train_step(acfg, tx)
+    params = adapters.init(jax.random.PRNGKey(0), acfg)
+    params = jax.tree_util.tree_map(lambda x: x + 0.01, params)  # non-zero gates and generators
+    opt = tx.init(params)
+    t0 = time.perf_counter()
+    params, opt, loss = step(params, opt, batches[0])
+    jax.block_until_ready(loss)
+    compile_s = time.perf_counter() - t0
+    cost = step.lower(params, opt, batches[0]).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan")))
+    for b in batches[:3]:  # warm up
+        params, opt, loss = step(params, opt, b)
+    jax.block_until_ready(loss)
+    times = []
+    for i in range(steps):
+        t = time.perf_counter()
+        params, opt, loss = step(params, opt, batches[i % len(batches)])
+        jax.block_until_ready(loss)
+        times.append(time.perf_counter() - t)
+    return {"step_s": _best(times), "compile_s": compile_s, "flops": flops, "loss": float(loss)}, params
+
+
+def bench_torch(cfg, acfg, params, batches, steps, compile_mode: bool):
+    import torch
+
+    from jaxadapter import actions, adapters
+    from tests.reference.adapters_torch import build, load_jax_params, loss_torch
+
+    model = load_jax_params(build(acfg), adapters.numpy_params(params)).train()
+    decay = [p for p in model.parameters() if p.ndim >= 2]
+    no_decay = [p for p in model.parameters() if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=cfg.lr)
+    on = torch.from_numpy(np.array(actions.CAMERA_ON_TABLE))
+    tb = [{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()} for b in batches]
+    for b in tb:
+        b["button"], b["camera"] = b["button"].long(), b["camera"].long()
+    fwd = model
+    if compile_mode:
+        fwd = torch.compile(model)
+
+    def step(b):
+        opt.zero_grad(set_to_none=True)
+        bl, cl = fwd(b["feats"], b["prev"])
+        loss = loss_torch(bl, cl, b["button"], b["camera"], on)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        opt.step()
+        return loss
+
+    t0 = time.perf_counter()
+    step(tb[0])
+    first_s = time.perf_counter() - t0
+    for b in tb[:3]:
+        step(b)
+    times = []
+    for i in range(steps):
+        t = time.perf_counter()
+        loss = step(tb[i % len(tb)])
+        times.append(time.perf_counter() - t)
+    return {"step_s": _best(times), "first_step_s": first_s, "loss": float(loss.detach())}
+
+
+def matmul_peak(n: int = 2048, reps: int = 8) -> float:
+    """fp32 GFLOP/s of a jitted n x n matmul on this machine (best of ``reps``)."""
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.normal(size=(n, n)).astype(np.float32))
+    b = jnp.asarray(rng.normal(size=(n, n)).astype(np.float32))
+    f = jax.jit(lambda x, y: x @ y)
+    jax.block_until_ready(f(a, b))
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(f(a, b))
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+class _Ep:
+    def __init__(self, name, feats, bc, cc):
+        self.name, self.features, self.length = name, feats, len(bc)
+        self.button_class, self.camera_class = bc, cc
+
+
+def bench_loader(cfg, d: int, n_episodes: int = 8, length: int = 2000, batches: int = 60) -> float:
+    """Windows/s the prefetch thread gathers from memory-mapped float16 features on disk."""
+    from jaxadapter import sampling, training
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        eps = []
+        for i in range(n_episodes):
+            path = Path(tmp) / f"ep{i}.npy"
+            m = np.lib.format.open_memmap(path, mode="w+", dtype=np.float16, shape=(length, d))
+            m[:] = rng.normal(size=(length, d)).astype(np.float16)
+            m.flush()
+            del m
+            feats = np.load(path, mmap_mode="r")
+            eps.append(_Ep(f"ep{i}", feats, rng.integers(0, 8641, length), rng.integers(0, 121, length)))
+        w = sampling.make_windows(eps, cfg.window)
+        order = rng.permutation(len(w))[: batches * cfg.batch].reshape(batches, cfg.batch)
+        t = time.perf_counter()
+        with training.Prefetcher(w, order, cfg.prefetch) as pf:
+            n = sum(b["feats"].shape[0] for b, _ in pf)
+        return n / (time.perf_counter() - t)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--feature-dim", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--adapters", nargs="+", default=["transformer", "film"], choices=["transformer", "film"])
+    ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    args = ap.parse_args(argv)
+
+    import jax
+    import torch
+
+    from jaxadapter import adapters, training
+
+    print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
+          f"({torch.get_num_threads()} threads), {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    peak = matmul_peak()
+    print(f"matmul peak (fp32, jitted 2048^3): {peak:.1f} GFLOP/s")
+    results = {"peak_gflops": peak, "feature_dim": args.feature_dim, "adapters": {}}
+    rng = np.random.default_rng(0)
+    for kind in args.adapters:
+        cfg = training.TrainConfig(adapter=kind)
+        acfg = training.adapter_config(cfg, args.feature_dim)
+        batches = [_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
+        n_params = adapters.param_count(acfg)
+        print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.batch}, T={cfg.window}, D={args.feature_dim}")
+        j, params = bench_jax(cfg, acfg, batches, args.steps)
+        r = {"params": n_params, "jax": j}
+        sps = cfg.batch / j["step_s"]
+        mfu = j["flops"] / j["step_s"] / 1e9 / peak
+        print(f"  jax           : {j['step_s'] * 1e3:7.1f} ms/step  {sps:8.0f} samples/s  (compile {j['compile_s']:.1f} s; "
+              f"{j['flops'] / 1e9:.2f} GFLOP/step = {j['flops'] / j['step_s'] / 1e9:.1f} GFLOP/s, MFU {100 * mfu:.0f}% of the matmul peak)")
+        r["jax"].update(samples_per_s=sps, mfu=mfu)
+        te = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=False)
+        r["torch_eager"] = {**te, "samples_per_s": cfg.batch / te["step_s"]}
+        print(f"  torch eager   : {te['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / te['step_s']:8.0f} samples/s   "
+              f"-> jax is {te['step_s'] / j['step_s']:.2f}x")
+        r["jax_over_torch_eager"] = te["step_s"] / j["step_s"]
+        if not args.no_compile:
+            try:
+                tc = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=True)
+                r["torch_compile"] = {**tc, "samples_per_s": cfg.batch / tc["step_s"]}
+                r["jax_over_torch_compile"] = tc["step_s"] / j["step_s"]
+                print(f"  torch.compile : {tc['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / tc['step_s']:8.0f} samples/s   "
+                      f"-> jax is {tc['step_s'] / j['step_s']:.2f}x  (first step {tc['first_step_s']:.1f} s)")
+            except Exception as e:  # torch.compile needs a C++ toolchain; report, do not fail
+                msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+                r["torch_compile"] = {"error": f"{type(e).__name__}: {msg}"}
+                print(f"  torch.compile : unavailable ({type(e).__name__}: {msg})")
+        results["adapters"][kind] = r
+    cfg = training.TrainConfig()
+    lw = bench_loader(cfg, args.feature_dim)
+    need = max(r["jax"]["samples_per_s"] for r in results["adapters"].values())
+    results["loader_windows_per_s"] = lw
+    print(f"\nloader: {lw:,.0f} windows/s from a memory-mapped float16 cache (T={cfg.window}, D={args.feature_dim}); "
+          f"the fastest step consumes {need:,.0f}/s -> {lw / need:.1f}x headroom")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
