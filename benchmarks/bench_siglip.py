@@ -6,11 +6,13 @@ with ``load_backbone``) on the same uint8 224x224 frames, fp32; PyTorch uses ``t
 and ``torch.inference_mode``, HF's default (sdpa) attention, and the same uint8 -> [-1, 1] normalisation.
 Resizing is excluded on both sides (frames are generated at 224x224).
 
-The two are timed batch by batch, alternating (a JAX batch, then the same frames through PyTorch), so a
-shared or throttled CPU slows both alike; after one warm-up batch each (JAX compiles there). Prints frames/s
+The two are timed chunk by chunk, alternating (a chunk of frames through JAX, then the same frames through
+PyTorch), so a shared or throttled CPU slows both alike; after one warm-up chunk each (JAX compiles there). Prints frames/s
 of each, the ratio, the model's matmul FLOPs per frame and a measured fp32 matmul rate for scale.
 
-    python benchmarks/bench_siglip.py [--frames 96] [--batch 16] [--layers 12] [--xnn] [--demo]
+    python benchmarks/bench_siglip.py [--frames 96] [--batch 8] [--torch-batch 16] [--layers 12] [--xnn] [--demo]
+
+Each side runs at its own best batch size on 2 cores (JAX 8, PyTorch 16; both bounded-memory).
 
 ``--xnn`` compiles the JAX encoder with XLA:CPU's XNNPACK dot kernels
 (``xla_cpu_experimental_xnn_fusion_type``, per function, see ``SiglipBackbone.compiler_options``).
@@ -77,7 +79,8 @@ def bench_demo(frames_n: int) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=96, help="frames per timed run (default 96)")
-    ap.add_argument("--batch", type=int, default=16, help="frames per forward call, both sides (default 16)")
+    ap.add_argument("--batch", type=int, default=8, help="frames per JAX forward call (default 8)")
+    ap.add_argument("--torch-batch", type=int, default=16, help="frames per PyTorch forward call (default 16)")
     ap.add_argument("--layers", type=int, default=12, help="encoder depth (12 = real B/16)")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads (default: all cores)")
     ap.add_argument("--xnn", action="store_true", help="JAX with XNNPACK dot kernels")
@@ -110,19 +113,23 @@ def main(argv=None) -> int:
     frames = np.random.default_rng(0).integers(0, 256, (args.frames, 224, 224, 3), dtype=np.uint8)
 
     def torch_encode(x_u8):
+        outs = []
         with torch.inference_mode():
-            x = torch.from_numpy(x_u8).permute(0, 3, 1, 2).float()
-            return hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.numpy()
+            for s in range(0, len(x_u8), args.torch_batch):
+                x = torch.from_numpy(x_u8[s : s + args.torch_batch]).permute(0, 3, 1, 2).float()
+                outs.append(hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.numpy())
+        return np.concatenate(outs)
 
+    chunk_n = max(args.batch, args.torch_batch)
     t = time.perf_counter()
-    bb.encode(frames[: args.batch])
+    bb.encode(frames[:chunk_n])
     compile_s = time.perf_counter() - t
-    torch_encode(frames[: args.batch])
+    torch_encode(frames[:chunk_n])
 
     t_jax = t_torch = 0.0
     feats_jax, feats_torch = [], []
-    for s in range(0, args.frames, args.batch):
-        chunk = frames[s : s + args.batch]
+    for s in range(0, args.frames, chunk_n):
+        chunk = frames[s : s + chunk_n]
         t = time.perf_counter()
         feats_jax.append(bb.encode(chunk))
         t_jax += time.perf_counter() - t
@@ -137,7 +144,7 @@ def main(argv=None) -> int:
     mm_jax, mm_torch = matmul_gflops()
     opts = " (XNNPACK dots)" if args.xnn else ""
     print(f"SigLIP2-B/16-224 FixRes, {cfg.num_hidden_layers} layers, {bb.num_params / 1e6:.1f}M params, "
-          f"{args.frames} frames in batches of {args.batch}, {os.cpu_count()} cores, {args.threads} torch threads; "
+          f"{args.frames} frames, batches jax {args.batch} / torch {args.torch_batch}, {os.cpu_count()} cores, {args.threads} torch threads; "
           f"jax {jax.__version__}{opts}, torch {torch.__version__}")
     print(f"  jax   : {jax_fps:7.2f} frames/s   (first batch incl. compile {compile_s:.1f} s)")
     print(f"  torch : {torch_fps:7.2f} frames/s")

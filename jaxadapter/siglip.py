@@ -825,7 +825,8 @@ class SiglipBackbone:
     """A frozen SigLIP (FixRes) or SigLIP2 (NaFlex) vision tower behind :mod:`jaxadapter.backbone`'s protocol.
 
     ``encode`` resizes uint8 RGB frames (see the module docstring), runs the jitted tower in batches of at
-    most ``batch_size`` frames (the last one padded to a power of two so only a few shapes compile) and
+    most ``batch_size`` frames (default 8: the fastest on XLA:CPU for B/16, whose activations then stay
+    closer to cache; the last batch is padded to a power of two so only a few shapes compile) and
     returns the pooled embedding per frame. ``input_size`` is ``(image_size, image_size)`` for FixRes; for
     NaFlex it is the size HF's rule picks for the 640x360 contractor frames (``(192, 336)``: 12x21 = 252
     patches at the default ``max_num_patches`` 256); frames of other sizes get their own rule size.
@@ -838,7 +839,7 @@ class SiglipBackbone:
     compiler_options: dict = {}
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int = 16):
+                 batch_size: int = 8):
         where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
             raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
