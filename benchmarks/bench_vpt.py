@@ -126,7 +126,9 @@ def main() -> None:
     print(f"frames {args.frames}, chunk {args.chunk}, best of {args.repeats}")
     print(f"jax     {fps_jax:7.1f} frames/s   (runs: {', '.join(f'{args.frames / x:.1f}' for x in jax_times)})")
     print(f"torch   {fps_torch:7.1f} frames/s   (runs: {', '.join(f'{args.frames / x:.1f}' for x in torch_times)})")
-    print(f"ratio   {fps_jax / fps_torch:7.2f} x   (latent rel. error jax vs torch {err:.1e})")
+    paired = sorted(tt / tj for tj, tt in zip(jax_times, torch_times))
+    print(f"ratio   {fps_jax / fps_torch:7.2f} x   best vs best (latent rel. error jax vs torch {err:.1e})")
+    print(f"paired  {float(np.median(paired)):7.2f} x   median of the per-repeat ratios ({', '.join(f'{r:.2f}' for r in paired)})")
     print(
         f"FLOPs/frame {total / 1e9:.2f} G (cnn {fl['cnn'] / 1e9:.2f}, dense {fl['dense'] / 1e9:.3f}, "
         f"transformer {fl['transformer'] / 1e9:.3f})"
