@@ -821,12 +821,18 @@ def _encoders(compiler_options: tuple) -> tuple:
     )
 
 
+def _default_batch(cfg: AnyConfig) -> int:
+    """Largest power of two <= 2048 / tokens per frame (1..64): enough rows for the matmuls, bounded memory."""
+    tokens = cfg.num_positions if isinstance(cfg, SiglipVisionConfig) else cfg.max_num_patches
+    return 1 << (max(1, min(64, 2048 // tokens)).bit_length() - 1)
+
+
 class SiglipBackbone:
     """A frozen SigLIP (FixRes) or SigLIP2 (NaFlex) vision tower behind :mod:`jaxadapter.backbone`'s protocol.
 
     ``encode`` resizes uint8 RGB frames (see the module docstring), runs the jitted tower in batches of at
-    most ``batch_size`` frames (default 8: the fastest on XLA:CPU for B/16, whose activations then stay
-    closer to cache; the last batch is padded to a power of two so only a few shapes compile) and
+    most ``batch_size`` frames (default: a power of two near 2048 tokens per batch, i.e. 8 frames for B/16-224,
+    the fastest on 2 CPU cores; the last batch is padded to a power of two so only a few shapes compile) and
     returns the pooled embedding per frame. ``input_size`` is ``(image_size, image_size)`` for FixRes; for
     NaFlex it is the size HF's rule picks for the 640x360 contractor frames (``(192, 336)``: 12x21 = 252
     patches at the default ``max_num_patches`` 256); frames of other sizes get their own rule size.
@@ -839,7 +845,7 @@ class SiglipBackbone:
     compiler_options: dict = {}
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int = 8):
+                 batch_size: int | None = None):
         where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
             raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
@@ -847,7 +853,7 @@ class SiglipBackbone:
         self.config = config
         self.source = source or {}
         self.path = path
-        self.batch_size = int(batch_size)
+        self.batch_size = int(batch_size) if batch_size else _default_batch(config)
         want = param_shapes(config)
         got = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
         for k, shape in want.items():
