@@ -19,8 +19,15 @@ from jaxadapter.convert import CheckpointError, flatten, save_converted
 from tests.conftest import rel_err
 from tests.reference import vpt_torch as R
 
-# One thread: the reference runs many tiny frame-by-frame calls, which threads only slow down on a busy machine.
-torch.set_num_threads(1)
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """The reference runs many tiny frame-by-frame calls, which threads only slow down on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 # A reduced policy with the released key structure: 32x32 frames, width 1, hidsize 64, maxlen 16.
 SMALL = dict(R.KWARGS_1X, img_shape=[32, 32, 3], impala_width=1, hidsize=64, attention_heads=4,
