@@ -454,7 +454,8 @@ def unprepare(prepared: Params) -> Params:
         lp = jax.tree_util.tree_map(lambda a: a[i], stacked)
         w, bias = lp["self_attn"]["qkv"]["weight"], lp["self_attn"]["qkv"]["bias"]
         d = w.shape[0]
-        attn = {f"{n}_proj": {"weight": w[:, j * d : (j + 1) * d], "bias": bias[j * d : (j + 1) * d]} for j, n in enumerate("qkv")}
+        attn = {f"{name}_proj": {"weight": w[:, j * d : (j + 1) * d], "bias": bias[j * d : (j + 1) * d]}
+                for j, name in enumerate("qkv")}
         attn["out_proj"] = lp["self_attn"]["out_proj"]
         layers.append(dict(lp, self_attn=attn))
     return dict(prepared, encoder={"layers": layers})
