@@ -78,7 +78,7 @@ class TransformerAdapterConfig:
     width: int = 128
     depth: int = 2
     heads: int = 4
-    mlp_ratio: int = 4
+    mlp_ratio: int = 2
     gate_scale: float = 10.0
     ln_eps: float = 1e-5
     n_button_classes: int = N_BUTTON_CLASSES

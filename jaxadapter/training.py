@@ -71,7 +71,7 @@ class TrainConfig:
     window: int = 16
     stride: int = 1
     batch: int = 64
-    lr: float = 1e-3
+    lr: float = 2e-3
     weight_decay: float = 0.05
     warmup: float = 0.05
     epochs: int = 4
@@ -83,7 +83,7 @@ class TrainConfig:
     width: int = 128
     depth: int = 2
     heads: int = 4
-    mlp_ratio: int = 4
+    mlp_ratio: int = 2
     hidden: int = 256
     film_depth: int = 2
     context: int = 128

@@ -131,8 +131,8 @@ def test_transformer_learns_to_use_vision_quickly():
 def test_param_count_and_budget(recwarn):
     cfg = A.make_config("transformer", 1024, 16)
     n = A.param_count(cfg)
-    d = 128
-    per_block = 2 * (4 * d * d + 4 * d) + 2 * 4 + 1 + 4 * 2 * d + (d * 4 * d + 4 * d + 4 * d * d + d)
+    d, m = 128, cfg.mlp_ratio
+    per_block = 2 * (4 * d * d + 4 * d) + 2 * 4 + 1 + 4 * 2 * d + (d * m * d + m * d + m * d * d + d)
     want = (
         2 * 1024 + 1024 * d + d + 16 * d + 42 * d + d + d + 16 * d + 2 * per_block + 2 * d
         + d * 8641 + 8641 + d * 121 + 121

@@ -113,8 +113,8 @@ def test_wrong_backbone_is_refused(trained, tmp_path):
 def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):
     """Frame-by-frame features of the agent equal the backbone's whole-episode encoding."""
     root, _ = trained
-    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(32, 32, 3), hidsize=16, attention_heads=2,
-                              attention_memory_size=8, timesteps=4)
+    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(4, 8), hidsize=16,
+                              attention_heads=2, attention_memory_size=8, timesteps=4, n_recurrence_layers=1)
     save_converted(tmp_path / "vpt", "vpt", cfg.to_json(), vpt.init(jax.random.PRNGKey(0), cfg))
     bb = load_backbone(tmp_path / "vpt")
     # the trained 16-d adapter, declared to come from this VPT (the adapter's weights do not matter here)
@@ -123,7 +123,7 @@ def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):
     rj["backbone"].update(kind="vpt", identity=bb.identity, path=str(tmp_path / "vpt"))
     (tmp_path / "run" / "run.json").write_text(json.dumps(rj))
     agent = Agent(tmp_path / "vpt", tmp_path / "run")
-    frames = _frames(7, seed=2, size=(32, 32))
+    frames = _frames(7, seed=2, size=(16, 16))
     feats = [agent.features(f) for f in frames]
     whole = bb.encode(frames)
     assert rel_err(np.stack(feats), whole) <= 1e-5

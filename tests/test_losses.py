@@ -1,5 +1,6 @@
 """jaxadapter.losses against direct numpy computations and PyTorch."""
 
+import jax
 import numpy as np
 import pytest
 import torch
@@ -138,12 +139,13 @@ def test_weights_and_accumulation():
     bl = rng.normal(size=(n, actions.N_BUTTON_CLASSES)).astype(np.float32)
     cl = rng.normal(size=(n, actions.N_CAMERA_CLASSES)).astype(np.float32)
     bc, cc = _random_targets(rng, n)
-    whole = losses.metrics_from_sums(losses.metric_sums(bl, cl, bc, cc))
+    sums = jax.jit(losses.metric_sums)
+    whole = losses.metrics_from_sums(sums(bl, cl, bc, cc, np.ones(n)))
     # two batches, the second padded with garbage rows of weight 0
-    s1 = losses.metric_sums(bl[:25], cl[:25], bc[:25], cc[:25])
+    s1 = sums(bl[:25], cl[:25], bc[:25], cc[:25], np.ones(25))
     pad = 10
     w = np.concatenate([np.ones(15), np.zeros(pad)])
-    s2 = losses.metric_sums(
+    s2 = sums(
         np.concatenate([bl[25:], bl[:pad] * 7]), np.concatenate([cl[25:], cl[:pad] * 7]),
         np.concatenate([bc[25:], bc[:pad]]), np.concatenate([cc[25:], cc[:pad]]), w,
     )
