@@ -414,12 +414,15 @@ def _read_metrics(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     out = []
-    for i, line in enumerate(path.read_text().splitlines()):
+    lines = path.read_text().splitlines()
+    for i, line in enumerate(lines):
         if not line.strip():
             continue
         try:
             out.append(json.loads(line))
         except json.JSONDecodeError:
+            if i == len(lines) - 1:  # a line torn by an interruption: it followed the last checkpoint anyway
+                break
             raise TrainError(f"{path}: line {i + 1} is not JSON; cannot resume this run's metrics") from None
     return out
 
@@ -446,14 +449,29 @@ def _json_float(v):
 
 def _backbone_info(cache) -> dict:
     manifest = getattr(cache, "manifest", None) or {}
+    path = manifest.get("backbone_path") or None
+    n = manifest.get("num_params")
+    if n is None and path:
+        n = _count_saved_params(Path(path) / "params.safetensors")
     return {
         "kind": getattr(cache, "kind", manifest.get("kind")),
         "identity": getattr(cache, "identity", manifest.get("identity")),
-        "path": manifest.get("backbone_path"),
+        "path": path,
         "feature_dim": int(cache.feature_dim),
-        "num_params": manifest.get("num_params"),
+        "num_params": n,
         "cache_dir": str(getattr(cache, "dir", "") or ""),
     }
+
+
+def _count_saved_params(path: Path) -> int | None:
+    """Scalars in a safetensors file, from its header only (None if it cannot be read)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="numpy") as f:
+            return int(sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys()))
+    except Exception:  # informational only: the budget warning then says the size is unknown
+        return None
 
 
 def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> dict:

@@ -133,6 +133,8 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
         training.train(cache, tmp_path / "cut", CFG, log=stop_after_epoch_1)
     _, meta = _tensors(tmp_path / "cut" / "checkpoint.safetensors")
     assert meta["epoch"] == "1"
+    with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:
+        f.write('{"kind": "train", "epoch": 2, "st')  # a line torn by the interruption
     resumed = training.train(cache, tmp_path / "cut", CFG, resume=True, log=lambda m: None)
     a, _ = _tensors(tmp_path / "full" / "checkpoint.safetensors")
     b, _ = _tensors(tmp_path / "cut" / "checkpoint.safetensors")
