@@ -90,9 +90,10 @@ def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        culprit = next((ln for ln in lines if "GLOBAL" in ln), lines[0] if lines else "")
         raise CheckpointError(
-            f"{path}: refusing to load: the file asks to run code or holds non-tensor objects "
-            f"(torch.load with weights_only=True said: {str(e).splitlines()[0]})"
+            f"{path}: refusing to load: the file asks to run code or holds non-tensor objects ({culprit})"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: corrupt or not a PyTorch checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
@@ -295,7 +296,8 @@ def save_converted(out_dir: str | os.PathLike, kind: str, config: dict, params, 
     from safetensors.numpy import save
 
     out_dir = Path(out_dir)
-    flat = {k: np.ascontiguousarray(np.asarray(v, dtype=np.float32)) for k, v in flatten(params).items()}
+    # np.require keeps 0-d arrays 0-d (np.ascontiguousarray would make them 1-d)
+    flat = {k: np.require(np.asarray(v, dtype=np.float32), requirements="C") for k, v in flatten(params).items()}
     atomic_write_bytes(out_dir / "params.safetensors", save(flat, metadata={"kind": kind}))
     atomic_write_json(out_dir / "config.json", {"kind": kind, "config": config, "source": source or {}})
     return out_dir

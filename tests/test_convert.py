@@ -63,7 +63,7 @@ def test_torch_state_dict_read_and_refusals(tmp_path):
 
     evil = tmp_path / "evil.weights"
     torch.save({"a.weight": torch.randn(2), "payload": RunsCode()}, evil)
-    with pytest.raises(CheckpointError, match="evil.weights: refusing to load"):
+    with pytest.raises(CheckpointError, match=r"evil.weights: refusing to load.*GLOBAL posix.system"):
         read_torch_state_dict(evil)
     assert not os.path.exists("/tmp/jaxadapter-pwned")
 
