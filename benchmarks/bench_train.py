@@ -7,7 +7,9 @@ For each adapter (transformer, FiLM) at the training defaults (``TrainConfig()``
 * ``jax``            : :func:`jaxadapter.training.make_train_step` (forward, hierarchical CE, gradients,
   clip + AdamW, buffers donated), samples/s after compilation;
 * ``torch eager``    : ``tests/reference/adapters_torch.py`` with the same weights, the same loss,
-  ``clip_grad_norm_`` + ``torch.optim.AdamW``;
+  ``clip_grad_norm_`` + ``torch.optim.AdamW``; for the transformer also ``torch eager qo``, the peer with
+  the JAX adapter's shortcut (its last block updates only the query token: same outputs, less work), so
+  that one ratio compares the frameworks on equal work;
 * ``torch.compile``  : the same module through ``torch.compile`` (reported as unavailable if it fails);
 * ``MFU``            : the JAX step's FLOPs (XLA's cost analysis of the compiled step) per second over a
   measured fp32 matmul peak (a jitted 2048 x 2048 matmul, best of several);
@@ -77,13 +79,13 @@ def bench_jax(cfg, acfg, batches, steps):
     return {"step_s": _best(times), "compile_s": compile_s, "flops": flops, "loss": float(loss)}, params
 
 
-def bench_torch(cfg, acfg, params, batches, steps, compile_mode: bool):
+def bench_torch(cfg, acfg, params, batches, steps, compile_mode: bool, query_only_last: bool = False):
     import torch
 
     from jaxadapter import actions, adapters
     from tests.reference.adapters_torch import build, load_jax_params, loss_torch
 
-    model = load_jax_params(build(acfg), adapters.numpy_params(params)).train()
+    model = load_jax_params(build(acfg, query_only_last), adapters.numpy_params(params)).train()
     decay = [p for p in model.parameters() if p.ndim >= 2]
     no_decay = [p for p in model.parameters() if p.ndim < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
@@ -203,6 +205,12 @@ def main(argv=None) -> int:
         print(f"  torch eager   : {te['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / te['step_s']:8.0f} samples/s   "
               f"-> jax is {te['step_s'] / j['step_s']:.2f}x")
         r["jax_over_torch_eager"] = te["step_s"] / j["step_s"]
+        if kind == "transformer":  # the same shortcut as the JAX adapter: the last block updates the query only
+            tq = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=False, query_only_last=True)
+            r["torch_eager_query_only"] = {**tq, "samples_per_s": cfg.batch / tq["step_s"]}
+            r["jax_over_torch_eager_query_only"] = tq["step_s"] / j["step_s"]
+            print(f"  torch eager qo: {tq['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / tq['step_s']:8.0f} samples/s   "
+                  f"-> jax is {tq['step_s'] / j['step_s']:.2f}x  (last block: query only, as in JAX)")
         if not args.no_compile:
             try:
                 tc = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=True)

@@ -43,11 +43,12 @@ def test_forward_matches_pytorch(kind, seed):
     feats, prev = _inputs(seed)
     bl, cl = jax.jit(lambda p, f, a: A.apply(p, cfg, f, a))(params, feats, prev)
     assert bl.shape == (5, 8641) and cl.shape == (5, 121)
-    model = load_jax_params(build(cfg), A.numpy_params(params)).eval()
-    with torch.no_grad():
-        tb, tc = model(torch.from_numpy(feats), torch.from_numpy(prev))
-    assert rel_err(bl, tb.numpy()) <= 1e-5
-    assert rel_err(cl, tc.numpy()) <= 1e-5
+    for query_only_last in (False, True):
+        model = load_jax_params(build(cfg, query_only_last), A.numpy_params(params)).eval()
+        with torch.no_grad():
+            tb, tc = model(torch.from_numpy(feats), torch.from_numpy(prev))
+        assert rel_err(bl, tb.numpy()) <= 1e-5
+        assert rel_err(cl, tc.numpy()) <= 1e-5
     assert np.std(np.asarray(bl)) > 0.1  # not a degenerate comparison
 
 

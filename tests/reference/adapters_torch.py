@@ -50,19 +50,24 @@ class Block(nn.Module):
         self.fc1 = nn.Linear(d, mlp_ratio * d)
         self.fc2 = nn.Linear(mlp_ratio * d, d)
 
-    def forward(self, a, v, mask, dist):
+    def forward(self, a, v, mask, dist, query_only: bool = False):
         h = self.self_norm(a)
-        a = a + self.self_attn(h, h, mask, -self.self_recency[:, None, None] * dist)
+        if query_only:  # only the last token is updated (the others still serve as keys and values)
+            a, mask, dist = a[:, -1:], mask[-1:], dist[-1:]
+        a = a + self.self_attn(h[:, -a.shape[1]:], h, mask, -self.self_recency[:, None, None] * dist)
         cross = self.cross_attn(self.cross_norm(a), self.cross_kv_norm(v), mask, -self.cross_recency[:, None, None] * dist)
         a = a + torch.tanh(self.gate_scale * self.gate) * cross
         return a + self.fc2(F.gelu(self.fc1(self.mlp_norm(a))))
 
 
 class TransformerAdapterTorch(nn.Module):
-    def __init__(self, cfg):
+    def __init__(self, cfg, query_only_last: bool = False):
         super().__init__()
         d, t = cfg.width, cfg.window
         self.cfg = cfg
+        # False: every token through every block (the plain port); True: the last block updates only the
+        # query, as jaxadapter.adapters.transformer_apply does (same outputs, less work).
+        self.query_only_last = query_only_last
         self.in_norm = nn.LayerNorm(cfg.feature_dim, eps=cfg.ln_eps)
         self.in_proj = nn.Linear(cfg.feature_dim, d)
         self.pos_visual = nn.Parameter(torch.zeros(t, d))
@@ -81,8 +86,9 @@ class TransformerAdapterTorch(nn.Module):
         b = feats.shape[0]
         v = self.in_proj(self.in_norm(feats)) + self.pos_visual
         a = torch.cat([self.action_embed(prev), self.query.expand(b, 1, -1)], dim=1) + self.pos_action
-        for blk in self.blocks:
-            a = blk(a, v, self.mask, self.dist)
+        for i, blk in enumerate(self.blocks):
+            last = self.query_only_last and i == len(self.blocks) - 1
+            a = blk(a, v, self.mask, self.dist, query_only=last)
         return self.final_norm(a)
 
     def forward(self, feats, prev):
@@ -117,8 +123,8 @@ class FilmAdapterTorch(nn.Module):
         return self.head_buttons(h), self.head_camera(h)
 
 
-def build(cfg) -> nn.Module:
-    return TransformerAdapterTorch(cfg) if cfg.kind == "transformer" else FilmAdapterTorch(cfg)
+def build(cfg, query_only_last: bool = False) -> nn.Module:
+    return TransformerAdapterTorch(cfg, query_only_last) if cfg.kind == "transformer" else FilmAdapterTorch(cfg)
 
 
 def _lin(mod: nn.Linear, p):
