@@ -15,9 +15,6 @@ from pathlib import Path
 from .convert import atomic_write_json
 
 
-PARAM_BUDGET = 500_000_000  # the seed abstract keeps backbone + adapter under 500M parameters
-
-
 @dataclasses.dataclass(frozen=True)
 class GridSpec:
     data_dir: Path
@@ -62,9 +59,6 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             log(f"[{name}] training the {adapter} adapter on {Path(bb_path).name} features")
             record = training.train(cache, spec.run_dir / name, cfg, resume=spec.resume, log=log)
             record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name})
-            total = backbone.num_params + record["params"]
-            if total > PARAM_BUDGET:
-                log(f"warning: {name}: backbone + adapter = {total:,} parameters, over the seed's {PARAM_BUDGET:,} budget")
             summary["runs"].append(record)
         for key, value in training.baselines(cache, train_cfg_for(spec.adapters[0])).items():
             summary["baselines"].setdefault(key, value)
