@@ -41,6 +41,11 @@ def parse_args(argv):
     p.add_argument("--seed", type=int)
     p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
+    r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
+    r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
+    r.add_argument("--join-segments", action="store_true", help="join a session's 5-minute segments into one episode")
+    r.add_argument("--frame-slack", type=int, default=0, help="accept up to K more frames than lines or fewer")
     return p.parse_args(argv)
 
 
@@ -108,12 +113,16 @@ def main(argv=None) -> int:
             name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
         if not data.is_dir():
             raise SystemExit(f"error: {data}: no such data folder")
-        episodes, problems = contractor.find_episodes(data)
+        options = contractor.ReaderOptions(
+            drop_null=not args.keep_null, truncate_camera=not args.float_camera,
+            join_segments=args.join_segments, frame_slack=args.frame_slack,
+        )
+        episodes, problems = contractor.find_episodes(data, options)
         for p in problems:
             print(f"warning: {p}", file=sys.stderr)
         if not episodes:
             raise SystemExit(f"error: {data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
-        spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume)
+        spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options)
         summary = experiment.run_grid(spec, train_config_factory(args))
     except (CheckpointError, features.CacheError, training.TrainError, contractor.EpisodeError) as e:
         print(f"error: {e}", file=sys.stderr)

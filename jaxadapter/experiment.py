@@ -24,6 +24,7 @@ class GridSpec:
     cache_dir: Path | None = None  # one backbone's cache; None: features.default_cache_dir per backbone
     dtype: str = "float16"
     resume: bool = False
+    options: object = None  # contractor.ReaderOptions; None: VPT's defaults
 
 
 def backbone_label(cache) -> str:
@@ -44,10 +45,12 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     names_seen: dict[str, int] = {}
     for bb_path in spec.backbones:
         backbone = load_backbone(bb_path)
-        cache_dir = spec.cache_dir or features.default_cache_dir(spec.data_dir, backbone, dtype=spec.dtype)
+        cache_dir = spec.cache_dir or features.default_cache_dir(
+            spec.data_dir, backbone, options=spec.options, dtype=spec.dtype
+        )
         log(f"[{Path(bb_path).name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
             f"features {backbone.feature_dim}-d; cache {cache_dir}")
-        features.extract(backbone, spec.data_dir, cache_dir, dtype=spec.dtype, log=log)
+        features.extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
         cache = features.open_cache(cache_dir)
         label = backbone_label(cache)
         for adapter in spec.adapters:
