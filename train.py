@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     print()
     for run in summary["runs"]:
         print(f"curves: {spec.run_dir / run['name'] / 'curves.png'}")
+    print(f"comparison: {spec.run_dir / 'compare.png'}")
     print(f"summary: {spec.run_dir / 'summary.json'}  ({time.perf_counter() - start:.0f} s)")
     return 0
 

@@ -37,7 +37,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
 
     ``train_cfg_for(adapter) -> training.TrainConfig``. Runs land in ``run_dir/<backbone>-<adapter>/``.
     """
-    from . import features, training
+    from . import features, plots, training
     from .backbone import load_backbone
 
     summary = {"runs": [], "baselines": {}}
@@ -66,6 +66,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         for key, value in training.baselines(cache, train_cfg_for(spec.adapters[0])).items():
             summary["baselines"].setdefault(key, value)
         atomic_write_json(spec.run_dir / "summary.json", summary)
+        plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
     return summary
 
 

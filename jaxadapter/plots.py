@@ -203,3 +203,28 @@ def training_curves(path, epochs: list[dict], train_points: list[tuple[float, fl
         ce.series.append(Series("class prior (val)", [0, last], [prior.get("val_ce")] * 2, "gray", dashed=True, markers=False))
         mae.series.append(Series("class prior (val)", [0, last], [prior.get("val_mae")] * 2, "gray", dashed=True, markers=False))
     return line_panels(path, [ce, mae], title=title)
+
+
+def comparison(path, summary: dict, title: str = "") -> Path:
+    """Val CE and val MAE against epoch for every run of a grid (``summary.json``), baselines dashed.
+
+    Backbones get a colour each; the transformer adapter is drawn solid, FiLM dashed.
+    """
+    palette = ["blue", "orange", "green", "red", "purple"]
+    colors: dict[str, str] = {}
+    ce = Panel("validation cross-entropy", "epoch", "CE (nats)")
+    mae = Panel("validation MAE (binary action vectors)", "epoch", "MAE")
+    last = 1
+    for run in summary["runs"]:
+        color = colors.setdefault(run["backbone"], palette[len(colors) % len(palette)])
+        ep = [e["epoch"] for e in run["epochs"]]
+        last = max([last] + ep)
+        dashed = run["adapter"] != "transformer"
+        label = run.get("name", f"{run['backbone']}-{run['adapter']}")
+        ce.series.append(Series(label, ep, [e["val_ce"] for e in run["epochs"]], color, dashed=dashed))
+        mae.series.append(Series(label, ep, [e["val_mae"] for e in run["epochs"]], color, dashed=dashed))
+    prior = summary.get("baselines", {}).get("prior")
+    if prior:
+        ce.series.append(Series("class prior", [1, last], [prior["val_ce"]] * 2, "gray", dashed=True, markers=False))
+        mae.series.append(Series("class prior", [1, last], [prior["val_mae"]] * 2, "gray", dashed=True, markers=False))
+    return line_panels(path, [ce, mae], title=title)

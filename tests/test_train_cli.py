@@ -42,6 +42,7 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, monkeypatch, caps
         for e in r["epochs"]:
             assert set(e) >= {"epoch", "train_loss", "val_ce", "val_mae", "val_acc_buttons", "val_acc_camera"}
         assert (root / "runs" / "grid" / r["name"] / "curves.png").stat().st_size > 1000
+    assert (root / "runs" / "grid" / "compare.png").stat().st_size > 1000
     prior = summary["baselines"]["prior"]
     assert set(summary["baselines"]) >= {"prior", "vpt_zero_shot"}
     for backbone in ("vpt", "siglip2"):
