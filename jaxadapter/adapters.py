@@ -346,7 +346,17 @@ def _check_inputs(cfg, feats_btd, prev_bsa):
 
 
 def _visual_tokens(p: dict, cfg, feats_btd):
-    return _dense(p["proj"], nn.layer_norm(p["norm"], feats_btd.astype(jnp.float32), cfg.ln_eps))
+    """``LN(feats) @ proj``: ``[B, T, D] -> [B, T, width]``, with the LN's affine part folded into the dense.
+
+    ``(xhat * g + b) @ W + c = xhat @ (g[:, None] * W) + (b @ W + c)`` (the same function up to fp32
+    rounding). The normalised ``xhat`` then depends on no parameter, so the backward pass needs neither
+    the ``[B*T, D]`` input gradient (a third of the projection's FLOPs) nor the LN's elementwise backward
+    over every feature: the two cost ~40% of the transformer step on XLA:CPU at D = 1024.
+    """
+    xhat_btd = nn.layer_norm(None, feats_btd.astype(jnp.float32), cfg.ln_eps)
+    w_dk = p["norm"]["weight"][:, None] * p["proj"]["weight"]
+    bias_k = p["norm"]["bias"] @ p["proj"]["weight"] + p["proj"]["bias"]
+    return _dense({"weight": w_dk, "bias": bias_k}, xhat_btd)
 
 
 def _transformer_forward(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa, query_only: bool):

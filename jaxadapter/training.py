@@ -166,7 +166,8 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
 class Prefetcher:
     """Gathers batches of windows in a background thread into a bounded queue.
 
-    ``Prefetcher(windows, index_batches, depth)`` iterates over ``(batch_dict, n_valid)``; batches of
+    ``Prefetcher(windows, index_batches, depth)`` iterates over ``(batch_dict, n_valid)``, the batch already
+    on the default device (``jax.device_put``); batches of
     ``index_batches`` shorter than the longest are padded by repeating their first window
     (``n_valid`` says how many rows are real). Errors in the thread are raised in the consumer.
     """
@@ -196,7 +197,8 @@ class Prefetcher:
                 n = idx.size
                 if self.pad_to is not None and n < self.pad_to:
                     idx = np.concatenate([idx, np.full(self.pad_to - n, idx[0])])
-                if not self._put((sampling.gather(self.windows, idx), n)):
+                # Transferred here, so that the consumer's step does not wait on the copy.
+                if not self._put((jax.device_put(sampling.gather(self.windows, idx)), n)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
@@ -242,6 +244,19 @@ def make_optimizer(cfg: TrainConfig, total_steps: int) -> optax.GradientTransfor
     )
 
 
+def _cpu_compiler_options() -> dict | None:
+    """XLA:CPU options for the train step (None on other backends).
+
+    By default XLA:CPU hands dots *fused with their neighbours* (bias adds, the log-softmax's max, the
+    LayerNorms) to YNNPACK; for these small matrices the fused kernels are slower than a plain YNNPACK
+    dot followed by XLA's own elementwise fusion: the transformer step takes ~20% less time, the FiLM
+    step ~15%, with bit-identical results (measured with ``benchmarks/bench_train.py``).
+    """
+    if jax.default_backend() != "cpu":
+        return None
+    return {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+
 def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformation):
     """``step(params, opt_state, batch) -> (params, opt_state, loss)``, jitted, params/opt_state donated."""
 
@@ -249,7 +264,7 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.training_loss(bl, cl, batch["button"], batch["camera"])
 
-    @partial(jax.jit, donate_argnums=(0, 1))
+    @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options())
     def step(params, opt_state, batch):
         loss, grads = jax.value_and_grad(loss_fn)(params, batch)
         updates, opt_state = tx.update(grads, opt_state, params)
