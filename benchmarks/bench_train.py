@@ -17,7 +17,7 @@ For each adapter (transformer, FiLM) at the training defaults (``TrainConfig()``
   float16 cache on disk, against the windows/s the step consumes (it must keep the step fed).
 
 One run, numbers printed with the ratios (JAX / torch eager must be >= 2). Other processes on the machine
-change absolute numbers; the ratios are measured back to back.
+change absolute numbers; the contenders take turns (:func:`interleaved`), so the ratios see the same load.
 
     python benchmarks/bench_train.py [--feature-dim 1024] [--steps 30] [--adapters transformer film] [--json OUT]
 """
@@ -50,13 +50,15 @@ def _best(times):
     return float(np.median(times))
 
 
-def bench_jax(cfg, acfg, batches, steps):
+def bench_jax(cfg, acfg, batches):
+    """Compiles and warms up the JAX step; returns ``(info, params, run)``, ``run(i)`` one timed step."""
     import jax
 
     from jaxadapter import adapters, training
 
     tx = training.make_optimizer(cfg, 1000)
     step = training.make_train_step(acfg, tx)
+    batches = [jax.device_put(b) for b in batches]  # as the training loop's Prefetcher hands them over
     params = adapters.init(jax.random.PRNGKey(0), acfg)
     params = jax.tree_util.tree_map(lambda x: x + 0.01, params)  # non-zero gates and generators
     opt = tx.init(params)
@@ -70,16 +72,21 @@ def bench_jax(cfg, acfg, batches, steps):
     for b in batches[:3]:  # warm up
         params, opt, loss = step(params, opt, b)
     jax.block_until_ready(loss)
-    times = []
-    for i in range(steps):
+    start = adapters.numpy_params(params)  # the peers start from these weights (params is donated below)
+    state = {"params": params, "opt": opt, "loss": loss}
+
+    def run(i):
         t = time.perf_counter()
-        params, opt, loss = step(params, opt, batches[i % len(batches)])
-        jax.block_until_ready(loss)
-        times.append(time.perf_counter() - t)
-    return {"step_s": _best(times), "compile_s": compile_s, "flops": flops, "loss": float(loss)}, params
+        state["params"], state["opt"], state["loss"] = step(state["params"], state["opt"], batches[i % len(batches)])
+        jax.block_until_ready(state["loss"])
+        return time.perf_counter() - t
+
+    info = {"compile_s": compile_s, "flops": flops, "loss": lambda: float(state["loss"])}
+    return info, start, run
 
 
-def bench_torch(cfg, acfg, params, batches, steps, compile_mode: bool, query_only_last: bool = False):
+def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last: bool = False):
+    """Builds and warms up the PyTorch peer; returns ``(info, run)``, ``run(i)`` one timed step."""
     import torch
 
     from jaxadapter import actions, adapters
@@ -112,12 +119,28 @@ def bench_torch(cfg, acfg, params, batches, steps, compile_mode: bool, query_onl
     first_s = time.perf_counter() - t0
     for b in tb[:3]:
         step(b)
-    times = []
-    for i in range(steps):
+    state = {}
+
+    def run(i):
         t = time.perf_counter()
-        loss = step(tb[i % len(tb)])
-        times.append(time.perf_counter() - t)
-    return {"step_s": _best(times), "first_step_s": first_s, "loss": float(loss.detach())}
+        state["loss"] = step(tb[i % len(tb)])
+        return time.perf_counter() - t
+
+    return {"first_step_s": first_s, "loss": lambda: float(state["loss"].detach())}, run
+
+
+def interleaved(runs: dict, steps: int, rounds: int = 5) -> dict:
+    """Median seconds per step of each ``run`` in ``runs``, timed in ``rounds`` alternating turns.
+
+    Other processes on the machine come and go; taking turns spreads their load over every contender
+    instead of charging it to whichever was being timed at the moment.
+    """
+    times = {k: [] for k in runs}
+    per_round = max(1, steps // rounds)
+    for _ in range(rounds):
+        for k, run in runs.items():
+            times[k].extend(run(i) for i in range(per_round))
+    return {k: _best(v) for k, v in times.items()}
 
 
 def matmul_peak(n: int = 2048, reps: int = 8) -> float:
@@ -193,35 +216,37 @@ def main(argv=None) -> int:
         batches = [_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
         n_params = adapters.param_count(acfg)
         print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.batch}, T={cfg.window}, D={args.feature_dim}")
-        j, params = bench_jax(cfg, acfg, batches, args.steps)
-        r = {"params": n_params, "jax": j}
-        sps = cfg.batch / j["step_s"]
-        mfu = j["flops"] / j["step_s"] / 1e9 / peak
-        print(f"  jax           : {j['step_s'] * 1e3:7.1f} ms/step  {sps:8.0f} samples/s  (compile {j['compile_s']:.1f} s; "
-              f"{j['flops'] / 1e9:.2f} GFLOP/step = {j['flops'] / j['step_s'] / 1e9:.1f} GFLOP/s, MFU {100 * mfu:.0f}% of the matmul peak)")
-        r["jax"].update(samples_per_s=sps, mfu=mfu)
-        te = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=False)
-        r["torch_eager"] = {**te, "samples_per_s": cfg.batch / te["step_s"]}
-        print(f"  torch eager   : {te['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / te['step_s']:8.0f} samples/s   "
-              f"-> jax is {te['step_s'] / j['step_s']:.2f}x")
-        r["jax_over_torch_eager"] = te["step_s"] / j["step_s"]
+        j, params, run_jax = bench_jax(cfg, acfg, batches)
+        peers = {"torch_eager": (False, False, "torch eager   ", "")}
         if kind == "transformer":  # the same shortcut as the JAX adapter: the last block updates the query only
-            tq = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=False, query_only_last=True)
-            r["torch_eager_query_only"] = {**tq, "samples_per_s": cfg.batch / tq["step_s"]}
-            r["jax_over_torch_eager_query_only"] = tq["step_s"] / j["step_s"]
-            print(f"  torch eager qo: {tq['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / tq['step_s']:8.0f} samples/s   "
-                  f"-> jax is {tq['step_s'] / j['step_s']:.2f}x  (last block: query only, as in JAX)")
+            peers["torch_eager_query_only"] = (False, True, "torch eager qo", "  (last block: query only, as in JAX)")
         if not args.no_compile:
+            peers["torch_compile"] = (True, False, "torch.compile ", "")
+        r = {"params": n_params}
+        runs, infos = {"jax": run_jax}, {"jax": j}
+        for name, (compiled, query_only, _, _) in peers.items():
             try:
-                tc = bench_torch(cfg, acfg, params, batches, args.steps, compile_mode=True)
-                r["torch_compile"] = {**tc, "samples_per_s": cfg.batch / tc["step_s"]}
-                r["jax_over_torch_compile"] = tc["step_s"] / j["step_s"]
-                print(f"  torch.compile : {tc['step_s'] * 1e3:7.1f} ms/step  {cfg.batch / tc['step_s']:8.0f} samples/s   "
-                      f"-> jax is {tc['step_s'] / j['step_s']:.2f}x  (first step {tc['first_step_s']:.1f} s)")
+                infos[name], runs[name] = bench_torch(cfg, acfg, params, batches, compiled, query_only)
             except Exception as e:  # torch.compile needs a C++ toolchain; report, do not fail
                 msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
-                r["torch_compile"] = {"error": f"{type(e).__name__}: {msg}"}
-                print(f"  torch.compile : unavailable ({type(e).__name__}: {msg})")
+                r[name] = {"error": f"{type(e).__name__}: {msg}"}
+        step_s = interleaved(runs, args.steps)
+        js = step_s["jax"]
+        sps = cfg.batch / js
+        mfu = j["flops"] / js / 1e9 / peak
+        r["jax"] = {"step_s": js, "compile_s": j["compile_s"], "flops": j["flops"], "loss": j["loss"](),
+                    "samples_per_s": sps, "mfu": mfu}
+        print(f"  jax           : {js * 1e3:7.1f} ms/step  {sps:8.0f} samples/s  (compile {j['compile_s']:.1f} s; "
+              f"{j['flops'] / 1e9:.2f} GFLOP/step = {j['flops'] / js / 1e9:.1f} GFLOP/s, MFU {100 * mfu:.0f}% of the matmul peak)")
+        for name, (_, _, label, note) in peers.items():
+            if name not in step_s:
+                print(f"  {label}: unavailable ({r[name]['error']})")
+                continue
+            ts, info = step_s[name], infos[name]
+            r[name] = {"step_s": ts, "first_step_s": info["first_step_s"], "loss": info["loss"](), "samples_per_s": cfg.batch / ts}
+            r["jax_over_" + name] = ts / js
+            first = f"  (first step {info['first_step_s']:.1f} s)" if name == "torch_compile" else ""
+            print(f"  {label}: {ts * 1e3:7.1f} ms/step  {cfg.batch / ts:8.0f} samples/s   -> jax is {ts / js:.2f}x{note}{first}")
         results["adapters"][kind] = r
     cfg = training.TrainConfig()
     lw = bench_loader(cfg, args.feature_dim)
