@@ -93,14 +93,7 @@ def camera_on(button_class) -> jax.Array:
 
 
 def _pick(logp_nc, target_n):
-    """``logp_nc[n, target_n[n]]`` as a masked sum (exact: the other terms are 0).
-
-    ``take_along_axis`` would give the same values, but its gradient is a scatter into a fresh
-    ``[N, 8641]`` zero buffer, which costs XLA:CPU more than the fused compare-and-select of this one.
-    """
-    classes_c = jnp.arange(logp_nc.shape[-1], dtype=jnp.int32)
-    hit_nc = classes_c == jnp.asarray(target_n).astype(jnp.int32)[:, None]
-    return jnp.sum(jnp.where(hit_nc, logp_nc, 0.0), axis=-1)
+    return jnp.take_along_axis(logp_nc, jnp.asarray(target_n)[:, None].astype(jnp.int32), axis=1)[:, 0]
 
 
 def metric_sums(button_logits, camera_logits, button_class, camera_class, weight=None) -> dict:
