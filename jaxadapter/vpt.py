@@ -28,7 +28,8 @@ Speed on XLA:CPU (measured, see ``benchmarks/bench_vpt.py``): the CNN runs 4 fra
 chunk (activations stay in cache), the 3/2/1 max-pool is two fused element-wise passes over strided views
 instead of ``reduce_window``, and a 3x3 conv on very few input channels (the RGB input) folds pixel pairs into
 channels (a block-Toeplitz weight), which XLA runs several times faster. All are exact rewrites of the same
-arithmetic.
+arithmetic. The chunk function is compiled with the convolutions left to XLA's multi-threaded Eigen kernel
+rather than YNNPACK's single-threaded one (see ``_cpu_compiler_options``).
 
 Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with ``.`` -> ``/``
 (``net/img_process/cnn/stacks/0/firstconv/layer/weight``); layouts follow :mod:`jaxadapter.nn` (dense
@@ -666,7 +667,20 @@ def forward_chunk(params: dict, cfg: VPTConfig, frames_bthwc, first_bt, state, n
     return transformer(params, cfg, x_nd.reshape(b, t, -1), first_bt, state, n_valid)
 
 
-_forward_chunk_jit = jax.jit(forward_chunk, static_argnums=(1,))
+def _cpu_compiler_options() -> dict | None:
+    """XLA:CPU options for the chunk function (None on other backends).
+
+    By default XLA:CPU hands each convolution on its own to YNNPACK, which runs it on one thread; XLA's
+    Eigen convolution uses every core (the 64-channel 3x3 convs: ~2x on 2 cores). Reductions (the GroupNorm
+    statistics) and dots stay with YNNPACK: XLA's own reduction is less accurate (3.6e-4 vs the torch
+    reference instead of 1e-5 over the CNN).
+    """
+    if jax.default_backend() != "cpu":
+        return None
+    return {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"}
+
+
+_forward_chunk_jit = jax.jit(forward_chunk, static_argnums=(1,), compiler_options=_cpu_compiler_options())
 
 
 def _bucket(t: int, cap: int) -> int:
