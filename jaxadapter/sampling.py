@@ -20,8 +20,8 @@ the (button, camera) pair instead. Validation is never resampled.
 no fault of its features. We correct for that instead of forbidding it: at evaluation (and in the agent)
 the logits get ``log f(c) - log q(c)`` added per class (:meth:`BalancedSampler.log_prior_ratio`), the
 Bayes correction from the sampled to the natural prior, exact for the head whose class the weights are
-computed from and a marginal approximation for the other head. ``TrainConfig``'s default power is 0.5
-(class-balanced draws as the seed used, tempered halfway between the natural distribution and full balance) with
+computed from and a marginal approximation for the other head. ``TrainConfig``'s default power is 0.25
+(class-balanced draws as the seed used, tempered: at 0.5 the transformer adapter already overfits the demo data by epoch 4) with
 this correction; power 0 trains on the natural distribution and needs no correction.
 """
 

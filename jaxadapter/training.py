@@ -77,7 +77,7 @@ class TrainConfig:
     epochs: int = 4
     clip: float = 1.0
     seed: int = 0
-    balance_power: float = 0.5
+    balance_power: float = 0.25
     balance_key: str = "button"
     val_fraction: float = 0.2
     width: int = 128
