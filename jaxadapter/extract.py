@@ -36,6 +36,7 @@ import numpy as np
 from . import features as F
 from .convert import CheckpointError
 from .progress import Progress
+from .threads import put_until_stopped
 
 CHUNK = 64  # frames per decode/encode chunk
 PREFETCH = 4  # decoded chunks waiting in the queue (each 64 x H x W x 3 uint8)
@@ -134,13 +135,7 @@ class _Producer(threading.Thread):
         self.stop = threading.Event()
 
     def _put(self, item) -> bool:
-        while not self.stop.is_set():
-            try:
-                self.q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
+        return put_until_stopped(self.q, item, self.stop)
 
     def run(self):
         for ep in self.episodes:

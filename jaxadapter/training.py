@@ -49,6 +49,7 @@ from .actions import CAMERA_ON_TABLE, binary_vector, classes_to_factored
 from .convert import atomic_write_bytes, atomic_write_json, flatten, unflatten
 from .progress import Progress
 from .sampling import TrainError
+from .threads import put_until_stopped
 
 CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
@@ -182,13 +183,7 @@ class Prefetcher:
         self.thread.start()
 
     def _put(self, item) -> bool:
-        while not self.stop.is_set():
-            try:
-                self.q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
+        return put_until_stopped(self.q, item, self.stop)
 
     def _run(self):
         try:
