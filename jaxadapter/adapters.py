@@ -56,11 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import nn
-
-# The hierarchical action space (see jaxadapter.actions; repeated here so that the adapters do not need it).
-N_BUTTON_CLASSES = 8641
-N_CAMERA_CLASSES = 121
-BINARY_DIM = 42
+from .actions import BINARY_DIM, N_BUTTON_CLASSES, N_CAMERA_CLASSES
 
 PARAM_BUDGET = 500_000_000  # backbone + adapter, the seed abstract's budget
 

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import nn
+from .actions import N_BUTTON_CLASSES, N_CAMERA_CLASSES
 from .convert import (
     CheckpointError,
     assign_strict,
@@ -62,8 +63,6 @@ from .convert import (
     unflatten,
 )
 
-N_BUTTON_CLASSES = 8641  # hierarchical button classes of CameraHierarchicalMapping
-N_CAMERA_CLASSES = 121  # 11 x 11 camera bins
 N_BASIS = 10  # relative-attention basis functions (xf.AttentionLayerBase)
 CNN_OUTSIZE = 256  # ImgObsProcess(cnn_outsize=256)
 N_BLOCK_PER_STACK = 2  # ImpalaCNN(nblock=2)
