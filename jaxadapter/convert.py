@@ -90,10 +90,11 @@ def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        culprit = next((ln for ln in lines if "GLOBAL" in ln), lines[0] if lines else "")
+        culprit = next((ln.strip() for ln in str(e).splitlines() if "GLOBAL" in ln), None)
+        if culprit:
+            raise CheckpointError(f"{path}: refusing to load: the file asks to run code ({culprit})") from None
         raise CheckpointError(
-            f"{path}: refusing to load: the file asks to run code or holds non-tensor objects ({culprit})"
+            f"{path}: not a torch.save state dict of tensors (is it the .model file? the weights are the .weights file)"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: corrupt or not a PyTorch checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
