@@ -237,6 +237,14 @@ def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dic
     gui = np.zeros(t, bool)
     mouse_xy = np.zeros((t, 2), np.float64)
     num = (int, float)
+    def press(i: int, name: str) -> None:
+        # a mapped key or mouse button makes the line non-null for json_action_to_env_action
+        json_null[i] = False
+        if name in bidx:
+            buttons[i, bidx[name]] = 1
+        else:
+            extra[i, _EXTRA_ENV.index(name)] = 1
+
     attack_is_stuck = False
     last_hotbar = 0
     for i, line in enumerate(lines):
@@ -268,11 +276,7 @@ def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dic
             name = KEYBOARD_BUTTON_MAPPING.get(key)
             if name is None:  # keys VPT does not use
                 continue
-            json_null[i] = False
-            if name in bidx:
-                buttons[i, bidx[name]] = 1
-            else:
-                extra[i, _EXTRA_ENV.index(name)] = 1
+            press(i, name)
         pitch, yaw = dy * CAMERA_SCALER, dx * CAMERA_SCALER
         if options.truncate_camera:
             pitch, yaw = float(int(pitch)), float(int(yaw))
@@ -282,11 +286,7 @@ def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dic
         for code, name in MOUSE_BUTTON_MAPPING.items():
             if code not in mbuttons:
                 continue
-            json_null[i] = False
-            if name in bidx:
-                buttons[i, bidx[name]] = 1
-            else:
-                extra[i, _EXTRA_ENV.index(name)] = 1
+            press(i, name)
 
         hotbar[i] = h
         if h != last_hotbar:
