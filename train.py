@@ -18,6 +18,16 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+
+from jaxadapter.backbones import siglip, vpt
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.cli import run
+from jaxadapter.data import contractor, synthetic
+from jaxadapter.errors import JaxAdapterError
+from jaxadapter.training import experiment
+from jaxadapter.training.loop import TrainConfig
+
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
@@ -50,8 +60,6 @@ def parse_args(argv):
 
 
 def train_config_factory(args):
-    from jaxadapter.training import TrainConfig
-
     overrides = {
         k: v
         for k, v in {
@@ -66,11 +74,6 @@ def train_config_factory(args):
 def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, episodes: int = DEMO_EPISODES,
                  frames: int = DEMO_FRAMES, log=print) -> tuple[Path, tuple[Path, Path]]:
     """Synthetic episodes and two random small backbones, made once and reused."""
-    import jax
-
-    from jaxadapter import siglip, synthetic, vpt
-    from jaxadapter.convert import save_converted
-
     log(f"demo: synthetic world, {episodes} episodes x {frames} frames in {data_dir} (made once)")
     synthetic.write_dataset(data_dir, episodes, frames, DEMO_SEED)
     paths = []
@@ -92,46 +95,43 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from jaxadapter import contractor, experiment, features, training
-    from jaxadapter.convert import CheckpointError
+    return run(lambda: _train(args), resume_hint="run the same command with --resume to continue")
 
+
+def _train(args) -> int:
     start = time.perf_counter()
-    try:
-        demo = args.data is None and args.backbone is None
-        if demo:
-            data, backbones = prepare_demo()
-            adapters, name = ("transformer", "film"), args.name or "default"
-        else:
-            if args.data is None or not args.backbone:
-                raise SystemExit("error: give both --data and --backbone (or neither, for the demo)")
-            data, backbones = args.data, tuple(args.backbone)
-            if len(backbones) > 1 and not args.compare:
-                raise SystemExit("error: several --backbone values need --compare")
-            if len(backbones) > 1 and args.cache:
-                raise SystemExit("error: --cache names one backbone's cache; leave it out with several --backbone")
-            adapters = ("transformer", "film") if args.compare else (args.adapter,)
-            name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
-        if not data.is_dir():
-            raise SystemExit(f"error: {data}: no such data folder")
-        options = contractor.ReaderOptions(
-            drop_null=not args.keep_null, truncate_camera=not args.float_camera,
-            join_segments=args.join_segments, frame_slack=args.frame_slack,
-        )
-        episodes, problems = contractor.find_episodes(data, options)
-        for p in problems:
-            print(f"warning: {p}", file=sys.stderr)
-        if not episodes:
-            raise SystemExit(f"error: {data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
-        spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options)
-        summary = experiment.run_grid(spec, train_config_factory(args))
-    except (CheckpointError, features.CacheError, training.TrainError, contractor.EpisodeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    demo = args.data is None and args.backbone is None
+    if demo:
+        data, backbones = prepare_demo()
+        adapters, name = ("transformer", "film"), args.name or "default"
+    else:
+        if args.data is None or not args.backbone:
+            raise JaxAdapterError("give both --data and --backbone (or neither, for the demo)")
+        data, backbones = args.data, tuple(args.backbone)
+        if len(backbones) > 1 and not args.compare:
+            raise JaxAdapterError("several --backbone values need --compare")
+        if len(backbones) > 1 and args.cache:
+            raise JaxAdapterError("--cache names one backbone's cache; leave it out with several --backbone")
+        adapters = ("transformer", "film") if args.compare else (args.adapter,)
+        name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
+    if not data.is_dir():
+        raise JaxAdapterError(f"{data}: no such data folder")
+    options = contractor.ReaderOptions(
+        drop_null=not args.keep_null, truncate_camera=not args.float_camera,
+        join_segments=args.join_segments, frame_slack=args.frame_slack,
+    )
+    episodes, problems = contractor.find_episodes(data, options)
+    for p in problems:
+        print(f"warning: {p}", file=sys.stderr)
+    if not episodes:
+        raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
+    spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options)
+    summary = experiment.run_grid(spec, train_config_factory(args))
     print()
     print(experiment.format_table(summary))
     print()
-    for run in summary["runs"]:
-        print(f"curves: {spec.run_dir / run['name'] / 'curves.png'}")
+    for r in summary["runs"]:
+        print(f"curves: {spec.run_dir / r['name'] / 'curves.png'}")
     print(f"comparison: {spec.run_dir / 'compare.png'}")
     print(f"summary: {spec.run_dir / 'summary.json'}  ({time.perf_counter() - start:.0f} s)")
     return 0

@@ -38,7 +38,7 @@ def _cfg_json(mod, cfg) -> dict:
 def random_params(shapes: dict, seed: int = 0) -> dict:
     """Random weights of the right shapes (N(0, 1/fan_in); norms near 1): speed does not depend on values,
     and this is much faster than the models' own ``init`` for full-size networks."""
-    from jaxadapter.convert import unflatten
+    from jaxadapter.utils import unflatten
 
     rng = np.random.default_rng(seed)
     flat = {}
@@ -55,8 +55,8 @@ def random_params(shapes: dict, seed: int = 0) -> dict:
 def make_backbones(tmp: Path, full: bool) -> list[tuple[str, Path]]:
     import dataclasses
 
-    from jaxadapter import siglip, vpt
-    from jaxadapter.convert import save_converted
+    from jaxadapter.backbones import siglip, vpt
+    from jaxadapter.backbones.checkpoints import save_converted
 
     specs = [("vpt-demo", "vpt", vpt, vpt.demo_config()), ("siglip-demo", "siglip", siglip, siglip.demo_config())]
     if full:
@@ -98,7 +98,7 @@ def bench_encode(bb, chunks) -> float:
 
 
 def bench_windows(cache_dir, steps=128, draws=2000, seed=0) -> tuple[float, float]:
-    from jaxadapter.features import open_cache
+    from jaxadapter.data.features import open_cache
 
     cache = open_cache(cache_dir)
     eps = [e for e in cache.episodes if e.length >= steps]
@@ -134,8 +134,8 @@ def main(argv=None) -> int:
 
     import jax
 
-    from jaxadapter import contractor, synthetic
-    from jaxadapter.backbone import load_backbone
+    from jaxadapter.backbones import load_backbone
+    from jaxadapter.data import contractor, synthetic
     from jaxadapter.extract import extract
 
     quiet = lambda *a: None  # noqa: E731

@@ -64,7 +64,7 @@ def matmul_gflops(size: int = 2048, reps: int = 5) -> tuple[float, float]:
 
 
 def bench_demo(frames_n: int) -> int:
-    from jaxadapter import siglip
+    from jaxadapter.backbones import siglip
 
     bb = siglip.SiglipBackbone.random(siglip.demo_config())
     frames = np.random.default_rng(0).integers(0, 256, (frames_n, 360, 640, 3), dtype=np.uint8)
@@ -94,8 +94,9 @@ def main(argv=None) -> int:
     from transformers import SiglipVisionConfig as HFConfig
     from transformers import SiglipVisionModel
 
-    from jaxadapter import load_backbone, siglip
-    from jaxadapter.convert import save_converted
+    from jaxadapter import load_backbone
+    from jaxadapter.backbones import siglip
+    from jaxadapter.backbones.checkpoints import save_converted
 
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)

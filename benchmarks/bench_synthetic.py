@@ -24,8 +24,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxadapter import contractor as C  # noqa: E402
-from jaxadapter import synthetic as S  # noqa: E402
+from jaxadapter.data import contractor as C  # noqa: E402
+from jaxadapter.data import synthetic as S  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -54,7 +54,8 @@ def bench_jax(cfg, acfg, batches):
     """Compiles and warms up the JAX step; returns ``(info, params, run)``, ``run(i)`` one timed step."""
     import jax
 
-    from jaxadapter import adapters, training
+    from jaxadapter.training import adapters
+    from jaxadapter.training import loop as training
 
     tx = training.make_optimizer(cfg, 1000)
     step = training.make_train_step(acfg, tx)
@@ -89,7 +90,8 @@ def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last:
     """Builds and warms up the PyTorch peer; returns ``(info, run)``, ``run(i)`` one timed step."""
     import torch
 
-    from jaxadapter import actions, adapters
+    from jaxadapter import actions
+    from jaxadapter.training import adapters
     from tests.reference.adapters_torch import build, load_jax_params, loss_torch
 
     model = load_jax_params(build(acfg, query_only_last), adapters.numpy_params(params)).train()
@@ -169,7 +171,8 @@ class _Ep:
 
 def bench_loader(cfg, d: int, n_episodes: int = 8, length: int = 2000, batches: int = 60) -> float:
     """Windows/s the prefetch thread gathers from memory-mapped float16 features on disk."""
-    from jaxadapter import sampling, training
+    from jaxadapter.data import sampling
+    from jaxadapter.training import loop as training
 
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -202,7 +205,8 @@ def main(argv=None) -> int:
     import jax
     import torch
 
-    from jaxadapter import adapters, training
+    from jaxadapter.training import adapters
+    from jaxadapter.training import loop as training
 
     print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")

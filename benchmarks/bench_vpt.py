@@ -26,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from jaxadapter import vpt  # noqa: E402
+from jaxadapter.backbones import vpt  # noqa: E402
 from tests.reference import vpt_torch as R  # noqa: E402
 
 
@@ -79,7 +79,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"cores {os.cpu_count()}, torch threads {args.threads}, jax {jax.__version__}, torch {torch.__version__}")
-    print("load average before: %.2f %.2f %.2f" % os.getloadavg())
+    print("load average before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
     with tempfile.TemporaryDirectory() as d:
         mp, wp = R.write_released_files(d, "vpt-1x-random", R.KWARGS_1X, R.PI_HEAD_1X, seed=0)
@@ -137,7 +137,7 @@ def main() -> None:
     best = max(peak.values())
     for name, fps in (("jax", fps_jax), ("torch", fps_torch)):
         print(f"{name:6s} {fps * total / 1e9:6.0f} GFLOP/s = {100 * fps * total / 1e9 / best:4.0f}% of the sgemm peak")
-    print("load average after: %.2f %.2f %.2f" % os.getloadavg())
+    print("load average after: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
 
 if __name__ == "__main__":

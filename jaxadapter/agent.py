@@ -26,13 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import actions, adapters, training
-from .sampling import TrainError
+import jaxadapter.actions as actions
 
-
-class AgentError(Exception):
-    """The backbone and the run do not fit together, or a frame is not usable; the message says which."""
-
+from .backbones import load_backbone
+from .errors import AgentError, TrainError
+from .training import adapters
+from .training import loop as training
 
 _NULL_BINARY = actions.binary_vector(*actions.classes_to_factored([0], [actions.CAMERA_NULL_CLASS]))[0]
 
@@ -45,8 +44,6 @@ class Agent:
     """
 
     def __init__(self, backbone_path, run_path, sample: bool = False, seed: int = 0, temperature: float = 1.0):
-        from .backbone import load_backbone
-
         loaded = training.load_run(run_path)
         self.run = loaded["run"]
         self.run_path = Path(run_path)

@@ -1,385 +1,58 @@
-"""Checkpoint readers, strict key mapping and the converted-weights folder.
+"""Command line of the converter: released PyTorch checkpoints -> a jaxadapter backbone folder.
 
-Nothing read here ever runs code from a file:
+    python -m jaxadapter.convert vpt --model foundation-model-1x.model --weights foundation-model-1x.weights --out weights/vpt-1x
+    python -m jaxadapter.convert siglip2 --checkpoint DIR --out weights/siglip2-b16
 
-* ``.model`` (VPT's pickled kwargs) goes through :class:`PlainDataUnpickler`, which admits only
-  plain containers and refuses every other global by name;
-* ``.weights`` / ``.bin`` go through ``torch.load(weights_only=True)``;
-* ``.safetensors`` holds no code at all.
-
-A converted folder (``weights/NAME/``) holds ``params.safetensors`` (flat keys joined with ``/``) and
-``config.json`` (``{"kind": ..., "config": {...}, "source": {...}}``), enough for
-:func:`jaxadapter.load_backbone` to rebuild the model with nothing else. Both files are written atomically.
-
-The per-model key tables live beside their models (``vpt.py``, ``siglip.py``); :func:`assign_strict`
-enforces that every source tensor is used or explicitly ignored, every target is filled once and every
-shape matches.
+(``python convert_weights.py`` is the same.) The readers and key tables live in
+:mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed.
 """
 
 from __future__ import annotations
 
-import io
-import json
-import os
-import pickle
-import tempfile
-import zipfile
-from pathlib import Path
-from typing import Callable
+import argparse
 
-import numpy as np
+from .backbones import siglip, vpt
+from .backbones.checkpoints import save_converted, summary_line
+from .cli import run
 
 
-class CheckpointError(Exception):
-    """A checkpoint or converted folder cannot be used; the message names the file and the place."""
+def convert(args: argparse.Namespace) -> int:
+    if args.family == "vpt":
+        config, params, summary = vpt.convert_checkpoint(args.model, args.weights)
+        kind = "vpt"
+        source = {"model": str(args.model), "weights": str(args.weights)}
+    else:
+        kind, config, params, summary = siglip.convert_checkpoint(args.checkpoint)
+        source = {"checkpoint": str(args.checkpoint)}
+    save_converted(args.out, kind, config, params, source=source)
+    print(f"{kind}: {summary_line(summary)} -> {args.out}")
+    return 0
 
 
-# -------------------------------------------------------------------------------------------- readers
-
-# Globals a plain-data pickle may name. Plain dicts, lists, tuples, strings and numbers need none.
-_PLAIN_GLOBALS = {
-    ("collections", "OrderedDict"),
-    ("builtins", "set"),
-    ("builtins", "frozenset"),
-    ("builtins", "complex"),
-    ("builtins", "slice"),
-}
-
-
-class PlainDataUnpickler(pickle.Unpickler):
-    """Unpickler that admits plain data only; any other class or function is refused by name."""
-
-    def __init__(self, file, filename: str):
-        super().__init__(file)
-        self._filename = filename
-
-    def find_class(self, module, name):
-        if (module, name) in _PLAIN_GLOBALS:
-            return super().find_class(module, name)
-        raise CheckpointError(
-            f"{self._filename}: refusing to load: the pickle asks for {module}.{name}, which is not plain "
-            "data (a .model file holds only dicts, lists, strings and numbers; nothing in it may run code)"
-        )
-
-
-def read_model_pickle(path: str | os.PathLike) -> dict:
-    """Read a VPT ``.model`` file (a pickle of plain kwargs) without executing anything."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CheckpointError(f"{path}: cannot read: {e.strerror or e}") from None
-    try:
-        obj = PlainDataUnpickler(io.BytesIO(data), str(path)).load()
-    except CheckpointError:
-        raise
-    except Exception as e:  # truncated or not a pickle at all
-        raise CheckpointError(f"{path}: not a readable .model pickle ({type(e).__name__}: {e})") from None
-    if not isinstance(obj, dict):
-        raise CheckpointError(f"{path}: expected a dict at the top of the .model pickle, got {type(obj).__name__}")
-    return obj
-
-
-def read_torch_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a ``torch.save`` state dict (``.weights``, ``.bin``) with ``weights_only=True`` into numpy."""
-    import torch  # torch is only needed to read checkpoints
-
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such file")
-    try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        culprit = next((ln.strip() for ln in str(e).splitlines() if "GLOBAL" in ln), None)
-        if culprit:
-            raise CheckpointError(f"{path}: refusing to load: the file asks to run code ({culprit})") from None
-        raise CheckpointError(
-            f"{path}: not a torch.save state dict of tensors (is it the .model file? the weights are the .weights file)"
-        ) from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: corrupt or not a PyTorch checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
-    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
-        sd = sd["state_dict"]
-    if not isinstance(sd, dict):
-        raise CheckpointError(f"{path}: expected a state dict (a mapping of names to tensors), got {type(sd).__name__}")
-    out = {}
-    for k, v in sd.items():
-        if not isinstance(v, torch.Tensor):
-            raise CheckpointError(f"{path}: entry {k!r} is a {type(v).__name__}, not a tensor")
-        out[k] = v.detach().to(torch.float32 if v.is_floating_point() else v.dtype).numpy()
-    return out
-
-
-def read_safetensors(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a safetensors file into numpy (bf16/fp16 tensors are widened to fp32)."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
-
-    path = Path(path)
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        msg = str(e)
-        if "bf16" in msg.lower() or "bfloat16" in msg.lower():
-            return _read_safetensors_via_torch(path)
-        raise CheckpointError(f"{path}: corrupt or not a safetensors file ({msg.splitlines()[0] if msg else type(e).__name__})") from None
-
-
-def _read_safetensors_via_torch(path: Path) -> dict[str, np.ndarray]:
-    import torch
-    from safetensors.torch import load_file
-
-    return {k: v.to(torch.float32).numpy() for k, v in load_file(str(path)).items()}
-
-
-def read_hf_state_dict(folder: str | os.PathLike) -> tuple[dict[str, np.ndarray], str]:
-    """Tensors of a Hugging Face folder as ``save_pretrained`` writes it.
-
-    Accepts ``model.safetensors``, sharded ``model-0000x-of-0000y.safetensors`` with
-    ``model.safetensors.index.json``, or ``pytorch_model.bin``. Returns the tensors and a description of
-    what was read.
-    """
-    folder = Path(folder)
-    single = folder / "model.safetensors"
-    index = folder / "model.safetensors.index.json"
-    binary = folder / "pytorch_model.bin"
-    if single.is_file():
-        return read_safetensors(single), str(single)
-    if index.is_file():
-        try:
-            weight_map = json.loads(index.read_text())["weight_map"]
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise CheckpointError(f"{index}: not a valid safetensors index ({e})") from None
-        out: dict[str, np.ndarray] = {}
-        for shard in sorted(set(weight_map.values())):
-            shard_path = folder / shard
-            if not shard_path.is_file():
-                raise CheckpointError(f"{index}: names shard {shard}, which is missing from {folder}")
-            out.update(read_safetensors(shard_path))
-        missing = sorted(set(weight_map) - set(out))
-        if missing:
-            raise CheckpointError(f"{index}: tensor {missing[0]} is listed but in none of the shards")
-        return out, f"{index} ({len(set(weight_map.values()))} shards)"
-    if binary.is_file():
-        return read_torch_state_dict(binary), str(binary)
-    raise CheckpointError(
-        f"{folder}: no weights found (expected model.safetensors, model.safetensors.index.json or pytorch_model.bin)"
-    )
-
-
-# ------------------------------------------------------------------------------------ strict mapping
-
-Rule = Callable[[str], "tuple[str, Callable[[np.ndarray], np.ndarray]] | None"]
-
-
-def assign_strict(
-    source: dict[str, np.ndarray],
-    target_shapes: dict[str, tuple[int, ...]],
-    rule: Rule,
-    ignore: Callable[[str], bool],
-    filename: str,
-) -> tuple[dict[str, np.ndarray], dict]:
-    """Fill every target path from exactly one source tensor.
-
-    ``rule(source_key)`` returns ``(target_path, transform)`` or None; ``transform`` turns the PyTorch
-    array into the JAX layout (a transpose, say). ``ignore(source_key)`` lists the keys dropped on purpose.
-    Raises :class:`CheckpointError` on an unmapped source key, a target filled twice, a shape that does not
-    match, or a target left empty. Returns the flat parameters and a summary.
-    """
-    out: dict[str, np.ndarray] = {}
-    ignored = []
-    for key in sorted(source):
-        if ignore(key):
-            ignored.append(key)
-            continue
-        mapped = rule(key)
-        if mapped is None:
-            raise CheckpointError(f"{filename}: unexpected tensor {key} {tuple(source[key].shape)}: the model has no place for it")
-        path, transform = mapped
-        if path not in target_shapes:
-            raise CheckpointError(f"{filename}: tensor {key} maps to {path}, which this model configuration does not have")
-        if path in out:
-            raise CheckpointError(f"{filename}: tensor {key} maps to {path}, which is already filled")
-        value = np.asarray(transform(source[key]), dtype=np.float32)
-        want = tuple(target_shapes[path])
-        if tuple(value.shape) != want:
-            raise CheckpointError(
-                f"{filename}: tensor {key} has shape {tuple(source[key].shape)} "
-                f"(as {path}: {tuple(value.shape)}) but the configuration needs {want}"
-            )
-        out[path] = value
-    missing = [p for p in target_shapes if p not in out]
-    if missing:
-        raise CheckpointError(
-            f"{filename}: missing tensor for {missing[0]} {tuple(target_shapes[missing[0]])}"
-            + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
-        )
-    summary = {
-        "tensors": len(out),
-        "parameters": int(sum(v.size for v in out.values())),
-        "ignored": ignored,
-    }
-    return out, summary
-
-
-def summary_line(summary: dict) -> str:
-    ign = summary["ignored"]
-    shown = ", ".join(ign[:4]) + (" ..." if len(ign) > 4 else "")
-    return (
-        f"converted {summary['tensors']} tensors, {summary['parameters']:,} parameters; "
-        f"ignored {len(ign)} keys" + (f" ({shown})" if ign else "")
-    )
-
-
-# --------------------------------------------------------------------------------- pytrees <-> flat
-
-
-def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
-    """Nested dicts (and lists) of arrays -> ``{"a/b/0/c": array}``."""
-    out = {}
-    items = tree.items() if isinstance(tree, dict) else enumerate(tree)
-    for k, v in items:
-        path = f"{prefix}{k}"
-        if isinstance(v, (dict, list, tuple)):
-            out.update(flatten(v, path + "/"))
-        else:
-            out[path] = v
-    return out
-
-
-def unflatten(flat: dict[str, np.ndarray]) -> dict:
-    """Inverse of :func:`flatten`; dicts whose keys are 0..n-1 become lists."""
-    root: dict = {}
-    for path, v in flat.items():
-        node = root
-        parts = path.split("/")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = v
-    return _lists(root)
-
-
-def _lists(node):
-    if not isinstance(node, dict):
-        return node
-    node = {k: _lists(v) for k, v in node.items()}
-    if node and all(k.isdigit() for k in node) and sorted(int(k) for k in node) == list(range(len(node))):
-        return [node[str(i)] for i in range(len(node))]
-    return node
-
-
-# ---------------------------------------------------------------------------------- converted folder
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write to a temporary file beside ``path``, fsync, then rename over it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: str | os.PathLike, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
-
-
-def save_converted(out_dir: str | os.PathLike, kind: str, config: dict, params, source: dict | None = None) -> Path:
-    """Write ``params.safetensors`` and ``config.json`` into ``out_dir`` (both atomically)."""
-    from safetensors.numpy import save
-
-    out_dir = Path(out_dir)
-    # np.require keeps 0-d arrays 0-d (np.ascontiguousarray would make them 1-d)
-    flat = {k: np.require(np.asarray(v, dtype=np.float32), requirements="C") for k, v in flatten(params).items()}
-    atomic_write_bytes(out_dir / "params.safetensors", save(flat, metadata={"kind": kind}))
-    atomic_write_json(out_dir / "config.json", {"kind": kind, "config": config, "source": source or {}})
-    return out_dir
-
-
-def load_converted(folder: str | os.PathLike) -> tuple[str, dict, dict, dict]:
-    """Read a converted folder: ``(kind, config, params_tree, source)``."""
-    folder = Path(folder)
-    cfg_path, params_path = folder / "config.json", folder / "params.safetensors"
-    if not folder.is_dir():
-        raise CheckpointError(f"{folder}: no such backbone folder (make one with convert_weights.py)")
-    if not cfg_path.is_file() or not params_path.is_file():
-        raise CheckpointError(
-            f"{folder}: not a converted backbone folder (needs config.json and params.safetensors; "
-            "make one with convert_weights.py)"
-        )
-    try:
-        meta = json.loads(cfg_path.read_text())
-        kind, config = meta["kind"], meta["config"]
-    except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{cfg_path}: not a valid converted config ({type(e).__name__}: {e})") from None
-    flat = read_safetensors(params_path)
-    return kind, config, unflatten(flat), meta.get("source", {})
-
-
-def params_digest(flat: dict[str, np.ndarray], config: dict) -> str:
-    """A stable hash of a configuration and its parameters (for cache manifests)."""
-    import hashlib
-
-    h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
-    for k in sorted(flat):
-        a = np.ascontiguousarray(flat[k])
-        h.update(k.encode())
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()[:16]
-
-
-
-# ----------------------------------------------------------------------------------------------- CLI
-
-
-def main(argv=None) -> int:
-    """``convert_weights.py vpt --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
         prog="convert_weights.py",
         description="Convert released PyTorch checkpoints into jaxadapter backbone folders "
         "(params.safetensors + config.json). Nothing in a checkpoint is ever executed.",
     )
-    sub = parser.add_subparsers(dest="family", required=True)
+    sub = p.add_subparsers(dest="family", required=True)
     p_vpt = sub.add_parser("vpt", help="OpenAI VPT: a .model file (kwargs) and its .weights (state dict)")
     p_vpt.add_argument("--model", required=True, help="e.g. foundation-model-1x.model")
     p_vpt.add_argument("--weights", required=True, help="e.g. foundation-model-1x.weights")
     p_vpt.add_argument("--out", required=True, help="output folder, e.g. weights/vpt-1x")
     for name in ("siglip2", "siglip"):
         p_sig = sub.add_parser(name, help="a local Hugging Face SigLIP/SigLIP2 folder (save_pretrained layout)")
-        p_sig.add_argument("--checkpoint", required=True, help="folder with config.json and model.safetensors / shards / pytorch_model.bin")
+        p_sig.add_argument(
+            "--checkpoint", required=True, help="folder with config.json and model.safetensors / shards / pytorch_model.bin"
+        )
         p_sig.add_argument("--out", required=True, help="output folder, e.g. weights/siglip2-b16")
-    args = parser.parse_args(argv)
+    return p
 
-    try:
-        if args.family == "vpt":
-            from .vpt import convert_checkpoint
 
-            config, params, summary = convert_checkpoint(args.model, args.weights)
-            kind = "vpt"
-            source = {"model": str(args.model), "weights": str(args.weights)}
-        else:
-            from .siglip import convert_checkpoint
-
-            kind, config, params, summary = convert_checkpoint(args.checkpoint)
-            source = {"checkpoint": str(args.checkpoint)}
-        save_converted(args.out, kind, config, params, source=source)
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"{kind}: {summary_line(summary)} -> {args.out}")
-    return 0
+def main(argv=None) -> int:
+    """``convert_weights.py vpt --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
+    args = parser().parse_args(argv)
+    return run(lambda: convert(args), resume_hint="nothing was written; run it again")
 
 
 if __name__ == "__main__":

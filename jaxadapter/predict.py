@@ -22,12 +22,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from . import actions, losses
+import jaxadapter.actions as actions
+
+from .agent import Agent, to_env
+from .cli import run as run_cli
+from .data import contractor
+from .errors import PredictError
+from .utils import atomic_write_bytes, atomic_write_json
 
 
 def _video_frames(path: Path, size_hw, chunk: int = 64):
@@ -54,19 +59,12 @@ def _video_frames(path: Path, size_hw, chunk: int = 64):
         yield np.stack(buf)
 
 
-class PredictError(Exception):
-    """The inputs of a prediction cannot be used; the message names the file."""
-
-
 def _jsonable_action(a: dict) -> dict:
     return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in a.items()}
 
 
 def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=0, log=print) -> dict:
     """Predict every frame of ``video``; returns the metrics dict (empty without ``jsonl``)."""
-    from . import contractor
-    from .agent import Agent, to_env
-    from .convert import atomic_write_bytes, atomic_write_json
 
     video = Path(video)
     if not video.is_file():
@@ -106,7 +104,7 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
                 on = bool(actions.CAMERA_ON_TABLE[tb])
                 ce_b = float(-p["button_logp"][tb])
                 ce_c = float(-p["camera_logp"][tc]) if on else 0.0
-                pred = losses.binary_marginals_numpy(p["button_logp"][None], p["camera_logp"][None])[0]
+                pred = actions.binary_marginals_numpy(p["button_logp"][None], p["camera_logp"][None])[0]
                 truth = actions.binary_vector(*actions.classes_to_factored([tb], [tc]))[0]
                 err = float(np.abs(pred - truth).mean())
                 hit_b = p["button_class"] == tb
@@ -151,11 +149,6 @@ def _finish(s: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from .agent import AgentError
-    from .contractor import EpisodeError
-    from .convert import CheckpointError
-    from .sampling import TrainError
-
     ap = argparse.ArgumentParser(prog="python -m jaxadapter.predict", description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, type=Path, help="training run folder (runs/NAME)")
     ap.add_argument("--video", required=True, type=Path, help="the video (.mp4)")
@@ -165,11 +158,11 @@ def main(argv=None) -> int:
     ap.add_argument("--sample", action="store_true", help="sample actions instead of taking the argmax")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    try:
-        metrics = run(args.run, args.video, args.jsonl, args.out, args.backbone, args.sample, args.seed)
-    except (PredictError, AgentError, TrainError, CheckpointError, EpisodeError, OSError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_cli(lambda: _predict(args))
+
+
+def _predict(args) -> int:
+    metrics = run(args.run, args.video, args.jsonl, args.out, args.backbone, args.sample, args.seed)
     for part in ("all_frames", "full_windows"):
         m = metrics.get(part)
         if m and m.get("frames"):
@@ -180,4 +173,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

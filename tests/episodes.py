@@ -24,12 +24,12 @@ import json
 import os
 import subprocess
 import types
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-from jaxadapter.contractor import EpisodeFiles
+from jaxadapter.data.contractor import EpisodeFiles
 
 WIDTH, HEIGHT, FPS = 640, 360, 20
 
@@ -242,7 +242,6 @@ def vpt_reference():
     import abc
     import itertools
     from collections import OrderedDict
-    from typing import Dict, List
 
     ns = None
     src_actions = _vpt_source("lib/actions.py")
@@ -252,7 +251,7 @@ def vpt_reference():
         g: dict = {"np": np, "attr": _attr_stub(), "__name__": __name__}
         exec(compile(_pick(src_actions, {"Buttons", "QuantizationScheme", "CameraQuantizer"}), "lib/actions.py", "exec"), g)
         TensorType, Discrete, DictType = _gym3_stubs()
-        g.update(abc=abc, itertools=itertools, OrderedDict=OrderedDict, Dict=Dict, List=List,
+        g.update(abc=abc, itertools=itertools, OrderedDict=OrderedDict, Dict=dict, List=list,
                  TensorType=TensorType, Discrete=Discrete, DictType=DictType)
         exec(compile(_pick(src_mapping, {"ActionMapping", "CameraHierarchicalMapping"}), "lib/action_mapping.py", "exec"), g)
         names = {"KEYBOARD_BUTTON_MAPPING", "NOOP_ACTION", "CAMERA_SCALER", "json_action_to_env_action"}

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from episodes import vpt_reference
 
 from jaxadapter import actions as A
-from episodes import vpt_reference
 
 # place value of each group's choice in a button class (hand-derived: 10*3*3*3*2*2*2*2*2 = 8640)
 HOT, FB, LR, SS, USE, DROP, ATT, JUMP, CAM = 864, 288, 96, 32, 16, 8, 4, 2, 1

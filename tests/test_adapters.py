@@ -7,7 +7,7 @@ import optax
 import pytest
 import torch
 
-from jaxadapter import adapters as A
+from jaxadapter.training import adapters as A
 from tests.conftest import rel_err
 from tests.reference.adapters_torch import build, load_jax_params
 

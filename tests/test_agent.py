@@ -10,10 +10,12 @@ import jax
 import numpy as np
 import pytest
 
-from jaxadapter import actions, adapters, siglip, training, vpt
+from jaxadapter import actions
 from jaxadapter.agent import Agent, AgentError
-from jaxadapter.backbone import load_backbone
-from jaxadapter.convert import save_converted
+from jaxadapter.backbones import load_backbone, siglip, vpt
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.training import adapters
+from jaxadapter.training import loop as training
 from tests.conftest import rel_err
 from tests.test_training import CFG, make_standin
 
@@ -132,7 +134,8 @@ def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):
 
 
 def test_predict_cli_writes_per_frame_comparison_and_metrics(trained, tmp_path, capsys):
-    from jaxadapter import contractor, predict, synthetic
+    from jaxadapter import predict
+    from jaxadapter.data import contractor, synthetic
 
     root, _ = trained
     ep = synthetic.write_episode(tmp_path / "data", seed=0, index=0, frames=30)

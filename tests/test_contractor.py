@@ -7,10 +7,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from episodes import frame_level, line, simple_lines, vpt_reference, write_bad_variants, write_episode, write_unpaired
 
 from jaxadapter import actions as A
-from jaxadapter import contractor as C
-from episodes import frame_level, line, simple_lines, vpt_reference, write_bad_variants, write_episode, write_unpaired
+from jaxadapter import contractor as contractor_cli
+from jaxadapter.data import contractor as C
 
 W = "key.keyboard.w"
 NAME = "brave-teal-otter-0123456789ab-20220715-094908"
@@ -291,7 +292,7 @@ def test_read_real_index_and_cli(capsys):
     assert len(urls) == 5466
     assert urls[0] == "https://openaipublic.blob.core.windows.net/minecraft-rl/data/find-cave/cheeky-cornflower-setter-00467564a5cd-20220715-094908.mp4"
     assert all(u.endswith(".mp4") for u in urls)
-    assert C.main(["urls", str(path), "--limit", "2"]) == 0
+    assert contractor_cli.main(["urls", str(path), "--limit", "2"]) == 0
     out = capsys.readouterr()
     assert out.out.splitlines() == [urls[0], urls[0][:-4] + ".jsonl", urls[1], urls[1][:-4] + ".jsonl"]
     assert "network access" in out.err
@@ -307,7 +308,7 @@ def test_bad_index_and_offline_download(tmp_path, capsys):
         C.read_index(p)
     p.write_text(json.dumps({"basedir": "http://127.0.0.1:9", "relpaths": ["a/x.mp4"]}))
     assert C.read_index(p) == ["http://127.0.0.1:9/a/x.mp4"]
-    assert C.main(["download", str(p), "--out", str(tmp_path / "dl")]) == 2
+    assert contractor_cli.main(["download", str(p), "--out", str(tmp_path / "dl")]) == 2
     err = capsys.readouterr().err
     assert "http://127.0.0.1:9/a/x.mp4: download failed" in err and "needs network access" in err
     assert not list((tmp_path / "dl").iterdir())
@@ -340,7 +341,7 @@ def _expected_from_truth(truth):
 
 
 def test_synthetic_episode_reads_back_as_the_player_pressed(tmp_path):
-    from jaxadapter import synthetic as S
+    from jaxadapter.data import synthetic as S
 
     frames = 240
     ep = S.write_episode(tmp_path, seed=0, index=3, frames=frames)  # index 3: starts with a stuck attack

@@ -7,17 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from jaxadapter.convert import (
-    CheckpointError,
+from jaxadapter.backbones.checkpoints import (
     assign_strict,
-    flatten,
     load_converted,
     read_hf_state_dict,
     read_model_pickle,
     read_torch_state_dict,
     save_converted,
-    unflatten,
 )
+from jaxadapter.errors import CheckpointError
+from jaxadapter.utils import flatten, unflatten
 
 
 class RunsCode:

@@ -18,13 +18,16 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-
 from conftest import rel_err
-from jaxadapter import contractor, losses, siglip, synthetic, vpt
-from jaxadapter.backbone import load_backbone
-from jaxadapter.convert import save_converted
-from jaxadapter.extract import ExtractError, extract, main, parse_shard, shard_episodes
-from jaxadapter.features import CacheError, default_cache_dir, episode_dirname, open_cache
+
+from jaxadapter.backbones import load_backbone, siglip, vpt
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.data import contractor, synthetic
+from jaxadapter.data.extract import extract, parse_shard, shard_episodes
+from jaxadapter.data.features import CacheError, default_cache_dir, episode_dirname, open_cache
+from jaxadapter.errors import ExtractError
+from jaxadapter.extract import main
+from jaxadapter.training import losses
 
 REPO = Path(__file__).resolve().parents[1]
 CHUNK = 16  # small, so every episode spans several chunks
@@ -209,7 +212,7 @@ def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir):
     bad = work / "data-bad"
     shutil.copytree(data_dir, bad)
     eps, _ = reader_episodes(bad)
-    victim = next(p for p in map(Path, __import__("jaxadapter.extract", fromlist=["_sources"])._sources(eps[1])) if p.suffix == ".jsonl")
+    victim = next(p for p in map(Path, __import__("jaxadapter.data.extract", fromlist=["_sources"])._sources(eps[1])) if p.suffix == ".jsonl")
     lines = victim.read_text().splitlines()
     lines[5] = "{this is not json"
     victim.write_text("\n".join(lines) + "\n")
@@ -235,7 +238,7 @@ def test_damaged_cache_file_names_the_file(work, siglip_cache):
     path = ce.dir / "features.npy"
     path.write_bytes(path.read_bytes()[:-100])
     with pytest.raises(CacheError, match="features.npy"):
-        open_cache(out).episodes[0].features
+        open_cache(out).episodes[0].features  # noqa: B018 (the property reads the file)
     with pytest.raises(CacheError, match="not a feature cache"):
         open_cache(work)
 
@@ -327,8 +330,8 @@ def test_resume_after_interruption_gives_the_same_bytes(work, siglip_cache, sigl
 KILL_SCRIPT = textwrap.dedent(
     """
     import sys, time
-    from jaxadapter.backbone import load_backbone
-    from jaxadapter.extract import extract
+    from jaxadapter.backbones import load_backbone
+    from jaxadapter.data.extract import extract
 
     bb = load_backbone(sys.argv[1])
     bb.batch_size = int(sys.argv[4])

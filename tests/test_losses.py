@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from jaxadapter import actions, losses
+from jaxadapter import actions
+from jaxadapter.training import losses
 from tests.conftest import rel_err
 from tests.reference.adapters_torch import loss_torch
 

@@ -5,8 +5,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from jaxadapter import actions, sampling
-from jaxadapter.sampling import TrainError
+from jaxadapter import actions
+from jaxadapter.data import sampling
+from jaxadapter.data.sampling import TrainError
 from tests.test_training import StandInCache, StandInEpisode, make_standin
 
 

@@ -34,8 +34,10 @@ from transformers import Siglip2VisionConfig as HFSiglip2VisionConfig
 from transformers import SiglipVisionConfig as HFSiglipVisionConfig
 
 from jaxadapter import load_backbone
-from jaxadapter import siglip as S
-from jaxadapter.convert import CheckpointError, flatten, save_converted
+from jaxadapter.backbones import siglip as S
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.errors import CheckpointError
+from jaxadapter.utils import flatten
 
 TINY_TEXT = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, vocab_size=64,
                  bos_token_id=1, eos_token_id=2, pad_token_id=0)

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from jaxadapter import actions as A
-from jaxadapter import contractor as C
-from jaxadapter import synthetic as S
+from jaxadapter import synthetic as synthetic_cli
+from jaxadapter.data import contractor as C
+from jaxadapter.data import synthetic as S
 
 SCHEMA = {
     "mouse": {"x", "y", "dx", "dy", "scaledX", "scaledY", "dwheel", "buttons", "newButtons"},
@@ -268,6 +269,6 @@ def test_raycast_matches_a_plain_dda():
 
 
 def test_cli(tmp_path, capsys):
-    assert S.main(["--out", str(tmp_path), "--episodes", "1", "--frames", "8", "--seed", "5", "--no-progress"]) == 0
+    assert synthetic_cli.main(["--out", str(tmp_path), "--episodes", "1", "--frames", "8", "--seed", "5", "--no-progress"]) == 0
     assert len(list(tmp_path.glob("*.mp4"))) == 1 and len(list(tmp_path.glob("*.jsonl"))) == 1
     assert "1 episode(s)" in capsys.readouterr().out

@@ -60,8 +60,8 @@ def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
     assert "not a converted backbone folder" in capsys.readouterr().err
 
     (tmp_path / "empty").mkdir()
-    with pytest.raises(SystemExit, match="no episodes found"):
-        train.main(["--data", str(tmp_path / "empty"), "--backbone", str(vpt_bb)])
+    assert train.main(["--data", str(tmp_path / "empty"), "--backbone", str(vpt_bb)]) == 2
+    assert "no episodes found" in capsys.readouterr().err
 
     cache = tmp_path / "cache-x"
     assert train.main(["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(cache), "--epochs", "1",

@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 from safetensors import safe_open
 
-from jaxadapter import actions, training
-from jaxadapter.sampling import TrainError
+from jaxadapter import actions
+from jaxadapter.data.sampling import TrainError
+from jaxadapter.training import loop as training
 
 
 class StandInEpisode:
@@ -206,7 +207,8 @@ def test_prior_correction_restores_the_natural_prior():
     cache = make_standin(seed=4, popularity=[0.6, 0.2, 0.1, 0.05, 0.03, 0.02])
     cfg = dataclasses.replace(CFG, balance_power=0.7)
     data = training.prepare_data(cache, cfg)
-    from jaxadapter import adapters, sampling
+    from jaxadapter.data import sampling
+    from jaxadapter.training import adapters
 
     s = sampling.BalancedSampler(data.train, cfg.balance_power)
     acfg = training.adapter_config(cfg, cache.feature_dim)

@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from jaxadapter import load_backbone, vpt
-from jaxadapter.convert import CheckpointError, flatten, save_converted
+from jaxadapter import load_backbone
+from jaxadapter.backbones import vpt
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.errors import CheckpointError
+from jaxadapter.utils import flatten
 from tests.conftest import rel_err
 from tests.reference import vpt_torch as R
 

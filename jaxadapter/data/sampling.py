@@ -32,17 +32,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .actions import (
+from ..actions import (
     CAMERA_ON_TABLE,
     N_BUTTON_CLASSES,
     N_CAMERA_CLASSES,
     binary_vector,
     classes_to_factored,
 )
-
-
-class TrainError(Exception):
-    """Training cannot go on as asked; the message says why and what to change."""
+from ..errors import TrainError
 
 
 # ---------------------------------------------------------------------------------------------- split

@@ -66,21 +66,19 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import nn
-from .convert import CheckpointError, assign_strict, flatten, params_digest, read_hf_state_dict, unflatten
+import jaxadapter.nn as nn
+
+from ..errors import CheckpointError, FrameError
+from ..utils import flatten, params_digest, unflatten
+from .checkpoints import assign_strict, read_hf_state_dict
 
 Params = dict
-
-
-class FrameError(ValueError):
-    """Frames handed to a SigLIP backbone or preprocessing function have the wrong type or shape."""
 
 
 # -------------------------------------------------------------------------------------------- configs
@@ -149,7 +147,7 @@ class Siglip2VisionConfig:
         return self.num_patches
 
 
-AnyConfig = Union[SiglipVisionConfig, Siglip2VisionConfig]
+AnyConfig = SiglipVisionConfig | Siglip2VisionConfig
 
 KIND_OF = {SiglipVisionConfig: "siglip", Siglip2VisionConfig: "siglip2"}
 CONFIG_OF = {"siglip": SiglipVisionConfig, "siglip2": Siglip2VisionConfig}
@@ -777,7 +775,7 @@ def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, di
     Returns ``(kind, config_json, params, summary)``: ``kind`` is ``"siglip"`` (FixRes) or ``"siglip2"``
     (NaFlex); ``config_json`` is :func:`config_to_dict` of the vision config; ``params`` is the tree of numpy
     float32 arrays; ``summary`` counts tensors and parameters and lists the ignored keys. Raises
-    :class:`~jaxadapter.convert.CheckpointError` naming the file and key on any mismatch.
+    :class:`~jaxadapter.errors.CheckpointError` naming the file and key on any mismatch.
     """
     folder = Path(folder)
     cfg, model_type = _read_hf_config(folder)
@@ -812,7 +810,7 @@ def _encode_naflex_u8(prepared, cfg, patches_u8, pos_weights_bnk, hidden):
     return _features(*_tower(prepared, cfg, x_bnd, None), hidden)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _encoders(compiler_options: tuple) -> tuple:
     """The jitted encoders for one set of XLA compiler options (kept per process, shared by backbones)."""
     opts = dict(compiler_options) or None
@@ -942,7 +940,7 @@ class SiglipBackbone:
             return np.zeros((0, 0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
 
-    def stream(self) -> "SiglipStream":
+    def stream(self) -> SiglipStream:
         """A stream for chunked encoding; SigLIP is per-frame, so it carries no state."""
         return SiglipStream(self)
 

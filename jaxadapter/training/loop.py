@@ -44,12 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import adapters, losses, sampling
-from .actions import CAMERA_ON_TABLE, binary_vector, classes_to_factored
-from .convert import atomic_write_bytes, atomic_write_json, flatten, unflatten
-from .progress import Progress
-from .sampling import TrainError
-from .threads import put_until_stopped
+from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
+from ..data import sampling
+from ..errors import TrainError
+from ..utils import atomic_write_bytes, atomic_write_json, flatten, progress_bar, put_until_stopped, unflatten
+from . import adapters, losses
+from .plots import training_curves
 
 CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
@@ -112,7 +112,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -586,7 +586,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             nonlocal pending
             if not pending:
                 return
-            vals = np.asarray(jax.device_get([l for _, l in pending]), np.float64)
+            vals = np.asarray(jax.device_get([loss for _, loss in pending]), np.float64)
             bad = np.flatnonzero(~np.isfinite(vals))
             if bad.size:
                 s_bad, v_bad = pending[int(bad[0])][0], vals[int(bad[0])]
@@ -601,10 +601,10 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
                    "loss": float(vals.mean()), "samples_per_s": n_done * batch / max(time.perf_counter() - t0, 1e-9)}
             _append_metrics(metrics_path, [rec])
             train_points.append((rec["epoch_frac"], rec["loss"]))
-            bar.update(0, postfix=f"loss {rec['loss']:.4f}")
+            bar.set_postfix_str(f"loss {rec['loss']:.4f}")
             pending = []
 
-        with Progress(steps_per_epoch * batch, f"[{name}] epoch {epoch}/{cfg.epochs}", unit="samples") as bar, \
+        with progress_bar(steps_per_epoch * batch, f"[{name}] epoch {epoch}/{cfg.epochs}", unit="samples") as bar, \
                 Prefetcher(data.train, order, cfg.prefetch) as pf:
             it = iter(pf)
             while True:
@@ -633,8 +633,6 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         last_good = epoch
         _append_metrics(metrics_path, [rec])
         epochs.append(_public_epoch(rec))
-        from .plots import training_curves
-
         training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
         log(f"[{name}] epoch {epoch}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
             f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
@@ -665,7 +663,7 @@ def _prior_baseline(data: Data) -> dict:
     on = CAMERA_ON_TABLE[tb].astype(np.float64)
     ce_b = -lb.astype(np.float64)[tb]
     ce_c = -lc.astype(np.float64)[tc] * on
-    pred = losses.binary_marginals_numpy(lb[None], lc[None])  # [1, 42], the same for every sample
+    pred = binary_marginals_numpy(lb[None], lc[None])  # [1, 42], the same for every sample
     truth = binary_vector(*classes_to_factored(tb, tc)).astype(np.float64)
     hit_c = (int(np.argmax(lc)) == tc) * on
     return {"val_ce": float(np.mean(ce_b + ce_c)), "val_ce_buttons": float(ce_b.mean()), "val_ce_camera": float(ce_c.mean()),

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .convert import atomic_write_bytes
+from ..utils import atomic_write_bytes
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 # BGR

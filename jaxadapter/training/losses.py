@@ -8,7 +8,7 @@
   ``ce_camera_on`` is the camera CE averaged over the camera-on samples only, for reading.
 * **MAE over binary vectors** (:func:`mae`): the predicted vector is the marginal probability of each of
   the 20 buttons and of each pitch / yaw bin under the predicted distributions
-  (:func:`binary_marginals`); the truth is the binary vector of the label after the hierarchical round
+  (:func:`jaxadapter.actions.binary_marginals`); the truth is the binary vector of the label after the hierarchical round
   trip (``actions.binary_vector(*actions.classes_to_factored(b, c))``); the mean absolute difference over
   the 42 dimensions and the samples.
 * **Accuracy** per head: argmax button class == target; argmax camera class == target over camera-on
@@ -25,71 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .actions import (
-    BUTTON_CLASS_TABLE,
-    CAMERA_CLASS_TABLE,
-    CAMERA_NULL_BIN,
-    CAMERA_ON_TABLE,
-    N_CAMERA_BINS,
-)
-
-# float32 views of the action tables, built once.
-_BUTTONS_CB = np.asarray(BUTTON_CLASS_TABLE, np.float32)  # [8641, 20]
-_CAMERA_ON_C = np.asarray(CAMERA_ON_TABLE, np.float32)  # [8641]
-_EYE = np.eye(N_CAMERA_BINS, dtype=np.float32)
-_PITCH_CK = _EYE[CAMERA_CLASS_TABLE[:, 0]]  # [121, 11]: camera class -> one-hot pitch bin
-_YAW_CK = _EYE[CAMERA_CLASS_TABLE[:, 1]]  # [121, 11]
-_NULL_K = _EYE[CAMERA_NULL_BIN]  # [11]
+from ..actions import binary_marginals, camera_on, target_binary
 
 SUM_KEYS = ("n", "n_on", "ce_buttons", "ce_camera", "mae", "correct_buttons", "correct_camera")
-
-
-def binary_marginals(button_logp, camera_logp) -> jax.Array:
-    """Marginal probability of every binary-vector entry: ``[N, 8641], [N, 121] -> [N, 42]``.
-
-    Inputs are log-probabilities (logits are fine too: they are normalised here). Buttons:
-    ``p_button @ BUTTON_CLASS_TABLE``; each camera axis: ``P(on) * marginal of the camera class over that
-    axis's bins + P(off) * one-hot(null bin 5)``, with ``P(on) = p_button @ CAMERA_ON_TABLE``.
-    """
-    p_b = jnp.exp(jax.nn.log_softmax(jnp.asarray(button_logp, jnp.float32), axis=-1))
-    p_c = jnp.exp(jax.nn.log_softmax(jnp.asarray(camera_logp, jnp.float32), axis=-1))
-    buttons = p_b @ _BUTTONS_CB
-    on = (p_b @ _CAMERA_ON_C)[..., None]
-    pitch = on * (p_c @ _PITCH_CK) + (1.0 - on) * _NULL_K
-    yaw = on * (p_c @ _YAW_CK) + (1.0 - on) * _NULL_K
-    return jnp.concatenate([buttons, pitch, yaw], axis=-1)
-
-
-def binary_marginals_numpy(button_logp, camera_logp) -> np.ndarray:
-    """:func:`binary_marginals` in float64 numpy, for small host-side computations (no compilation)."""
-    lb = np.asarray(button_logp, np.float64)
-    lc = np.asarray(camera_logp, np.float64)
-    p_b = np.exp(lb - lb.max(-1, keepdims=True))
-    p_b /= p_b.sum(-1, keepdims=True)
-    p_c = np.exp(lc - lc.max(-1, keepdims=True))
-    p_c /= p_c.sum(-1, keepdims=True)
-    on = (p_b @ _CAMERA_ON_C.astype(np.float64))[..., None]
-    pitch = on * (p_c @ _PITCH_CK) + (1.0 - on) * _NULL_K
-    yaw = on * (p_c @ _YAW_CK) + (1.0 - on) * _NULL_K
-    return np.concatenate([p_b @ _BUTTONS_CB.astype(np.float64), pitch, yaw], axis=-1)
-
-
-def target_binary(button_class, camera_class) -> jax.Array:
-    """The binary vector ``[N, 42]`` of a label after the hierarchical round trip (jit-safe).
-
-    Equals ``actions.binary_vector(*actions.classes_to_factored(button_class, camera_class))``.
-    """
-    bc = jnp.asarray(button_class)
-    cc = jnp.asarray(camera_class)
-    on = jnp.asarray(_CAMERA_ON_C)[bc][..., None]
-    pitch = on * jnp.asarray(_PITCH_CK)[cc] + (1.0 - on) * _NULL_K
-    yaw = on * jnp.asarray(_YAW_CK)[cc] + (1.0 - on) * _NULL_K
-    return jnp.concatenate([jnp.asarray(_BUTTONS_CB)[bc], pitch, yaw], axis=-1)
-
-
-def camera_on(button_class) -> jax.Array:
-    """1.0 where the button class's camera meta-action is on, else 0.0: ``[N] -> [N]``."""
-    return jnp.asarray(_CAMERA_ON_C)[jnp.asarray(button_class)]
 
 
 def _pick(logp_nc, target_n):
@@ -179,7 +117,6 @@ __all__ = [
     "SUM_KEYS",
     "accuracy",
     "binary_marginals",
-    "binary_marginals_numpy",
     "camera_on",
     "cross_entropy",
     "mae",

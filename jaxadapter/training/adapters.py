@@ -55,14 +55,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import nn
-from .actions import BINARY_DIM, N_BUTTON_CLASSES, N_CAMERA_CLASSES
+import jaxadapter.nn as nn
+
+from ..actions import BINARY_DIM, N_BUTTON_CLASSES, N_CAMERA_CLASSES
+from ..errors import AdapterError
 
 PARAM_BUDGET = 500_000_000  # backbone + adapter, the seed abstract's budget
-
-
-class AdapterError(ValueError):
-    """An adapter configuration or its inputs do not fit together; the message says which and how."""
 
 
 @dataclass(frozen=True)

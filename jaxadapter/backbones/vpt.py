@@ -51,17 +51,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import nn
-from .actions import N_BUTTON_CLASSES, N_CAMERA_CLASSES
-from .convert import (
-    CheckpointError,
-    assign_strict,
-    flatten,
-    params_digest,
-    read_model_pickle,
-    read_torch_state_dict,
-    unflatten,
-)
+import jaxadapter.nn as nn
+
+from ..actions import N_BUTTON_CLASSES, N_CAMERA_CLASSES
+from ..errors import CheckpointError
+from ..utils import flatten, params_digest, unflatten
+from .checkpoints import assign_strict, read_model_pickle, read_torch_state_dict
 
 N_BASIS = 10  # relative-attention basis functions (xf.AttentionLayerBase)
 CNN_OUTSIZE = 256  # ImgObsProcess(cnn_outsize=256)
@@ -127,7 +122,7 @@ class VPTConfig:
 
     # -- reading a .model file
     @classmethod
-    def from_model_dict(cls, d: dict, filename: str = "<model>") -> "VPTConfig":
+    def from_model_dict(cls, d: dict, filename: str = "<model>") -> VPTConfig:
         """Read ``d["model"]["args"]["net"]["args"]`` and ``d["model"]["args"]["pi_head_opts"]``.
 
         Unknown keys are warned about (naming them and the file); values this port does not implement raise
@@ -156,7 +151,7 @@ class VPTConfig:
         return out
 
     @classmethod
-    def from_json(cls, d: dict, filename: str = "config.json") -> "VPTConfig":
+    def from_json(cls, d: dict, filename: str = "config.json") -> VPTConfig:
         if not isinstance(d, dict):
             raise CheckpointError(f"{filename}: the VPT config is a {type(d).__name__}, not a dict")
         names = {f.name for f in dataclasses.fields(cls)}
@@ -875,7 +870,7 @@ def _resize(frames_thwc: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
 class VPTStream:
     """One episode encoded chunk after chunk; ``encode`` carries the transformer state between calls."""
 
-    def __init__(self, backbone: "VPTBackbone"):
+    def __init__(self, backbone: VPTBackbone):
         self._bb = backbone
         self.state = initial_state(backbone.config, 1)
 
@@ -909,7 +904,7 @@ class VPTBackbone:
         self.num_params = nn.count_params(self.params)
 
     @classmethod
-    def from_converted(cls, config: dict, params: dict, source: dict | None = None, path: str = "<memory>") -> "VPTBackbone":
+    def from_converted(cls, config: dict, params: dict, source: dict | None = None, path: str = "<memory>") -> VPTBackbone:
         """Build from a converted folder's ``config.json`` ``config`` entry and its parameter tree."""
         cfg = VPTConfig.from_json(config, f"{path}/config.json")
         want = param_shapes(cfg)
@@ -926,7 +921,7 @@ class VPTBackbone:
         return cls(cfg, params, source=source, path=path)
 
     @classmethod
-    def random(cls, cfg: VPTConfig | None = None, seed: int = 0) -> "VPTBackbone":
+    def random(cls, cfg: VPTConfig | None = None, seed: int = 0) -> VPTBackbone:
         """Random weights (for demos): ``demo_config()`` unless told otherwise."""
         cfg = cfg or demo_config()
         return cls(cfg, _init_jit(jax.random.key(seed), cfg), source={"random": seed})

@@ -49,7 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .convert import atomic_write_json
+from ..backbones import load_backbone
+from ..errors import CacheError
+from ..utils import atomic_write_json
 
 FORMAT = "jaxadapter.features/1"
 MANIFEST = "manifest.json"
@@ -57,13 +59,6 @@ FEATURE_DTYPES = ("float16", "float32")
 ZS_ARRAYS = ("zs_button_logp", "zs_camera_logp", "zs_marginals")
 # Header fields a cache must agree on with whoever writes to or reads from it (paths are informational).
 _COMPARED = ("format", "identity", "kind", "feature_dim", "input_size", "preprocessing", "dtype", "reader_options")
-
-
-class CacheError(Exception):
-    """A feature cache cannot be used as asked; the message names the folder and what differs."""
-
-
-# ------------------------------------------------------------------------------------------ header
 
 
 def make_header(backbone, options, dtype: str, preprocessing: dict) -> dict:
@@ -167,8 +162,6 @@ def default_cache_dir(data_dir, backbone, *, options=None, dtype: str = "float16
     bb_name = Path(os.path.abspath(path)).name if path else str(getattr(backbone, "kind", "backbone"))
     identity = getattr(backbone, "identity", None)
     if identity is None:  # a path: identity lives in the folder
-        from .backbone import load_backbone
-
         identity = load_backbone(backbone).identity
     opts = options_dict(options)
     suffix = "-f32" if dtype == "float32" else ""
@@ -528,16 +521,8 @@ def open_cache(cache_dir, expect: dict | None = None) -> FeatureCache:
     return FeatureCache(cache_dir, manifest, list(records.values()))
 
 
-def extract(backbone, data_dir, cache_dir=None, **kwargs) -> dict:
-    """The extraction job, :func:`jaxadapter.extract.extract` (re-exported here beside the reader)."""
-    from .extract import extract as _extract
-
-    return _extract(backbone, data_dir, cache_dir, **kwargs)
-
-
 __all__ = [
     "CacheError",
-    "extract",
     "CacheWriter",
     "CachedEpisode",
     "EpisodeWriter",

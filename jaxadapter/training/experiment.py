@@ -12,7 +12,12 @@ import dataclasses
 import math
 from pathlib import Path
 
-from .convert import atomic_write_json
+from ..backbones import load_backbone
+from ..data import features
+from ..data.extract import extract
+from ..utils import atomic_write_json
+from . import loop as training
+from . import plots
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,9 +42,6 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
 
     ``train_cfg_for(adapter) -> training.TrainConfig``. Runs land in ``run_dir/<backbone>-<adapter>/``.
     """
-    from . import features, plots, training
-    from .backbone import load_backbone
-
     summary = {"runs": [], "baselines": {}}
     spec.run_dir.mkdir(parents=True, exist_ok=True)
     names_seen: dict[str, int] = {}
@@ -50,7 +52,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         )
         log(f"[{Path(bb_path).name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
             f"features {backbone.feature_dim}-d; cache {cache_dir}")
-        features.extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+        extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
         cache = features.open_cache(cache_dir)
         label = backbone_label(cache)
         for adapter in spec.adapters:

@@ -1,11 +1,11 @@
-"""The frozen backbone as the rest of the package sees it: frames in, one feature vector per frame out.
+"""The frozen backbones as the rest of the package sees them: frames in, one feature vector per frame out.
 
-A backbone lives in a converted folder (``weights/NAME/``, see :mod:`jaxadapter.convert`); its
+A backbone lives in a converted folder (``weights/NAME/``, written by ``convert_weights.py``); its
 ``config.json`` names the kind, and :func:`load_backbone` hands the folder to that kind's class:
 
-* ``"vpt"``   -> :class:`jaxadapter.vpt.VPTBackbone`
+* ``"vpt"``   -> :class:`jaxadapter.backbones.vpt.VPTBackbone`
 * ``"siglip"`` (FixRes: SigLIP 1 and fixed-resolution SigLIP2) and ``"siglip2"`` (NaFlex)
-  -> :class:`jaxadapter.siglip.SiglipBackbone`
+  -> :class:`jaxadapter.backbones.siglip.SiglipBackbone`
 
 Every backbone class offers:
 
@@ -23,19 +23,18 @@ from __future__ import annotations
 
 import os
 
-from .convert import CheckpointError, load_converted, save_converted
+from ..errors import CheckpointError
+from .checkpoints import load_converted, save_converted
+from .siglip import SiglipBackbone
+from .vpt import VPTBackbone
 
 
 def load_backbone(path: str | os.PathLike):
-    """Load a converted backbone folder (written by ``convert_weights.py`` or :func:`save_backbone`)."""
+    """Load a converted backbone folder (written by ``convert_weights.py`` or :func:`save_converted`)."""
     kind, config, params, source = load_converted(path)
     if kind == "vpt":
-        from .vpt import VPTBackbone
-
         return VPTBackbone.from_converted(config, params, source=source, path=str(path))
     if kind in ("siglip", "siglip2"):
-        from .siglip import SiglipBackbone
-
         return SiglipBackbone.from_converted(kind, config, params, source=source, path=str(path))
     raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
 

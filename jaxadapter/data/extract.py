@@ -1,0 +1,415 @@
+"""The extraction job: encode every episode of a recordings folder once into a feature cache.
+
+``python -m jaxadapter.extract --backbone weights/NAME --data DIR [--out CACHE] [--dtype float16|float32]
+[--shard i/n] [--keep-null] [--float-camera] [--join-segments]``
+
+For every episode (``jaxadapter.contractor``): read the actions, decode and resize the frames in a
+background thread (a bounded queue of chunks, so memory stays bounded whatever the episode length),
+encode them with the backbone's ``stream()`` (VPT causally over the whole episode, its transformer state
+carried from chunk to chunk) and write the features and action arrays into the cache
+(:mod:`jaxadapter.features`). For VPT the pretrained head's log-probabilities are reduced on the fly to
+the per-frame zero-shot baseline arrays (log-prob of the true classes and the binary marginals of
+``actions.binary_marginals``), so training can report it without touching the videos again.
+
+Resumable and shardable: finished episodes are skipped, a half-written one is never taken for
+finished, and ``--shard i/n`` takes every n-th episode of the sorted list starting at i, so n processes
+(or machines sharing the folder) fill one cache between them. One unreadable episode is reported,
+recorded under ``failed/`` and counted; it never stops the job.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import os
+import queue
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxadapter.actions as actions
+from ..backbones import load_backbone
+from ..backbones import vpt
+from ..errors import ExtractError
+from ..utils import progress_bar, put_until_stopped
+from . import contractor
+from . import features as F
+
+CHUNK = 64  # frames per decode/encode chunk
+PREFETCH = 4  # decoded chunks waiting in the queue (each 64 x H x W x 3 uint8)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)`` with ``0 <= i < n``."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ExtractError(f"--shard {text!r}: expected i/n, e.g. 0/4") from None
+    if n < 1 or not 0 <= i < n:
+        raise ExtractError(f"--shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def shard_episodes(episodes: list, shard: tuple[int, int]) -> list:
+    """Episodes of shard ``(i, n)``: every n-th of the list sorted by name, from the i-th."""
+    i, n = shard
+    if n < 1 or not 0 <= i < n:
+        raise ExtractError(f"shard {i}/{n}: need 0 <= i < n")
+    ordered = sorted(episodes, key=lambda e: e.name)
+    return ordered[i::n]
+
+
+def _sources(ep) -> list[str]:
+    """The files an episode was read from, as strings, whatever shape the reader's segments take."""
+    out: list[str] = []
+
+    def add(obj):
+        if isinstance(obj, (str, os.PathLike)):
+            out.append(str(obj))
+        elif isinstance(obj, dict):
+            for v in obj.values():
+                add(v)
+        elif isinstance(obj, (list, tuple)):
+            for v in obj:
+                add(v)
+        elif hasattr(obj, "__dataclass_fields__"):
+            for name in obj.__dataclass_fields__:
+                add(getattr(obj, name))
+
+    add(getattr(ep, "segments", []))
+    return out
+
+
+def _relative(paths: list[str], root: Path) -> list[str]:
+    """Paths relative to the data folder where they lie under it (records stay valid if it moves)."""
+    root = Path(os.path.abspath(root))
+    out = []
+    for p in paths:
+        a = Path(os.path.abspath(p))
+        out.append(str(a.relative_to(root)) if a.is_relative_to(root) else str(a))
+    return out
+
+
+def _estimate_frames(ep) -> int:
+    """Rows in the episode's .jsonl files (a cheap upper bound on its frames, for the progress bar)."""
+    n = 0
+    for s in _sources(ep):
+        if s.endswith(".jsonl"):
+            try:
+                with open(s, "rb") as f:
+                    n += sum(block.count(b"\n") for block in iter(lambda: f.read(1 << 20), b""))
+            except OSError:
+                pass
+    return n
+
+
+def _preprocessing(size: tuple[int, int]) -> dict:
+    """What the frames went through before the backbone (stored in, and compared by, the manifest)."""
+    return {
+        "reader": "jaxadapter.contractor.iter_episode_frames",
+        "cursor": "drawn while isGuiOpen",
+        "resize": "cv2.INTER_LINEAR",
+        "color": "RGB",
+        "size": [int(size[0]), int(size[1])],
+    }
+
+
+class _Producer(threading.Thread):
+    """Reads actions and decodes frames of each episode in turn into a bounded queue.
+
+    Items: ``("start", ep, actions)``, ``("frames", ep, uint8 [t, H, W, 3])``, ``("end", ep, None)``,
+    ``("error", ep, EpisodeError)``, and finally ``("done", None, None)`` or ``("crash", ep, exc)``.
+    """
+
+    def __init__(self, contractor, episodes, options, size, chunk, prefetch):
+        super().__init__(daemon=True, name="extract-decoder")
+        self.c, self.episodes, self.options, self.size, self.chunk = contractor, episodes, options, size, chunk
+        self.q: queue.Queue = queue.Queue(maxsize=prefetch)
+        self.stop = threading.Event()
+
+    def _put(self, item) -> bool:
+        return put_until_stopped(self.q, item, self.stop)
+
+    def run(self):
+        for ep in self.episodes:
+            try:
+                actions = load_actions(self.c, ep, self.options)
+                if not self._put(("start", ep, actions)):
+                    return
+                for frames in self.c.iter_episode_frames(ep, size=self.size, options=self.options, chunk=self.chunk):
+                    if not self._put(("frames", ep, frames)):
+                        return
+                if not self._put(("end", ep, None)):
+                    return
+            except self.c.EpisodeError as e:
+                if not self._put(("error", ep, e)):
+                    return
+            except BaseException as e:  # a bug, not bad data: hand it to the main thread
+                self._put(("crash", ep, e))
+                return
+        self._put(("done", None, None))
+
+    def close(self):
+        self.stop.set()
+        while True:  # unblock a put in progress
+            try:
+                self.q.get_nowait()
+            except queue.Empty:
+                break
+        self.join(timeout=5)
+
+
+def load_actions(contractor, ep, options) -> dict:
+    """The reader's rows for ``ep`` plus ``null_dropped`` (how many null rows ``options.drop_null`` removed).
+
+    Reads the episode once with the null rows kept and drops them here, exactly as
+    ``contractor.load_episode_actions`` does (``rows[~is_null]``), so the count costs no second read.
+    """
+    if not getattr(options, "drop_null", False):
+        rows = contractor.load_episode_actions(ep, options)
+        return {"rows": rows, "null_dropped": 0}
+    rows = contractor.load_episode_actions(ep, dataclasses.replace(options, drop_null=False))
+    keep = ~np.asarray(rows["is_null"], bool)
+    return {"rows": {k: v[keep] for k, v in rows.items()}, "null_dropped": int((~keep).sum())}
+
+
+def _load_backbone(backbone):
+    if isinstance(backbone, (str, os.PathLike)):
+        return load_backbone(backbone)
+    return backbone
+
+
+class _EpisodeJob:
+    """Encodes one episode chunk by chunk into an :class:`~jaxadapter.features.EpisodeWriter`."""
+
+    def __init__(self, cache: F.CacheWriter, bb, ep, actions: dict, dtype: str, chunk: int):
+        self.ep, self.bb, self.actions, self.dtype, self.chunk = ep, bb, actions, dtype, chunk
+        self.length = int(len(actions["button_class"]))
+        self.pos = 0
+        self.vpt = bb.kind == "vpt"
+        self.stream = bb.stream()
+        self.writer = cache.begin(ep.name)
+        self.writer.stream("features", dtype, (self.length, int(bb.feature_dim)))
+        if self.vpt:
+            self.writer.stream("zs_button_logp", np.float32, (self.length,))
+            self.writer.stream("zs_camera_logp", np.float32, (self.length,))
+            self.writer.stream("zs_marginals", np.float32, (self.length, 42))
+
+    def feed(self, frames: np.ndarray) -> None:
+        t = len(frames)
+        if self.pos + t > self.length:
+            raise _Mismatch(f"{self.ep.name}: the video has more frames than the {self.length} action rows (frame {self.pos + t - 1})")
+        sl = slice(self.pos, self.pos + t)
+        if self.vpt:
+            feats, (zs_b, zs_c, zs_m) = self._encode_vpt(frames, self.actions["button_class"][sl], self.actions["camera_class"][sl])
+            self.writer.put("zs_button_logp", self.pos, zs_b)
+            self.writer.put("zs_camera_logp", self.pos, zs_c)
+            self.writer.put("zs_marginals", self.pos, zs_m)
+        else:
+            feats = self.stream.encode(frames)
+        feats = np.asarray(feats, np.float32)
+        if feats.shape != (t, self.bb.feature_dim):
+            raise RuntimeError(f"backbone returned {feats.shape} for {t} frames, expected ({t}, {self.bb.feature_dim})")
+        with np.errstate(over="ignore"):  # checked just below, with a message that says what to do
+            stored = feats.astype(self.dtype)
+        if self.dtype == "float16" and not np.isfinite(stored).all() and np.isfinite(feats).all():
+            raise ExtractError(
+                f"{self.ep.name}: frame {self.pos + int(np.argmin(np.isfinite(stored).all(1)))}: features overflow "
+                f"float16 (max |x| {np.abs(feats).max():.3g}); extract with --dtype float32"
+            )
+        self.writer.put("features", self.pos, stored)
+        self.pos += t
+
+    def _encode_vpt(self, frames, bcls, ccls):
+        """VPT: features and the zero-shot arrays of one chunk, the head's state carried by the stream."""
+        t = len(frames)
+        if hasattr(self.stream, "latents"):  # the latent stays on the device; only [t, 44] come back
+            latent_td = self.stream.latents(frames)[0]
+            n = max(self.chunk, t)  # pad the tail chunk: one compiled shape per job
+            cls = np.zeros((2, n), np.int32)
+            cls[0, :t], cls[1, :t] = bcls, ccls
+            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, jnp.pad(latent_td, ((0, n - t), (0, 0))), cls)
+            return np.asarray(latent_td), tuple(np.asarray(a)[:t] for a in zs)
+        if hasattr(self.stream, "encode_with_log_probs"):
+            feats, logp = self.stream.encode_with_log_probs(frames)
+            return feats, _zero_shot_host(logp, bcls, ccls)
+        raise ExtractError(
+            "this VPT backbone's stream() offers neither latents(chunk) nor encode_with_log_probs(chunk); the "
+            "zero-shot baseline cannot be computed causally over the episode"
+        )
+
+    def finish(self, source_files: list[str], null_dropped: int) -> bool:
+        if self.pos != self.length:
+            raise _Mismatch(f"{self.ep.name}: the video has {self.pos} frames but the actions have {self.length} rows")
+        for key in sorted(self.actions):
+            value = np.asarray(self.actions[key])
+            if value.ndim >= 1 and len(value) == self.length:
+                self.writer.save(key, value)
+        return self.writer.commit({"length": self.length, "null_dropped": int(null_dropped), "sources": source_files})
+
+    def abort(self):
+        self.writer.abort()
+
+
+class _Mismatch(Exception):
+    pass
+
+
+@functools.partial(jax.jit, static_argnums=(0, 2))
+def _zero_shot(heads_fn, params, cfg, latent_td, classes_2t):
+    """VPT's head on latents ``[t, D]`` and the true (button, camera) classes ``[2, t]`` -> (log p(button class)
+    ``[t]``, log p(camera class) ``[t]``, binary marginals ``[t, 42]``), in one jitted call so the
+    ``[t, 8641]`` log-probs never leave the device."""
+    logp = heads_fn(params, cfg, latent_td)
+    b = jnp.take_along_axis(logp["buttons"], classes_2t[0][:, None], axis=-1)[:, 0]
+    c = jnp.take_along_axis(logp["camera"], classes_2t[1][:, None], axis=-1)[:, 0]
+    return b, c, actions.binary_marginals(logp["buttons"], logp["camera"])
+
+
+def _zero_shot_host(logp: dict, bcls, ccls):
+    b, c = np.asarray(logp["buttons"], np.float32), np.asarray(logp["camera"], np.float32)
+    rows = np.arange(len(b))
+    return b[rows, np.asarray(bcls)], c[rows, np.asarray(ccls)], np.asarray(actions.binary_marginals(b, c), np.float32)
+
+
+def extract(
+    backbone,
+    data_dir,
+    cache_dir=None,
+    *,
+    options=None,
+    dtype: str = "float16",
+    shard: tuple[int, int] = (0, 1),
+    progress: bool = True,
+    log=print,
+    chunk: int | None = None,
+    prefetch: int = PREFETCH,
+) -> dict:
+    """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
+
+    ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
+    ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
+    bytes do not depend on it beyond float rounding.
+    Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
+    ``failed``, ``failures`` (messages), ``frames`` (encoded now), ``null_dropped``, ``seconds``.
+    Raises :class:`ExtractError` (no episodes), :class:`~jaxadapter.features.CacheError` (a cache made
+    otherwise) or :class:`~jaxadapter.errors.CheckpointError` (not a backbone folder).
+    """
+    t0 = time.perf_counter()
+    options = options if options is not None else contractor.ReaderOptions()
+    bb = _load_backbone(backbone)
+    chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise ExtractError(f"{data_dir}: no such data folder")
+    cache_dir = Path(cache_dir) if cache_dir is not None else F.default_cache_dir(data_dir, bb, options=options, dtype=dtype)
+    episodes, problems = contractor.find_episodes(data_dir, options)
+    for p in problems:
+        log(f"warning: {p}")
+    if not episodes:
+        raise ExtractError(f"{data_dir}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs in it or below it)")
+    names = sorted(e.name for e in episodes)
+    if len(set(names)) != len(names):
+        dup = next(n for i, n in enumerate(names) if i and names[i - 1] == n)
+        raise ExtractError(f"{data_dir}: two episodes are both named {dup!r}")
+    mine = shard_episodes(episodes, shard)
+    header = F.make_header(bb, options, dtype, _preprocessing(tuple(bb.input_size)))
+    header["data_dir"] = os.path.abspath(data_dir)
+    cache = F.CacheWriter(cache_dir, header, sources=names)
+    cache.clean_stale([e.name for e in mine])
+    pending = [e for e in mine if not cache.is_done(e.name)]
+    summary = {
+        "cache": str(cache_dir),
+        "episodes": len(mine),
+        "done": 0,
+        "skipped": len(mine) - len(pending),
+        "failed": 0,
+        "failures": [],
+        "frames": 0,
+        "null_dropped": 0,
+    }
+    shard_txt = f" (shard {shard[0]}/{shard[1]})" if shard[1] > 1 else ""
+    log(
+        f"extract: {len(mine)} episodes{shard_txt}, {summary['skipped']} already cached, {len(pending)} to do -> {cache_dir} "
+        f"[{bb.kind} {bb.identity[:8]}, {bb.feature_dim}-d {dtype}]"
+    )
+    estimates = {e.name: _estimate_frames(e) for e in pending}
+    bar = progress_bar(sum(estimates.values()) or None, "extract", unit="frames") if progress and pending else None
+
+    def fail(ep, msg):
+        summary["failed"] += 1
+        summary["failures"].append(msg)
+        cache.record_failure(ep.name, msg)
+        log(f"skipping episode {ep.name}: {msg}")
+
+    producer = _Producer(contractor, pending, options, tuple(bb.input_size), chunk, prefetch)
+    producer.start()
+    job: _EpisodeJob | None = None
+    last_manifest = time.monotonic()
+    try:
+        while True:
+            kind, ep, payload = producer.q.get()
+            if kind == "done":
+                break
+            if kind == "crash":
+                raise payload
+            if kind == "start":
+                job = _EpisodeJob(cache, bb, ep, payload["rows"], dtype, chunk)
+                nulls = payload["null_dropped"]
+                continue
+            if kind == "error":
+                if job is not None and job.ep is ep:
+                    job.abort()
+                    job = None
+                fail(ep, str(payload))
+            elif job is None or job.ep is not ep:
+                continue  # the rest of an episode that already failed
+            elif kind == "frames":
+                try:
+                    job.feed(payload)
+                except _Mismatch as e:
+                    job.abort()
+                    job = None
+                    fail(ep, str(e))
+                    continue
+                if bar is not None:
+                    bar.update(len(payload))
+            elif kind == "end":
+                try:
+                    job.finish(_relative(_sources(ep), data_dir), nulls)
+                except _Mismatch as e:
+                    job.abort()
+                    fail(ep, str(e))
+                else:
+                    summary["done"] += 1
+                    summary["frames"] += job.length
+                    summary["null_dropped"] += nulls
+                    if bar is not None:  # replace the estimate by the true length
+                        bar.total = max(bar.total - estimates[ep.name] + job.length, bar.n) if bar.total else None
+                        bar.set_postfix_str(f"{summary['done']}/{len(pending)} episodes")
+                job = None
+                if time.monotonic() - last_manifest > 30:
+                    cache.rebuild_manifest()
+                    last_manifest = time.monotonic()
+    except BaseException:
+        if job is not None:
+            job.abort()
+        raise
+    finally:
+        producer.close()
+        if bar is not None:
+            bar.close()
+        cache.rebuild_manifest()
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    log(
+        f"extract: {summary['done']} episodes done, {summary['skipped']} skipped (already cached), "
+        f"{summary['failed']} failed; {summary['frames']} frames, {summary['null_dropped']} null frames dropped; "
+        f"{summary['seconds']:.1f}s -> {cache_dir}"
+    )
+    return summary

@@ -1,0 +1,127 @@
+"""Helpers shared by every layer: atomic file writes, pytrees <-> flat ``a/b/0/c`` dicts, parameter
+digests, and the bounded-queue idiom of the background threads. Imports nothing of the package.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+
+# ------------------------------------------------------------------------------------------- files
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write to a temporary file beside ``path``, fsync, then rename over it.
+
+    The file gets the mode an ordinary ``open()`` would give it (0666 less the umask), not mkstemp's 0600,
+    so that colleagues on a shared folder can read runs and caches.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
+
+
+# --------------------------------------------------------------------------------- pytrees <-> flat
+
+
+def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """Nested dicts (and lists) of arrays -> ``{"a/b/0/c": array}``."""
+    out = {}
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree)
+    for k, v in items:
+        path = f"{prefix}{k}"
+        if isinstance(v, (dict, list, tuple)):
+            out.update(flatten(v, path + "/"))
+        else:
+            out[path] = v
+    return out
+
+
+def unflatten(flat: dict[str, np.ndarray]) -> dict:
+    """Inverse of :func:`flatten`; dicts whose keys are 0..n-1 become lists."""
+    root: dict = {}
+    for path, v in flat.items():
+        node = root
+        parts = path.split("/")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = v
+    return _lists(root)
+
+
+def _lists(node):
+    if not isinstance(node, dict):
+        return node
+    node = {k: _lists(v) for k, v in node.items()}
+    if node and all(k.isdigit() for k in node) and sorted(int(k) for k in node) == list(range(len(node))):
+        return [node[str(i)] for i in range(len(node))]
+    return node
+
+
+def params_digest(flat: dict[str, np.ndarray], config: dict) -> str:
+    """A stable hash of a configuration and its parameters (for cache manifests)."""
+    h = hashlib.sha256(json.dumps(config, sort_keys=True).encode())
+    for k in sorted(flat):
+        a = np.ascontiguousarray(flat[k])
+        h.update(k.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------- threads
+
+
+def put_until_stopped(q: queue.Queue, item, stop: threading.Event, poll_s: float = 0.1) -> bool:
+    """Put ``item`` into the bounded queue ``q``, waiting for room; False if ``stop`` was set first.
+
+    Polling lets a producer blocked on a full queue notice that its consumer has gone away.
+    """
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=poll_s)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+# ---------------------------------------------------------------------------------------- progress
+
+
+def progress_bar(total: int | None, desc: str, unit: str = "it", **kwargs):
+    """A tqdm bar on stderr: redrawn a few times a second on a terminal, a line every 10 s in a log."""
+    from tqdm.auto import tqdm
+
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, desc=desc, unit=unit, unit_scale=False, dynamic_ncols=True,
+                mininterval=0.2 if tty else 10.0, file=sys.stderr, **kwargs)
