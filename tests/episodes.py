@@ -13,8 +13,9 @@ Import it from any test (pytest puts ``tests/`` on ``sys.path``)::
   (or ``n_frames`` frames); frame ``i`` is a flat grey of level :func:`frame_level` ``(i)`` so tests can tell
   frames apart after decoding.
 * :func:`write_bad_variants` writes one broken episode per failure the reader must report and returns them.
-* :func:`vpt_reference` loads VPT's own conversion functions from the local mirror of OpenAI's
-  Video-Pre-Training repository, when it is present, as an executable reference (``None`` otherwise).
+* :func:`vpt_reference` loads VPT's own conversion functions from a checkout (or bare git dir) of OpenAI's
+  Video-Pre-Training repository named by the environment variable ``VPT_REPO``, as an executable reference
+  (``None`` when it is unset or holds no such files).
 """
 
 from __future__ import annotations
@@ -174,11 +175,11 @@ def write_unpaired(folder) -> tuple[Path, Path]:
 
 # ------------------------------------------------------------------------------ VPT's own code
 
-VPT_REPO = os.environ.get("VPT_REPO", "/work/.mirror/openai+Video-Pre-Training/repo")
-
-
 def _vpt_source(relpath: str) -> str | None:
-    repo = Path(VPT_REPO)
+    """``relpath`` of OpenAI's repository from ``$VPT_REPO`` (a checkout or a bare git dir); None when unset."""
+    if not os.environ.get("VPT_REPO"):
+        return None
+    repo = Path(os.environ["VPT_REPO"])
     if (repo / relpath).is_file():  # a checkout
         return (repo / relpath).read_text()
     try:  # a bare git directory
@@ -235,7 +236,7 @@ def vpt_reference():
     """VPT's ``Buttons``, ``CameraQuantizer``, ``CameraHierarchicalMapping`` and ``json_action_to_env_action``.
 
     Executed from the mirror's source text (only those definitions, with tiny stand-ins for ``attr`` and
-    ``gym3.types``), so tests can compare against the original code. ``None`` when the mirror is absent.
+    ``gym3.types``), so tests can compare against the original code. ``None`` without ``$VPT_REPO``.
     """
     if "ns" in _VPT_CACHE:
         return _VPT_CACHE["ns"]

@@ -1,4 +1,7 @@
-"""jaxadapter.actions against hand-computed cases and, when the mirror is present, VPT's own code."""
+"""jaxadapter.actions against hand-computed cases, cases computed once with OpenAI's own code, and (when
+``VPT_REPO`` names a checkout of openai/Video-Pre-Training) that code itself on random inputs."""
+
+import hashlib
 
 import numpy as np
 import pytest
@@ -170,11 +173,94 @@ def test_bad_shapes_say_what_they_got():
         A.classes_to_factored(np.array([8641]), np.array([0]))
 
 
+# ---- written out from OpenAI's Video-Pre-Training at 095519fb (lib/actions.py, lib/action_mapping.py),
+# computed once with the definitions tests/episodes.py:vpt_reference executes, so that they run everywhere.
+
+# CameraQuantizer(camera_maxval=10, camera_binsize=2, quantization_scheme="mu_law", mu=10).discretize(deg);
+# the +-1e-9 pairs straddle the bin edges 11**(k/10) - 1, k = 1, 3, 5, 7, 9.
+VPT_DISCRETIZE = [
+    (0.0, 5), (0.15, 5), (0.2709816142101407, 5), (0.2709816162101408, 6), (0.5, 6), (0.75, 6), (1.0, 6),
+    (1.0531364126588438, 6), (1.053136414658844, 7), (1.5, 7), (2.0, 7), (2.3166247893553997, 7),
+    (2.3166247913554, 8), (2.5, 8), (3.0, 8), (4.0, 8), (4.357656668484113, 8), (4.357656670484113, 9), (5.0, 9),
+    (6.0, 9), (7.0, 9), (7.654727863164496, 9), (7.654727865164496, 10), (8.0, 10), (9.0, 10), (10.0, 10),
+    (10.5, 10), (45.0, 10), (180.0, 10),
+]
+# CameraQuantizer(...).undiscretize(bin) for bins 0..10 (the same float64 bits)
+VPT_UNDISCRETIZE = [-10.0, -5.809483127522302, -3.2153691330919005, -1.6094986352788734, -0.6153942662021781, 0.0,
+                    0.6153942662021781, 1.6094986352788734, 3.2153691330919005, 5.809483127522302, 10.0]
+# CameraHierarchicalMapping(n_camera_bins=11).from_factored({"buttons", "camera"}): (pressed, bins) -> classes
+VPT_FROM_FACTORED = [
+    ((), (5, 5), (0, 60)),
+    (("forward",), (5, 5), (288, 60)),
+    (("forward", "back"), (5, 5), (0, 60)),
+    (("left", "right"), (5, 5), (0, 60)),
+    (("sneak", "sprint"), (5, 5), (64, 60)),
+    (("hotbar.1", "hotbar.5"), (5, 5), (4320, 60)),
+    (("hotbar.9", "hotbar.2"), (5, 5), (7776, 60)),
+    (("attack",), (5, 6), (5, 61)),
+    ((), (0, 10), (1, 10)),
+    (("inventory",), (5, 5), (8640, 60)),
+    (("inventory", "forward", "attack"), (2, 9), (8640, 60)),
+    (("back", "right", "sneak", "use", "drop", "attack", "jump", "hotbar.3"), (1, 2), (3455, 13)),
+    (("forward", "sprint", "jump"), (7, 3), (323, 80)),
+    (("use",), (10, 10), (17, 120)),
+    (("drop", "left"), (4, 5), (105, 49)),
+    (("forward", "back", "left", "sprint", "sneak", "hotbar.4", "hotbar.8", "attack"), (6, 0), (7077, 66)),
+]
+# CameraHierarchicalMapping(n_camera_bins=11).to_factored: classes -> (pressed, bins)
+VPT_TO_FACTORED = [
+    ((0, 60), (), (5, 5)),
+    ((0, 37), (), (5, 5)),
+    ((1, 0), (), (0, 0)),
+    ((288, 60), ("forward",), (5, 5)),
+    ((289, 120), ("forward",), (10, 10)),
+    ((577, 13), ("back",), (1, 2)),
+    ((864, 60), ("hotbar.1",), (5, 5)),
+    ((7777, 61), ("hotbar.9",), (5, 6)),
+    ((8639, 110), ("attack", "back", "jump", "right", "sneak", "use", "drop", "hotbar.9"), (10, 0)),
+    ((8640, 60), ("inventory",), (5, 5)),
+    ((8640, 23), ("inventory",), (2, 1)),
+    ((4321, 5), ("hotbar.5",), (0, 5)),
+]
+# sha256 of to_factored's buttons over all 8641 classes (uint8 [8641, 20], C order), and of
+# np.packbits(BUTTON_IDX_TO_CAMERA_META_OFF) (4320 classes off)
+VPT_TABLE_SHA256 = "8095b2b649cd92f846d7a65d642debf947775da06b7dcb0bc6f94272c9d3f863"
+VPT_META_OFF_SHA256 = "ae088f3ac73d441b30e9e6e2fe64a8367150b58617d51442d59064776b508a30"
+# lib/actions.py Buttons.ALL
+VPT_BUTTONS = ("attack", "back", "forward", "jump", "left", "right", "sneak", "sprint", "use", "drop", "inventory",
+               "hotbar.1", "hotbar.2", "hotbar.3", "hotbar.4", "hotbar.5", "hotbar.6", "hotbar.7", "hotbar.8", "hotbar.9")
+
+
+def test_quantizer_as_vpt_computed_it():
+    deg = np.array([d for d, _ in VPT_DISCRETIZE])
+    expect = np.array([b for _, b in VPT_DISCRETIZE])
+    assert A.camera_to_bins(np.stack([deg, -deg], 1)).tolist() == np.stack([expect, 10 - expect], 1).tolist()
+    got = A.bins_to_camera(np.stack([np.arange(11), np.arange(11)], 1))
+    assert got[:, 0].tolist() == VPT_UNDISCRETIZE and got[:, 1].tolist() == VPT_UNDISCRETIZE
+    assert A.BUTTONS == VPT_BUTTONS
+
+
+def test_hierarchical_mapping_as_vpt_computed_it():
+    buttons = np.concatenate([press(*names) for names, _, _ in VPT_FROM_FACTORED])
+    bc, cc = A.factored_to_classes(buttons, np.array([bins for _, bins, _ in VPT_FROM_FACTORED]))
+    assert list(zip(bc.tolist(), cc.tolist())) == [classes for _, _, classes in VPT_FROM_FACTORED]
+    b, bins = A.classes_to_factored(*np.array([classes for classes, _, _ in VPT_TO_FACTORED]).T)
+    assert [tuple(A.BUTTONS[j] for j in np.flatnonzero(r)) for r in b] == [tuple(sorted(n, key=A.BUTTONS.index))
+                                                                        for _, n, _ in VPT_TO_FACTORED]
+    assert [tuple(r) for r in bins.tolist()] == [bins for _, _, bins in VPT_TO_FACTORED]
+    table = np.ascontiguousarray(A.classes_to_factored(np.arange(8641), np.full(8641, 60))[0].astype(np.uint8))
+    assert hashlib.sha256(table.tobytes()).hexdigest() == VPT_TABLE_SHA256
+    assert hashlib.sha256(np.packbits(~A.CAMERA_ON_TABLE).tobytes()).hexdigest() == VPT_META_OFF_SHA256
+
+
+# ---- the same code itself, on random inputs, where VPT_REPO names a checkout (or bare git dir) of it
+
+
 @pytest.fixture(scope="module")
 def vpt():
     ref = vpt_reference()
     if ref is None:
-        pytest.skip("VPT source mirror not present (set VPT_REPO to a checkout of openai/Video-Pre-Training)")
+        pytest.skip("extra check: set VPT_REPO to a checkout of openai/Video-Pre-Training (the written-out cases run anyway)")
     return ref
 
 

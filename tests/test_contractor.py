@@ -1,7 +1,9 @@
-"""jaxadapter.contractor: VPT's conversion line by line, frames with the cursor, episodes, bad input."""
+"""jaxadapter.contractor: VPT's conversion line by line (cases written out from OpenAI's code, and that code itself
+where ``VPT_REPO`` names it), frames with the cursor, episodes, bad input."""
 
 import copy
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -129,10 +131,61 @@ def _random_lines(rng, n):
     return lines
 
 
-def test_matches_vpt_conversion(tmp_path):
+# Lines covering each rule, and what OpenAI's pipeline makes of them: written out from Video-Pre-Training at
+# 095519fb, run_inverse_dynamics_model.py json_action_to_env_action + data_loader.py's stuck-attack and hotbar
+# fixes (the loop in _vpt_rows above) + lib/actions.py CameraQuantizer.discretize + agent.py's null check.
+VPT_LINES = [
+    line(buttons=[0], new_buttons=[0], keys=[W]),  # 0 attack stuck down by the recorder
+    line(buttons=[0], keys=[W, "key.keyboard.left.control"], dx=7.0, dy=-13.0),  # 1 still stuck; truncated camera
+    line(buttons=[0, 1], dx=6.0),  # 2 0.9 degrees truncates to no turn
+    line(keys=["key.keyboard.t"]),  # 3 an unmapped key only
+    line(keys=["key.keyboard.escape"]),  # 4 ESC: an env action, no policy button
+    line(buttons=[0], new_buttons=[0], dx=-133.0),  # 5 the player presses attack: unstuck
+    line(buttons=[2]),  # 6 pickItem only
+    line(hotbar=4),  # 7 a scroll: the hotbar field changed
+    line(keys=["key.keyboard.f", "key.keyboard.e", "key.keyboard.9", "key.keyboard.space"], hotbar=4),  # 8
+    line(dx=1500.0, dy=5.5),  # 9 a large turn; hotbar back to 0
+    line(hotbar=4),  # 10
+    line(keys=["key.keyboard.s", "key.keyboard.a", "key.keyboard.d", "key.keyboard.left.shift", "key.keyboard.q"],
+         dy=-7.0, hotbar=8),  # 11
+    line(keys=["key.keyboard.1"], buttons=[1]),  # 12
+    line(dx=-6.9, dy=6.9),  # 13 +-1.035 degrees truncate to +-1
+]
+# (line, policy buttons pressed, other env buttons, camera [pitch, yaw], bins, null)
+VPT_ROWS = [
+    (0, ("forward",), (), [0.0, 0.0], [5, 5], False),
+    (1, ("forward", "sprint"), (), [-1.0, 1.0], [4, 6], False),
+    (2, ("use",), (), [0.0, 0.0], [5, 5], False),
+    (3, (), (), [0.0, 0.0], [5, 5], True),
+    (4, (), ("ESC",), [0.0, 0.0], [5, 5], True),
+    (5, ("attack",), (), [0.0, -19.0], [5, 0], False),
+    (6, (), ("pickItem",), [0.0, 0.0], [5, 5], True),
+    (7, ("hotbar.5",), (), [0.0, 0.0], [5, 5], True),
+    (8, ("jump", "inventory", "hotbar.9"), ("swapHands",), [0.0, 0.0], [5, 5], False),
+    (9, ("hotbar.1",), (), [0.0, 225.0], [5, 10], False),
+    (10, ("hotbar.5",), (), [0.0, 0.0], [5, 5], True),
+    (11, ("back", "left", "right", "sneak", "drop", "hotbar.9"), (), [-1.0, 0.0], [4, 5], False),
+    (12, ("use", "hotbar.1"), (), [0.0, 0.0], [5, 5], False),
+    (13, (), (), [1.0, -1.0], [6, 4], False),
+]
+
+
+def test_conversion_as_vpt_computed_it(tmp_path):
+    r = read(tmp_path, VPT_LINES)
+    extra = {"ESC": r["esc"], "pickItem": r["pick_item"], "swapHands": r["swap_hands"]}
+    for i, pressed, others, camera, bins, null in VPT_ROWS:
+        assert r["buttons"][i].tolist() == row(*pressed), i
+        assert tuple(k for k, v in extra.items() if v[i]) == others, i
+        assert r["camera"][i].tolist() == camera and r["camera_bins"][i].tolist() == bins, i
+        assert bool(r["is_null"][i]) == null, i
+
+
+def test_conversion_matches_vpt_itself(tmp_path):
     vpt = vpt_reference()
     if vpt is None:
-        pytest.skip("VPT source mirror not present")
+        pytest.skip("extra check: set VPT_REPO to a checkout of openai/Video-Pre-Training (the written-out cases run anyway)")
+    ref = _vpt_rows(vpt, VPT_LINES)
+    assert [(x[1].tolist(), x[2].tolist(), x[3]) for x in ref] == [(c, b, n) for _, _, _, c, b, n in VPT_ROWS]
     assert vpt.KEYBOARD_BUTTON_MAPPING == C.KEYBOARD_BUTTON_MAPPING
     lines = _random_lines(np.random.default_rng(0), 400)
     r = read(tmp_path, lines)
@@ -278,10 +331,9 @@ def test_bad_input_messages(tmp_path):
 
 
 def _index_path():
-    for p in (Path("/work/shared/data/find-cave-Jul-28.json"), REPO / ".." / "shared" / "data" / "find-cave-Jul-28.json"):
-        if p.is_file():
-            return p
-    return None
+    """OpenAI's find-cave index: ``$CONTRACTOR_INDEX``, else where the README's example finds it (../shared/data)."""
+    p = Path(os.environ.get("CONTRACTOR_INDEX") or REPO / ".." / "shared" / "data" / "find-cave-Jul-28.json")
+    return p if p.is_file() else None
 
 
 def test_read_real_index_and_cli(capsys):
