@@ -11,16 +11,22 @@ reader options: null lines dropped, the GUI cursor drawn) and the action history
 as in training and validation, so the metrics are comparable with ``val_ce`` / ``val_mae``; they are
 reported over all frames and over the frames that have a full window of T-1 previous steps.
 
-Each output line: ``{"frame", "button_class", "camera_class", "action"}`` (the env action dict; camera as
-[pitch, yaw] degrees), plus with ``--jsonl``: ``"true_button_class", "true_camera_class", "ce",
+Each output line: ``{"frame", "button_class", "camera_class", "action"}`` (``frame``: the 0-based index of
+the frame in the video; the env action dict, camera as [pitch, yaw] degrees), plus with ``--jsonl``: ``"true_button_class", "true_camera_class", "ce",
 "ce_buttons", "ce_camera", "abs_err"`` (MAE of the binary vector), ``"correct_buttons"``,
 ``"correct_camera"`` (null where the true camera meta-action is off) and ``"full_window"``. The metrics
 go to ``OUT.metrics.json`` and are printed. Default ``OUT``: ``RUN/predictions/<video name>.jsonl``.
+
+With ``--jsonl`` some frames get no prediction, as in training: a frame whose recorded action is null (when
+the run dropped null actions) and, under the run's ``frame_slack``, a frame past the last line. The log line
+says how many and why, and ``OUT.metrics.json`` lists them (``"dropped_frames": {"null_action": [...],
+"no_action_line": [...]}``) with the video's frame count.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -40,7 +46,8 @@ def _video_frames(path: Path, size_hw, chunk: int = 64):
 
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
-        raise PredictError(f"{path}: cannot open the video (missing, corrupt or not a video file)")
+        why = contractor.video_problem(path) if path.suffix.lower() in (".mp4", ".m4v", ".mov") else "not a video OpenCV reads"
+        raise PredictError(f"{path}: cannot open the video ({why})")
     h, w = size_hw
     buf = []
     try:
@@ -77,6 +84,7 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
     sums = {"n": 0, "n_on": 0, "ce_b": 0.0, "ce_c": 0.0, "abs": 0.0, "hit_b": 0, "hit_c": 0}
     full = dict(sums)
 
+    dropped: dict[str, list[int]] = {}
     if jsonl is not None:
         jsonl = Path(jsonl)
         if not jsonl.is_file():
@@ -85,10 +93,12 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
         options = contractor.ReaderOptions(**{k: v for k, v in opts.items() if k in contractor.ReaderOptions.__dataclass_fields__})
         ep = contractor.EpisodeFiles(video.stem, ((video, jsonl),))
         rows = contractor.load_episode_actions(ep, options)
-        true_b, true_c = rows["button_class"], rows["camera_class"]
+        true_b, true_c, frame_of = rows["button_class"], rows["camera_class"], rows["frame"]
+        n_video, dropped = _dropped_frames(ep, options)
         chunks = contractor.iter_episode_frames(ep, size, options)
     else:
         true_b = true_c = None
+        n_video, frame_of = _header_frames(video), None
         chunks = _video_frames(video, size)
 
     i = 0
@@ -97,7 +107,8 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
         for feat in feats:
             agent.push_features(feat)
             p = agent.predict_window()
-            rec = {"frame": i, "button_class": p["button_class"], "camera_class": p["camera_class"],
+            rec = {"frame": i if frame_of is None else int(frame_of[i]), "button_class": p["button_class"],
+                   "camera_class": p["camera_class"],
                    "action": _jsonable_action(to_env(p["button_class"], p["camera_class"]))}
             if true_b is not None:
                 tb, tc = int(true_b[i]), int(true_c[i])
@@ -134,10 +145,47 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
     metrics = {}
     if true_b is not None:
         metrics = {"video": str(video), "jsonl": str(jsonl), "run": str(run_dir), "window": t,
+                   "video_frames": n_video, "predicted_frames": i, "dropped_frames": dropped,
                    "all_frames": _finish(sums), "full_windows": _finish(full)}
         atomic_write_json(out.with_suffix(".metrics.json"), metrics)
-    log(f"wrote {i} predicted actions to {out}")
+    log(f"wrote {i} predicted actions to {out}{_coverage(i, n_video, dropped)}")
     return metrics
+
+
+def _header_frames(video: Path) -> int | None:
+    """The frame count the video's header states (None when it states none)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(video))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    return n if n > 0 else None
+
+
+def _dropped_frames(ep, options) -> tuple[int, dict[str, list[int]]]:
+    """The video's frame count, and the video frames the reader gives no row (``{reason: [frame, ...]}``)."""
+    mp4, jsonl = ep.segments[0]
+    n_video = contractor.video_frame_count(mp4)
+    every = contractor.load_episode_actions(ep, dataclasses.replace(options, drop_null=False))
+    n_rows = len(every["frame"])
+    null = every["frame"][every["is_null"]].tolist() if options.drop_null else []
+    return n_video, {"null_action": null, "no_action_line": list(range(n_rows, n_video))}
+
+
+def _coverage(n_predicted: int, n_video: int | None, dropped: dict[str, list[int]]) -> str:
+    """`` (N of the video's M frames; K skipped: ...)`` for the log line."""
+    if n_video is None:
+        return ""
+    if n_predicted == n_video:
+        return f" (every one of the video's {n_video} frames)"
+    why = {"null_action": "with a null recorded action, dropped as in training",
+           "no_action_line": "past the jsonl's last line (frame_slack)"}
+    parts = [f"{len(v)} {why[k]}" for k, v in dropped.items() if v]
+    if not parts:  # without --jsonl: the decoder stopped before the header's count
+        parts = [f"{n_video - n_predicted} the decoder could not read (the video ends early or is damaged)"]
+    return f" ({n_predicted} of the video's {n_video} frames; skipped: {', '.join(parts)}; each line names its frame)"
 
 
 def _finish(s: dict) -> dict:

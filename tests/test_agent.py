@@ -146,16 +146,24 @@ def test_predict_cli_writes_per_frame_comparison_and_metrics(trained, tmp_path, 
     lines = [json.loads(x) for x in out.read_text().splitlines()]
     assert len(lines) == len(rows["button_class"]) > 0
     assert [r["true_button_class"] for r in lines] == rows["button_class"].tolist()
+    # each prediction names its frame in the video; the frames without one are listed, with the reason
+    null = np.flatnonzero(contractor.read_episode_actions(jsonl)["is_null"]).tolist()
+    assert 0 < len(null) < 30 and [r["frame"] for r in lines] == [f for f in range(30) if f not in null]
     m = json.loads(out.with_suffix(".metrics.json").read_text())
+    assert m["video_frames"] == 30 and m["predicted_frames"] == len(lines) == 30 - len(null)
+    assert m["dropped_frames"] == {"null_action": null, "no_action_line": []}
+    log = capsys.readouterr().out
+    assert f"{len(lines)} of the video's 30 frames; skipped: {len(null)} with a null recorded action" in log
     assert m["all_frames"]["frames"] == len(lines)
     assert m["all_frames"]["ce"] == pytest.approx(np.mean([r["ce"] for r in lines]), rel=1e-9)
     full = [r for r in lines if r["full_window"]]
     assert m["full_windows"]["mae"] == pytest.approx(np.mean([r["abs_err"] for r in full]), rel=1e-9)
-    assert "CE" in capsys.readouterr().out
+    assert "CE" in log
     # without the actions: every frame of the video, the agent's own actions
     out2 = tmp_path / "free.jsonl"
     assert predict.main(["--run", str(root / "run"), "--video", str(mp4), "--out", str(out2)]) == 0
-    assert len(out2.read_text().splitlines()) == 30
+    assert [json.loads(x)["frame"] for x in out2.read_text().splitlines()] == list(range(30))
+    assert "(every one of the video's 30 frames)" in capsys.readouterr().out
     # bad input: one line
     assert predict.main(["--run", str(root / "run"), "--video", str(tmp_path / "none.mp4")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

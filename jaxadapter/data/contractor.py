@@ -42,6 +42,7 @@ import datetime as _dt
 import json
 import os
 import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -50,6 +51,12 @@ import numpy as np
 
 import jaxadapter.actions as A
 from ..errors import EpisodeError
+
+# FFmpeg, inside OpenCV, prints its own lines for a bad video ("[mov,mp4,...] moov atom not found", "[mpeg4 @ ...]
+# header damaged") to stderr before our one message says the same with the file's name. OpenCV reads this
+# setting once, when the process first touches a video, so it is set here, before any reader or writer runs;
+# set OPENCV_FFMPEG_LOGLEVEL yourself (e.g. 16 for FFmpeg's errors) to see them again.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
 
 KEYBOARD_BUTTON_MAPPING: dict[str, str] = {
@@ -321,15 +328,53 @@ def read_episode_actions(jsonl_path, options: ReaderOptions = ReaderOptions()) -
     return _convert(jsonl_path, _read_lines(jsonl_path), options)
 
 
-def _video_frame_count(mp4: Path) -> int:
+def video_problem(mp4) -> str:
+    """Why a video that FFmpeg cannot open is unusable, from its top-level boxes, in a few words.
+
+    An mp4 is a sequence of boxes, each a big-endian 32-bit size (1: a 64-bit size follows; 0: to the end of
+    the file) and a 4-letter type (ISO/IEC 14496-12); a playable one starts with ``ftyp`` and holds a
+    ``moov`` index. This says what FFmpeg's own log would ("moov atom not found"), which is kept quiet.
+    """
+    path = Path(mp4)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            if f.read(8)[4:] != b"ftyp":
+                return "not an mp4: it does not start with an 'ftyp' box"
+            pos, kinds = 0, []
+            while pos + 8 <= size:
+                f.seek(pos)
+                n, kind = struct.unpack(">I4s", f.read(8))
+                n = struct.unpack(">Q", f.read(8))[0] if n == 1 else (size - pos if n == 0 else n)
+                name = kind.decode("latin-1")
+                if n < 8:
+                    return f"corrupt: the box at byte {pos} ('{name}') has size {n}"
+                if pos + n > size:
+                    return f"truncated: its '{name}' box at byte {pos} needs {n} bytes but the file ends {size - pos} bytes later"
+                kinds.append(kind)
+                pos += n
+    except OSError as e:
+        return f"cannot read it: {e.strerror or e}"
+    if b"moov" not in kinds:
+        return "no 'moov' box (the index a player needs; the recording was not finished)"
+    return "corrupt (its boxes look whole, but FFmpeg cannot decode them)"
+
+
+def _cannot_open(mp4: Path) -> EpisodeError:
+    return EpisodeError(f"{mp4}: cannot open the video ({video_problem(mp4)})")
+
+
+def video_frame_count(mp4) -> int:
+    """The frame count an mp4's header states; :class:`EpisodeError` if it cannot be opened or states none."""
     import cv2
 
+    mp4 = Path(mp4)
     if not mp4.is_file():
         raise EpisodeError(f"{mp4}: no such file")
     cap = cv2.VideoCapture(str(mp4))
     try:
         if not cap.isOpened():
-            raise EpisodeError(f"{mp4}: cannot open the video (corrupt, truncated or not an mp4)")
+            raise _cannot_open(mp4)
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     finally:
         cap.release()
@@ -362,7 +407,7 @@ def _segment_rows(ep: EpisodeFiles, options: ReaderOptions) -> list[dict[str, np
     parts = []
     for si, (mp4, jsonl) in enumerate(ep.segments):
         rows = read_episode_actions(jsonl, options)
-        n = _rows_for_segment(Path(mp4), Path(jsonl), len(rows["frame"]), _video_frame_count(Path(mp4)), options)
+        n = _rows_for_segment(Path(mp4), Path(jsonl), len(rows["frame"]), video_frame_count(Path(mp4)), options)
         rows = {k: v[:n] for k, v in rows.items()}
         rows["segment"] = np.full(n, si, np.int64)
         parts.append(rows)
@@ -450,13 +495,13 @@ def iter_episode_frames(
         mp4, jsonl = Path(mp4), Path(jsonl)
         rows = read_episode_actions(jsonl, options)
         n_lines = len(rows["frame"])
-        n_frames = _video_frame_count(mp4)
+        n_frames = video_frame_count(mp4)
         n = _rows_for_segment(mp4, jsonl, n_lines, n_frames, options)
         keep = ~rows["is_null"][:n] if options.drop_null else np.ones(n, bool)
         cap = cv2.VideoCapture(str(mp4))
         try:
             if not cap.isOpened():
-                raise EpisodeError(f"{mp4}: cannot open the video (corrupt, truncated or not an mp4)")
+                raise _cannot_open(mp4)
             for i in range(n):
                 if not keep[i]:
                     ok = cap.grab()  # a dropped row still advances the video
@@ -560,7 +605,11 @@ def download(urls: list[str], out_dir, timeout: float = 30.0, log=print) -> list
 
 
 def check_folder(root: Path, options: ReaderOptions) -> int:
-    """Read every episode under ``root`` and print counts and problems; 1 if any was bad, else 0."""
+    """Read every episode under ``root`` (lines and video headers) and print counts and problems.
+
+    Returns the exit code of ``python -m jaxadapter.contractor check``: 1 if an episode was unreadable or a
+    file had no pair, else 0; the summary line is printed either way.
+    """
     episodes, problems = find_episodes(root, options)
     for p in problems:
         print(f"problem: {p}")
@@ -576,5 +625,6 @@ def check_folder(root: Path, options: ReaderOptions) -> int:
         n, k = len(rows["is_null"]), int((~rows["is_null"]).sum())
         total, kept = total + n, kept + k
         print(f"{ep.name}: {len(ep.segments)} segment(s), {n} lines, {k} kept ({n - k} null)")
-    print(f"{len(episodes)} episode(s), {total} lines, {kept} kept, {len(problems)} problem(s), {bad} unreadable")
+    print(f"{len(episodes)} episode(s): {len(episodes) - bad} readable, {bad} unreadable; {len(problems)} file(s) "
+          f"without a pair; {total} lines, {kept} kept")
     return 1 if bad or problems else 0
