@@ -1,0 +1,205 @@
+"""Every command line run as a user runs it, in a subprocess: an expected error is one ``error:`` line and exit
+2, never a traceback; Ctrl-C is one line and exit 130; a listing whose reader goes away (``| head``) ends
+quietly; ``contractor check`` exits 1 on a bad folder after its summary; FFmpeg's own log stays quiet.
+
+The subprocesses of one test start together (each imports jax, which is most of its time).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import pytest
+from episodes import simple_lines, write_bad_variants, write_episode, write_unpaired
+
+from jaxadapter.backbones import siglip
+from jaxadapter.backbones.checkpoints import save_converted
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = siglip.SiglipVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                 image_size=32, patch_size=16)
+GOOD = "good-0123456789ab-20220715-094908"
+
+
+def _env(**extra) -> dict:
+    """The environment a user has: our checkout importable, Python's stdout buffered (no PYTHONUNBUFFERED), and
+    no OPENCV_FFMPEG_LOGLEVEL (this pytest process set it when it imported the reader)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONUNBUFFERED", "OPENCV_FFMPEG_LOGLEVEL")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env.update(extra)
+    return env
+
+
+def _start(argv: list[str], cwd: Path, env: dict | None = None, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *argv], cwd=cwd, env=env or _env(), stdout=kw.pop("stdout", subprocess.PIPE),
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _finish(procs: dict[str, subprocess.Popen], timeout: float = 300) -> dict[str, tuple[int, str, str]]:
+    out = {}
+    for key, p in procs.items():
+        o, e = p.communicate(timeout=timeout)
+        out[key] = (p.returncode, o or "", e)
+    return out
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """Inputs in the real formats, good and bad, in one folder the commands run in."""
+    w = tmp_path_factory.mktemp("cli")
+    save_converted(w / "bb", "siglip", siglip.config_to_dict(TINY), siglip.init(jax.random.PRNGKey(0), TINY), source={})
+    (w / "badcfg").mkdir()
+    (w / "badcfg" / "config.json").write_text("{not json")
+    (w / "badcfg" / "params.safetensors").write_bytes((w / "bb" / "params.safetensors").read_bytes())
+    write_episode(w / "good", GOOD, simple_lines(8))
+    write_bad_variants(w / "bad")
+    write_unpaired(w / "bad")
+    (w / "notjson.model").write_text("hello")
+    (w / "bad.weights").write_bytes(b"\x80\x02garbage")
+    (w / "hf").mkdir()
+    (w / "hf" / "config.json").write_text("[1, 2")
+    (w / "list.json").write_text("[1, 2, 3]")
+    (w / "offline.json").write_text(json.dumps({"basedir": "http://127.0.0.1:9/", "relpaths": ["a/x.mp4"]}))
+    relpaths = [f"find-cave/rec-{i:05d}-0123456789ab-20220715-094908.mp4" for i in range(3000)]
+    (w / "big.json").write_text(json.dumps({"basedir": "https://example.invalid/data/", "relpaths": relpaths}))
+    (w / "small.json").write_text(json.dumps({"basedir": "https://example.invalid/data/", "relpaths": relpaths[:3]}))
+    (w / "afile").write_text("not a folder\n")
+    return w
+
+
+# (command line, what the one error line must say); every input is wrong in a way a user gets it wrong
+BAD_INPUTS = {
+    "convert": (["-m", "jaxadapter.convert", "vpt", "--model", "notjson.model", "--weights", "bad.weights", "--out", "o"],
+                "notjson.model: not a readable .model pickle"),
+    "convert_weights.py": ([str(ROOT / "convert_weights.py"), "siglip2", "--checkpoint", "hf", "--out", "o"],
+                           "hf/config.json: not valid JSON"),
+    "extract": (["-m", "jaxadapter.extract", "--backbone", "badcfg", "--data", "good", "--no-progress"],
+                "badcfg/config.json: not a valid converted config"),
+    "contractor urls": (["-m", "jaxadapter.contractor", "urls", "list.json"],
+                        "list.json: an index must be an object with 'basedir' and 'relpaths'"),
+    "contractor check": (["-m", "jaxadapter.contractor", "check", "nosuch"], "nosuch: no such directory"),
+    "contractor download": (["-m", "jaxadapter.contractor", "download", "offline.json", "--out", "dl"],
+                            "http://127.0.0.1:9/a/x.mp4: download failed"),
+    "synthetic": (["-m", "jaxadapter.synthetic", "--out", "afile", "--episodes", "1", "--frames", "2"],
+                  "afile: is a file; --out names the folder"),
+    "synthetic (OSError)": (["-m", "jaxadapter.synthetic", "--out", "afile/sub", "--episodes", "1", "--frames", "2"],
+                            "afile/sub: Not a directory"),
+    "predict": (["-m", "jaxadapter.predict", "--run", "bb", "--video", f"good/{GOOD}.mp4"],
+                "bb: not a training run folder"),
+    "train.py": ([str(ROOT / "train.py"), "--data", "good", "--backbone", "badcfg", "--runs", "runs"],
+                 "badcfg/config.json: not a valid converted config"),
+}
+
+
+@pytest.fixture(scope="module")
+def bad_runs(work):
+    return _finish({k: _start(argv, work) for k, (argv, _) in BAD_INPUTS.items()})
+
+
+@pytest.mark.parametrize("command", sorted(BAD_INPUTS))
+def test_an_expected_error_is_one_line_and_exit_2(command, bad_runs):
+    rc, out, err = bad_runs[command]
+    assert "Traceback" not in out + err
+    assert err.splitlines() == [err.strip()] and err.startswith("error: "), err
+    assert BAD_INPUTS[command][1] in err
+    assert rc == 2
+
+
+def test_ctrl_c_is_one_line_and_exit_130(tmp_path):
+    out = tmp_path / "syn"
+    p = _start(["-m", "jaxadapter.synthetic", "--out", str(out), "--episodes", "50", "--frames", "1200", "--no-progress"],
+               tmp_path)
+    deadline = time.monotonic() + 240
+    while not (out / ".partial").is_dir():  # it is writing its first episode
+        assert p.poll() is None and time.monotonic() < deadline, p.communicate()
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    o, err = p.communicate(timeout=120)
+    assert err == "interrupted; run the same command again to resume\n" and o == ""
+    assert p.returncode == 130
+    assert not (out / ".partial").exists()  # the half-written episode is gone; a rerun writes it whole
+
+
+def test_a_listing_cut_short_ends_quietly(work):
+    """``... | head -1`` and ``... | true``: the reader reads a line or nothing and goes away."""
+    cases = {
+        ("urls", "big.json", "read a line"): ["-m", "jaxadapter.contractor", "urls", "big.json"],
+        ("urls", "small.json", "read nothing"): ["-m", "jaxadapter.contractor", "urls", "small.json"],
+        ("check", "bad", "read nothing"): ["-m", "jaxadapter.contractor", "check", "bad"],
+    }
+    procs = {k: _start(argv, work) for k, argv in cases.items()}
+    for (_, _, how), p in procs.items():
+        if how == "read a line":
+            assert p.stdout.readline().startswith("https://example.invalid/data/find-cave/rec-00000-")
+        p.stdout.close()
+    for key, p in procs.items():
+        err = p.stderr.read()
+        assert p.wait(timeout=300) in (0, 1), (key, err)  # 1: check finished its summary before the pipe closed
+        assert "Traceback" not in err and "BrokenPipe" not in err and "Exception ignored" not in err, (key, err)
+
+
+def test_contractor_check_exits_1_on_a_bad_folder_after_its_summary(work):
+    runs = _finish({
+        "bad": _start(["-m", "jaxadapter.contractor", "check", "bad"], work),
+        "good": _start(["-m", "jaxadapter.contractor", "check", "good"], work),
+    })
+    rc, out, err = runs["bad"]
+    lines = out.splitlines()
+    assert rc == 1 and err == ""
+    assert lines[-1] == "8 episode(s): 0 readable, 8 unreadable; 2 file(s) without a pair; 0 lines, 0 kept"
+    assert sum(x.startswith("problem: ") and "no lonely-" in x for x in lines) == 2
+    assert sum(x.startswith("error: ") for x in lines) == 8
+    rc, out, err = runs["good"]
+    assert (rc, err) == (0, "")
+    assert out.splitlines() == [f"{GOOD}: 1 segment(s), 8 lines, 8 kept (0 null)",
+                                "1 episode(s): 1 readable, 0 unreadable; 0 file(s) without a pair; 8 lines, 8 kept"]
+
+
+READ_BAD_VIDEOS = """
+import sys
+from pathlib import Path
+from jaxadapter.data import contractor as C
+from jaxadapter.predict import _video_frames
+for mp4 in sys.argv[1:]:
+    mp4 = Path(mp4)
+    ep = C.EpisodeFiles(mp4.stem, ((mp4, mp4.with_suffix(".jsonl")),))
+    try:
+        print(sum(len(c) for c in C.iter_episode_frames(ep, (32, 32))), "frames")
+    except C.EpisodeError as e:
+        print(e)
+    try:
+        print(sum(len(c) for c in _video_frames(mp4, (32, 32))), "frames")
+    except Exception as e:
+        print(e)
+"""
+
+
+def test_ffmpeg_says_nothing_before_our_message(work, tmp_path):
+    """A truncated mp4 (no moov box) and one with garbage over its middle ("header damaged", "ac-tex damaged")."""
+    damaged = write_episode(tmp_path, GOOD, simple_lines(8)).segments[0][0]
+    data = bytearray(damaged.read_bytes())
+    mid = len(data) // 3
+    data[mid : mid + 2000] = bytes((i * 7919 + 13) % 251 for i in range(2000))
+    damaged.write_bytes(bytes(data))
+    truncated = next((work / "bad" / "truncated_mp4").glob("*.mp4"))
+    argv = ["-c", READ_BAD_VIDEOS, str(truncated), str(damaged)]
+    runs = _finish({"ours": _start(argv, tmp_path), "ffmpeg's log on": _start(argv, tmp_path, _env(OPENCV_FFMPEG_LOGLEVEL="16"))})
+    rc, out, err = runs["ours"]
+    assert (rc, err) == (0, "")
+    lines = out.splitlines()
+    assert f"{truncated}: cannot open the video (truncated: its 'mdat' box at byte" in lines[0]
+    assert f"{truncated}: cannot open the video (truncated: its 'mdat' box at byte" in lines[1]
+    assert f"{damaged}: frame " in lines[2] and "cannot decode" in lines[2]
+    assert lines[3].endswith(" frames") and int(lines[3].split()[0]) < 8
+    # the same reads with FFmpeg's log left on print what we keep quiet (so the check above can fail)
+    rc, out2, err = runs["ffmpeg's log on"]
+    noise = out2 + err  # OpenCV's log callback writes to stdout
+    assert rc == 0 and "moov atom not found" in noise and "damaged" in noise
