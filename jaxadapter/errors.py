@@ -17,6 +17,10 @@ class CheckpointError(JaxAdapterError):
     """A checkpoint or converted folder cannot be used; the message names the file and the place."""
 
 
+class BackboneError(JaxAdapterError, NotImplementedError):
+    """A backbone is asked for what only another kind has (VPT's action heads, asked of SigLIP)."""
+
+
 class FrameError(JaxAdapterError, ValueError):
     """Frames handed to a backbone or preprocessing function have the wrong type or shape."""
 

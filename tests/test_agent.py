@@ -170,3 +170,12 @@ def test_predict_cli_writes_per_frame_comparison_and_metrics(trained, tmp_path, 
     assert len(err) == 1 and "none.mp4: no such video" in err[0]
     assert predict.main(["--run", str(tmp_path / "norun"), "--video", str(mp4)]) == 2
     assert "not a training run folder" in capsys.readouterr().err
+
+
+def test_siglip_has_no_zero_shot_action_heads(trained):
+    from jaxadapter.errors import BackboneError, JaxAdapterError
+
+    root, bb = trained
+    with pytest.raises(BackboneError, match=r"bb: a siglip backbone has no action heads; .* only for VPT backbones"):
+        bb.action_log_probs(_frames(2, size=(32, 32)))
+    assert issubclass(BackboneError, JaxAdapterError)

@@ -74,7 +74,7 @@ import numpy as np
 
 import jaxadapter.nn as nn
 
-from ..errors import CheckpointError, FrameError
+from ..errors import BackboneError, CheckpointError, FrameError
 from ..utils import flatten, params_digest, unflatten
 from .checkpoints import assign_strict, read_hf_state_dict
 
@@ -943,6 +943,13 @@ class SiglipBackbone:
     def stream(self) -> SiglipStream:
         """A stream for chunked encoding; SigLIP is per-frame, so it carries no state."""
         return SiglipStream(self)
+
+    def action_log_probs(self, frames) -> dict[str, np.ndarray]:
+        """Not for SigLIP: zero-shot action heads exist only for VPT backbones (a SigLIP tower has none)."""
+        raise BackboneError(
+            f"{self.path or 'this backbone'}: a {self.kind} backbone has no action heads; zero-shot action "
+            "log-probs exist only for VPT backbones (train an adapter on its features: train.py --backbone ...)"
+        )
 
     def __repr__(self):
         return (f"SiglipBackbone(kind={self.kind!r}, D={self.feature_dim}, layers={self.config.num_hidden_layers}, "
