@@ -93,6 +93,21 @@ def test_idempotent_and_rewrites_half_written(tmp_path):
     )
 
 
+def test_a_warm_run_says_already_there_instead_of_a_bar(tmp_path, capsys):
+    S.write_dataset(tmp_path, episodes=2, frames=20, seed=5, progress=True, segment_frames=8)
+    first = capsys.readouterr().err
+    assert "already there" not in first and "40/40" in first  # a bar over the 2 x 20 frames written
+    S.write_dataset(tmp_path, episodes=2, frames=20, seed=5, progress=True, segment_frames=8)
+    warm = capsys.readouterr().err
+    assert warm == f"synthetic: all 2 episode(s) of 20 frames already there in {tmp_path}\n"
+    S.write_dataset(tmp_path, episodes=3, frames=20, seed=5, progress=True, segment_frames=8)
+    err = capsys.readouterr().err
+    assert f"synthetic: 2 of 3 episode(s) of 20 frames already there in {tmp_path}; writing 1\n" in err
+    assert "20/20" in err and "/60" not in err and "/40" not in err  # the bar counts the frames it writes
+    with pytest.raises(ValueError, match="segment_frames must be > 0, got 0"):
+        S.write_dataset(tmp_path, episodes=1, frames=20, seed=5, progress=False, segment_frames=0)
+
+
 def test_segments_join_back_to_the_episode(tmp_path):
     whole = S.write_dataset(tmp_path / "whole", episodes=1, frames=50, seed=2, progress=False)[0]
     segs = S.write_dataset(tmp_path / "segs", episodes=1, frames=50, seed=2, progress=False, segment_frames=20)[0]

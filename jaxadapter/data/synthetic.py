@@ -34,6 +34,7 @@ import datetime as _dt
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -1090,13 +1091,26 @@ def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool
     """
     if episodes < 0 or frames <= 0:
         raise ValueError(f"episodes must be >= 0 and frames > 0, got {episodes} and {frames}")
+    if segment_frames is not None and segment_frames <= 0:
+        raise ValueError(f"segment_frames must be > 0, got {segment_frames}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    seg = segment_frames or frames
+    counts = [min(seg, frames - k * seg) for k in range(-(-frames // seg))]
+    todo = [i for i in range(episodes) if not all(
+        _complete(out_dir / f"{n}.mp4", out_dir / f"{n}.jsonl", c)
+        for n, c in zip(segment_names(seed, i, frames, segment_frames), counts))]
     bar = None
-    if progress:
-        bar = progress_bar(episodes * frames, "synthetic", unit="frames")
+    if progress:  # a bar only over what is written: a warm run says so instead of a bar at 300,000 frames/s
+        if len(todo) < episodes:
+            there = "all" if not todo else f"{episodes - len(todo)} of"
+            print(f"synthetic: {there} {episodes} episode(s) of {frames} frames already there in {out_dir}"
+                  + (f"; writing {len(todo)}" if todo else ""), file=sys.stderr)
+        if todo:
+            bar = progress_bar(len(todo) * frames, "synthetic", unit="frames")
     try:
-        return [write_episode(out_dir, seed, i, frames, segment_frames, bar) for i in range(episodes)]
+        return [write_episode(out_dir, seed, i, frames, segment_frames, bar if i in todo else None)
+                for i in range(episodes)]
     finally:
         if bar is not None:
             bar.close()
