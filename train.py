@@ -13,7 +13,6 @@ Features are extracted into the cache first when missing (resuming a partial cac
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,8 +24,8 @@ from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.cli import run
 from jaxadapter.data import contractor, synthetic
 from jaxadapter.errors import JaxAdapterError
-from jaxadapter.training import experiment
-from jaxadapter.training.loop import TrainConfig
+from jaxadapter.training import adapters, experiment
+from jaxadapter.training.config import DataConfig, OptimConfig, TrainConfig
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
@@ -51,6 +50,7 @@ def parse_args(argv):
     p.add_argument("--seed", type=int)
     p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run of the same --name")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -59,16 +59,21 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": adapters.FilmAdapterConfig}
+
+
 def train_config_factory(args):
-    overrides = {
-        k: v
-        for k, v in {
-            "epochs": args.epochs, "batch": args.batch, "window": args.window, "stride": args.stride,
-            "lr": args.lr, "seed": args.seed, "balance_power": args.balance_power,
-        }.items()
-        if v is not None
-    }
-    return lambda adapter: dataclasses.replace(TrainConfig(), adapter=adapter, **overrides)
+    """``(adapter kind, feature_dim) -> TrainConfig``: the defaults with the options given on the command line."""
+
+    def given(**kv):
+        return {k: v for k, v in kv.items() if v is not None}
+
+    data = DataConfig(**given(batch=args.batch, stride=args.stride, balance_power=args.balance_power))
+    optim = OptimConfig(**given(lr=args.lr))
+    top = given(epochs=args.epochs, seed=args.seed)
+    window = given(window=args.window)
+    return lambda kind, feature_dim: TrainConfig(ADAPTER_CONFIGS[kind](feature_dim=feature_dim, **window),
+                                                 data=data, optim=optim, **top)
 
 
 def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, episodes: int = DEMO_EPISODES,
@@ -100,10 +105,14 @@ def main(argv=None) -> int:
 
 def _train(args) -> int:
     start = time.perf_counter()
+    if args.resume and args.overwrite:
+        raise JaxAdapterError("--resume continues a run and --overwrite replaces it: give one of them")
     demo = args.data is None and args.backbone is None
     if demo:
+        if not args.overwrite:  # refuse before making the demo's data (run_grid removes the old run otherwise)
+            experiment.claim_run_dir(args.runs / (args.name or "default"), args.resume, overwrite=False)
         data, backbones = prepare_demo()
-        adapters, name = ("transformer", "film"), args.name or "default"
+        kinds, name = ("transformer", "film"), args.name or "default"
     else:
         if args.data is None or not args.backbone:
             raise JaxAdapterError("give both --data and --backbone (or neither, for the demo)")
@@ -112,7 +121,7 @@ def _train(args) -> int:
             raise JaxAdapterError("several --backbone values need --compare")
         if len(backbones) > 1 and args.cache:
             raise JaxAdapterError("--cache names one backbone's cache; leave it out with several --backbone")
-        adapters = ("transformer", "film") if args.compare else (args.adapter,)
+        kinds = ("transformer", "film") if args.compare else (args.adapter,)
         name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
     if not data.is_dir():
         raise JaxAdapterError(f"{data}: no such data folder")
@@ -125,7 +134,8 @@ def _train(args) -> int:
         print(f"warning: {p}", file=sys.stderr)
     if not episodes:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
-    spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options)
+    spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
+                               args.overwrite, options)
     summary = experiment.run_grid(spec, train_config_factory(args))
     print()
     print(experiment.format_table(summary))

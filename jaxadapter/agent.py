@@ -48,7 +48,7 @@ class Agent:
         self.run = loaded["run"]
         self.run_path = Path(run_path)
         self.params = loaded["params"]
-        self.config: adapters.AdapterConfig = loaded["adapter_config"]
+        self.config: adapters.AdapterConfig = loaded["config"].adapter
         self.ratio = loaded["ratio"]
         recorded = self.run.get("backbone", {}) or {}
         if backbone_path is None:

@@ -59,7 +59,7 @@ def test_act_returns_env_actions_and_matches_a_direct_computation(trained):
     small = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_LINEAR) for f in frames])
     feats = bb.encode(small)
     run = training.load_run(root / "run")
-    acfg, params, (rb, rc) = run["adapter_config"], run["params"], run["ratio"]
+    acfg, params, (rb, rc) = run["config"].adapter, run["params"], run["ratio"]
     t = acfg.window
     null = actions.binary_vector(*actions.classes_to_factored([0], [60]))[0]
     history = []

@@ -14,13 +14,17 @@ import hashlib
 import json
 
 import cv2
+import jax
 import numpy as np
+import optax
 import pytest
 from safetensors import safe_open
 
 from jaxadapter import actions
 from jaxadapter.data.sampling import TrainError
+from jaxadapter.training import adapters, checkpoint
 from jaxadapter.training import loop as training
+from jaxadapter.training.config import DataConfig, OptimConfig, TrainConfig
 
 
 class StandInEpisode:
@@ -82,8 +86,9 @@ def make_standin(n_episodes=10, length=100, dim=16, seed=0, stay=0.85, noise=0.5
 
 
 # One configuration for most tests, so the jitted step compiles once for the whole file.
-CFG = training.TrainConfig(adapter="transformer", window=6, batch=32, epochs=2, lr=3e-3, width=32, depth=1, heads=2,
-                           mlp_ratio=2, log_every=10, eval_batch=128, val_fraction=0.2)
+CFG = TrainConfig(adapters.TransformerAdapterConfig(feature_dim=16, window=6, width=32, depth=1, heads=2, mlp_ratio=2),
+                  data=DataConfig(batch=32, eval_batch=128, val_fraction=0.2), optim=OptimConfig(lr=3e-3), epochs=2,
+                  log_every=10)
 
 
 def _tensors(path):
@@ -106,7 +111,7 @@ def test_training_beats_the_class_prior_and_writes_the_run(tmp_path):
     # files
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["backbone"]["identity"] == cache.identity and run["feature_dim"] == 16
-    assert run["train_config"] == CFG.to_dict()
+    assert run["train_config"] == CFG.to_dict() and TrainConfig.from_dict(run["train_config"]) == CFG
     assert set(run["split"]["train"]).isdisjoint(run["split"]["val"])
     lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in lines if r["kind"] == "epoch"] == [1, 2]
@@ -115,7 +120,12 @@ def test_training_beats_the_class_prior_and_writes_the_run(tmp_path):
     assert img is not None and img.shape[0] > 300 and img.shape[1] > 800
     tensors, meta = _tensors(tmp_path / "run" / "checkpoint.safetensors")
     assert meta["epoch"] == "2" and int(meta["step"]) == last["step"]
-    assert any(k.startswith("opt/") for k in tensors)
+    assert TrainConfig.from_dict(json.loads(meta["train_config"])) == CFG
+    # leaves named by their tree path: params as adapters.init names them, adamw's moments under chain part 1
+    w = tensors["params/blocks/0/self_attn/q/weight"]
+    assert w.shape == (32, 32) and tensors["opt/1/0/mu/blocks/0/self_attn/q/weight"].shape == w.shape
+    assert tensors["opt/1/0/nu/head/buttons/bias"].shape == (actions.N_BUTTON_CLASSES,)
+    assert int(tensors["opt/1/0/count"]) == last["step"]
     assert any(f"{m}" in " ".join(logs) for m in ("val CE",))
 
 
@@ -147,8 +157,64 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     kinds = [json.loads(line)["kind"] for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert kinds.count("epoch") == 2
     # a changed configuration is not resumed silently
-    with pytest.raises(TrainError, match=r"cannot resume: the run was made with lr=0.003 \(now 0.001\)"):
-        training.train(cache, tmp_path / "cut", dataclasses.replace(CFG, lr=1e-3), resume=True, log=lambda m: None)
+    with pytest.raises(TrainError, match=r"cut/checkpoint.safetensors: cannot resume: the run was made with "
+                                         r"optim.lr=0.003 \(now 0.001\)"):
+        training.train(cache, tmp_path / "cut", dataclasses.replace(CFG, optim=OptimConfig(lr=1e-3)), resume=True,
+                       log=lambda m: None)
+
+
+def test_checkpoint_round_trip_and_what_does_not_fit(tmp_path):
+    """A checkpoint restores bit for bit into the current trees, and refuses, naming the file and the leaf, an
+    optimiser or adapter it was not made for."""
+    from safetensors.numpy import save_file as save_tensors
+
+    tx = training.make_optimizer(CFG.optim, 100)
+    params = adapters.init(jax.random.PRNGKey(3), CFG.adapter)
+    grads = jax.tree_util.tree_map(lambda x: 0.01 * x + 0.1, params)
+    opt = tx.init(params)
+    _, opt = tx.update(grads, opt, params)  # non-zero moments, count 1
+    ratio = (np.linspace(-1, 1, 8641, dtype=np.float32), np.linspace(0, 1, 121, dtype=np.float32))
+    path = tmp_path / "ck.safetensors"
+    checkpoint.save(path, params, opt, config=CFG, step=7, epoch=1, ratio=ratio)
+    like = jax.eval_shape(tx.init, adapters.abstract(CFG.adapter))
+    ck = checkpoint.load(path, expect=CFG, opt_like=like)
+    assert (ck.config, ck.step, ck.epoch) == (CFG, 7, 1)
+    for want, got in ((params, ck.params), (opt, ck.opt_state)):
+        assert jax.tree_util.tree_structure(want) == jax.tree_util.tree_structure(got)
+        for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(ck.ratio[0], ratio[0])
+
+    # another optimiser: plain Adam names its moments opt/0/mu/..., this file has adamw's opt/1/0/mu/...
+    other = jax.eval_shape(optax.adam(1e-3).init, adapters.abstract(CFG.adapter))
+    with pytest.raises(TrainError, match=r"ck.safetensors: checkpoint has opt/1/0/count .*which the current optimiser "
+                                         r"does not have"):
+        checkpoint.load(path, opt_like=other)
+    tensors, meta = _tensors(path)
+    # a leaf missing
+    damaged = {k: v for k, v in tensors.items() if k != "opt/1/0/nu/blocks/0/gate"}
+    save_tensors(damaged, str(tmp_path / "lack.safetensors"), metadata=meta)
+    with pytest.raises(TrainError, match=r"lack.safetensors: checkpoint lacks opt/1/0/nu/blocks/0/gate \(1,\), which "
+                                         r"the current optimiser needs"):
+        checkpoint.load(tmp_path / "lack.safetensors", opt_like=like)
+    # a leaf of another shape
+    damaged = {**tensors, "opt/1/0/mu/query": np.zeros(33, np.float32)}
+    save_tensors(damaged, str(tmp_path / "shape.safetensors"), metadata=meta)
+    with pytest.raises(TrainError, match=r"shape.safetensors: opt/1/0/mu/query is float32 \(33,\) in the checkpoint "
+                                         r"but the current optimiser needs float32 \(32,\)"):
+        checkpoint.load(tmp_path / "shape.safetensors", opt_like=like)
+    # parameters that do not fit the adapter the metadata describes
+    wide = dataclasses.replace(CFG, adapter=dataclasses.replace(CFG.adapter, width=64))
+    save_tensors(tensors, str(tmp_path / "adapter.safetensors"),
+                 metadata={**meta, "train_config": json.dumps(wide.to_dict())})
+    with pytest.raises(TrainError, match=r"adapter.safetensors: params/action_embed/bias is float32 \(32,\) in the "
+                                         r"checkpoint but the adapter configuration needs float32 \(64,\)"):
+        checkpoint.load(tmp_path / "adapter.safetensors")
+    # a checkpoint of the old format (optimiser arrays by position)
+    save_tensors(tensors, str(tmp_path / "v1.safetensors"), metadata={**meta, "format": "jaxadapter.train/1"})
+    with pytest.raises(TrainError, match=r"v1.safetensors: .*format 'jaxadapter.train/1'.*older version"):
+        checkpoint.load(tmp_path / "v1.safetensors")
 
 
 def test_nan_loss_stops_and_keeps_the_last_checkpoint(tmp_path):
@@ -205,14 +271,13 @@ def test_baselines_match_direct_computation():
 def test_prior_correction_restores_the_natural_prior():
     """A fresh model with zero head weights predicts the sampled prior; corrected, exactly the natural one."""
     cache = make_standin(seed=4, popularity=[0.6, 0.2, 0.1, 0.05, 0.03, 0.02])
-    cfg = dataclasses.replace(CFG, balance_power=0.7)
+    cfg = dataclasses.replace(CFG, data=dataclasses.replace(CFG.data, balance_power=0.7))
     data = training.prepare_data(cache, cfg)
     from jaxadapter.data import sampling
-    from jaxadapter.training import adapters
 
-    s = sampling.BalancedSampler(data.train, cfg.balance_power)
-    acfg = training.adapter_config(cfg, cache.feature_dim)
-    p = adapters.set_output_prior(adapters.init(__import__("jax").random.PRNGKey(0), acfg), *s.sampled_log_prior())
+    s = sampling.BalancedSampler(data.train, cfg.data.balance_power)
+    acfg = cfg.adapter
+    p = adapters.set_output_prior(adapters.init(jax.random.PRNGKey(0), acfg), *s.sampled_log_prior())
     p["head"]["buttons"]["weight"] = p["head"]["buttons"]["weight"] * 0
     p["head"]["camera"]["weight"] = p["head"]["camera"]["weight"] * 0
     m = training.evaluate(p, acfg, data.val, s.log_prior_ratio())
@@ -226,12 +291,19 @@ def test_prior_correction_restores_the_natural_prior():
 def test_bad_inputs_get_one_clear_error(tmp_path):
     cache = make_standin(length=20)
     with pytest.raises(TrainError, match=r"window T=30 is longer than every episode \(the longest, ep\d\d, has 20 steps\)"):
-        training.train(cache, tmp_path / "r", dataclasses.replace(CFG, window=30), log=lambda m: None)
+        training.train(cache, tmp_path / "r", dataclasses.replace(CFG, adapter=dataclasses.replace(CFG.adapter, window=30)),
+                       log=lambda m: None)
     with pytest.raises(TrainError, match="no episodes to train on"):
         training.train(StandInCache([], 16), tmp_path / "r", CFG, log=lambda m: None)
-    with pytest.raises(TrainError, match="adapter must be 'transformer' or 'film'"):
-        training.TrainConfig(adapter="lstm")
+    with pytest.raises(TrainError, match="adapter must be an adapter configuration, got str"):
+        TrainConfig(adapter="lstm")
     with pytest.raises(TrainError, match="warmup is a fraction"):
-        training.TrainConfig(warmup=5)
+        OptimConfig(warmup=5)
+    with pytest.raises(TrainError, match="has 16-d features but the adapter configuration says feature_dim 32"):
+        training.train(cache, tmp_path / "r", dataclasses.replace(CFG, adapter=dataclasses.replace(CFG.adapter, feature_dim=32)),
+                       log=lambda m: None)
+    with pytest.raises(TrainError, match=r"run.json: optim: unknown option 'lrr' \(known: clip, lr, warmup, weight_decay\)"):
+        TrainConfig.from_dict({**CFG.to_dict(), "optim": {"lrr": 1.0}}, where="run.json")
+    assert not (tmp_path / "r").exists()  # nothing is written before the inputs are checked
     with pytest.raises(TrainError, match="not a training run folder"):
         training.load_run(tmp_path / "nothing")

@@ -10,14 +10,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 from pathlib import Path
 
 from ..backbones import load_backbone
 from ..data import features
 from ..data.extract import extract
+from ..errors import TrainError
 from ..utils import atomic_write_json
 from . import loop as training
 from . import plots
+from .loop import backbone_label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,44 +31,77 @@ class GridSpec:
     run_dir: Path
     cache_dir: Path | None = None  # one backbone's cache; None: features.default_cache_dir per backbone
     dtype: str = "float16"
-    resume: bool = False
+    resume: bool = False  # continue the runs of an existing run_dir from their checkpoints
+    overwrite: bool = False  # remove an existing run_dir first
     options: object = None  # contractor.ReaderOptions; None: VPT's defaults
 
 
-def backbone_label(cache) -> str:
-    """'vpt' / 'siglip2' style names for the table; SigLIP FixRes SigLIP2 checkpoints are 'siglip' kind."""
-    return {"siglip": "siglip2", "siglip2": "siglip2"}.get(cache.kind, cache.kind)
+def is_run_folder(path: Path) -> bool:
+    """Whether ``path`` holds what :func:`run_grid` or :func:`training.train` writes (and nothing says otherwise)."""
+    path = Path(path)
+    if (path / "summary.json").is_file() or (path / training.RUN_JSON).is_file():
+        return True
+    return any((c / training.RUN_JSON).is_file() or (c / training.METRICS).is_file() for c in path.iterdir() if c.is_dir())
+
+
+def claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to mix a new grid into an existing run folder unless asked to resume it or to replace it.
+
+    With ``overwrite`` the old folder is removed, but only if it is a run folder (a mistyped ``--runs``
+    or ``--name`` must not delete someone's data). Nothing is created here.
+    """
+    run_dir = Path(run_dir)
+    if not run_dir.exists() or resume:
+        return
+    if not run_dir.is_dir():
+        raise TrainError(f"{run_dir}: exists and is not a folder; give another --name or --runs")
+    if not any(run_dir.iterdir()):
+        return
+    if not overwrite:
+        raise TrainError(f"{run_dir}: a run of this name exists already; continue it with --resume, or start it "
+                         f"again with --overwrite (or give another --name)")
+    if not is_run_folder(run_dir):
+        raise TrainError(f"{run_dir}: is not a training run folder (no summary.json or run.json in it); "
+                         f"not removing it for --overwrite: give another --name or --runs")
+    shutil.rmtree(run_dir)
 
 
 def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     """Extract, train every (backbone, adapter), evaluate baselines; write and return the summary.
 
-    ``train_cfg_for(adapter) -> training.TrainConfig``. Runs land in ``run_dir/<backbone>-<adapter>/``.
+    ``train_cfg_for(adapter, feature_dim) -> TrainConfig``: the run's configuration for the adapter kind,
+    with the backbone's feature width (read from its cache here, the one place it is decided).
+    Runs land in ``run_dir/<backbone>-<adapter>/``. Every backbone is loaded before anything is written,
+    so a wrong path leaves no run folder behind; an existing run folder is refused unless ``spec.resume``
+    or ``spec.overwrite`` (:func:`claim_run_dir`).
     """
+    loaded = [(Path(p), load_backbone(p)) for p in spec.backbones]
+    claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
-    spec.run_dir.mkdir(parents=True, exist_ok=True)
     names_seen: dict[str, int] = {}
-    for bb_path in spec.backbones:
-        backbone = load_backbone(bb_path)
+    while loaded:
+        bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
         cache_dir = spec.cache_dir or features.default_cache_dir(
             spec.data_dir, backbone, options=spec.options, dtype=spec.dtype
         )
-        log(f"[{Path(bb_path).name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
+        log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
             f"features {backbone.feature_dim}-d; cache {cache_dir}")
         extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+        del backbone
         cache = features.open_cache(cache_dir)
-        label = backbone_label(cache)
+        label = backbone_label(cache.kind)
         for adapter in spec.adapters:
-            cfg = train_cfg_for(adapter)
+            cfg = train_cfg_for(adapter, int(cache.feature_dim))
             name = f"{label}-{adapter}"
             names_seen[name] = names_seen.get(name, 0) + 1
             if names_seen[name] > 1:
                 name = f"{name}-{names_seen[name]}"
-            log(f"[{name}] training the {adapter} adapter on {Path(bb_path).name} features")
+            log(f"[{name}] training the {adapter} adapter on {bb_path.name} features")
             record = training.train(cache, spec.run_dir / name, cfg, resume=spec.resume, log=log)
             record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name})
             summary["runs"].append(record)
-        for key, value in training.baselines(cache, train_cfg_for(spec.adapters[0])).items():
+        base_cfg = train_cfg_for(spec.adapters[0], int(cache.feature_dim))
+        for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
         atomic_write_json(spec.run_dir / "summary.json", summary)
         plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")

@@ -1,22 +1,28 @@
-"""Training an adapter on cached backbone features: the jitted step, epochs, evaluation and checkpoints.
+"""Training an adapter on cached backbone features: the jitted step, epochs, evaluation, the run folder.
 
 :func:`train` runs one adapter on one feature cache into a run folder::
 
     runs/NAME/
       run.json                  the configuration, the backbone (path, identity, kind), the split, counts
-      checkpoint.safetensors    after every epoch, atomically: params, optimiser state, step, epoch,
-                                the prior correction; the configuration in the metadata
+      checkpoint.safetensors    after every epoch, atomically (jaxadapter.training.checkpoint): params,
+                                optimiser state, step, epoch, the prior correction, the configuration
       metrics.jsonl             {"kind": "train", ...} every ``log_every`` steps, {"kind": "epoch", ...}
-      curves.png                train / val CE and val MAE against epoch (jaxadapter.plots)
+      curves.png                train / val CE and val MAE against epoch (jaxadapter.training.plots)
+
+It reads as its steps: :func:`plan_run` (split, windows, sampler, batch and step counts),
+:func:`_init_or_resume` (fresh parameters, or the last checkpoint's), then per epoch :func:`_train_epoch`
+(the steps over the sampler's draws), :func:`evaluate` (the validation windows) and :func:`_record_epoch`
+(checkpoint, metrics line, curves, one log line).
 
 The step (forward, hierarchical CE, gradients, ``optax.chain(clip_by_global_norm, adamw)`` with a
-linear warm-up and a cosine decay) is one jitted function whose parameter and optimiser buffers are
-donated. Batches are gathered from the memory-mapped cache by a background thread into a bounded
-queue, so the step does not wait on the disk. At the end of every epoch the validation windows (whole
-validation episodes, never resampled) are scored by a jitted evaluation step: ``val_ce`` (and per head),
-``val_mae``, ``val_acc_buttons``, ``val_acc_camera`` (:mod:`jaxadapter.losses`), with the logits corrected
-from the sampler's prior to the natural one (:mod:`jaxadapter.sampling`). A NaN or infinite training loss
-stops the run with :class:`TrainError`; the checkpoint of the last finished epoch is left untouched.
+linear warm-up and a cosine decay) is one jitted function of ``(params, opt_state, batch)`` whose
+parameter and optimiser buffers are donated. Batches are made in one place, :func:`make_batch`, called by
+a background thread (:class:`Prefetcher`) into a bounded queue, so the step does not wait on the disk. At
+the end of every epoch the validation windows (whole validation episodes, never resampled) are scored by
+a jitted evaluation step: ``val_ce`` (and per head), ``val_mae``, ``val_acc_buttons``, ``val_acc_camera``
+(:mod:`jaxadapter.training.losses`), with the logits corrected from the sampler's prior to the natural one
+(:mod:`jaxadapter.data.sampling`). A NaN or infinite training loss stops the run with :class:`TrainError`;
+the checkpoint of the last finished epoch is left untouched.
 
 Runs are reproducible from ``seed``: the initial parameters come from ``PRNGKey(seed)`` and epoch ``e``'s
 draws from ``numpy.random.default_rng([seed, e])``, so ``resume=True`` after an interruption continues
@@ -28,14 +34,13 @@ pretrained head zero-shot, on the same validation targets.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
@@ -47,89 +52,22 @@ import optax
 from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
 from ..data import sampling
 from ..errors import TrainError
-from ..utils import atomic_write_bytes, atomic_write_json, flatten, progress_bar, put_until_stopped, unflatten
-from . import adapters, losses
+from ..utils import atomic_write_bytes, atomic_write_json, progress_bar, put_until_stopped
+from . import adapters, checkpoint, losses
+from .config import DataConfig, OptimConfig, TrainConfig
 from .plots import training_curves
 
 CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
-CKPT_FORMAT = "jaxadapter.train/1"
-RUN_FORMAT = "jaxadapter.run/1"
+RUN_FORMAT = "jaxadapter.run/2"
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything a run depends on. ``warmup`` is a fraction of the total number of steps.
-
-    Adapter widths: ``width``, ``depth``, ``heads``, ``mlp_ratio`` (transformer); ``width``, ``hidden``,
-    ``film_depth``, ``context`` (FiLM). ``balance_power`` / ``balance_key``: see
-    :class:`jaxadapter.sampling.BalancedSampler`.
-    """
-
-    adapter: str = "transformer"
-    window: int = 16
-    stride: int = 1
-    batch: int = 64
-    lr: float = 2e-3
-    weight_decay: float = 0.05
-    warmup: float = 0.05
-    epochs: int = 4
-    clip: float = 1.0
-    seed: int = 0
-    balance_power: float = 0.25
-    balance_key: str = "button"
-    val_fraction: float = 0.2
-    width: int = 128
-    depth: int = 2
-    heads: int = 4
-    mlp_ratio: int = 2
-    hidden: int = 256
-    film_depth: int = 2
-    context: int = 128
-    eval_batch: int = 256
-    log_every: int = 25
-    prefetch: int = 4
-
-    def __post_init__(self):
-        if self.adapter not in ("transformer", "film"):
-            raise TrainError(f"adapter must be 'transformer' or 'film', got {self.adapter!r}")
-        for name in ("window", "stride", "batch", "epochs", "eval_batch", "log_every", "prefetch"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise TrainError(f"{name} must be a positive integer, got {v!r}")
-        if self.window < 2:
-            raise TrainError(f"window must be >= 2 (T frames and T-1 previous actions), got {self.window}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise TrainError(f"lr must be a positive number, got {self.lr}")
-        if not 0 <= self.warmup < 1:
-            raise TrainError(f"warmup is a fraction of the steps, in [0, 1), got {self.warmup}")
-        if self.weight_decay < 0 or self.clip <= 0:
-            raise TrainError(f"weight_decay must be >= 0 and clip > 0, got {self.weight_decay} and {self.clip}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise TrainError(f"unknown training option {unknown[0]!r}")
-        return cls(**d)
-
-
-def adapter_config(cfg: TrainConfig, feature_dim: int) -> adapters.AdapterConfig:
-    """The adapter configuration a training configuration asks for, for ``feature_dim``-d features."""
-    if cfg.adapter == "transformer":
-        return adapters.make_config(
-            "transformer", feature_dim, cfg.window, width=cfg.width, depth=cfg.depth, heads=cfg.heads,
-            mlp_ratio=cfg.mlp_ratio,
-        )
-    return adapters.make_config(
-        "film", feature_dim, cfg.window, width=cfg.width, hidden=cfg.hidden, depth=cfg.film_depth, context=cfg.context
-    )
+def backbone_label(kind: str) -> str:
+    """The backbone's name in tables and plots: 'vpt', 'siglip2' (fixed-resolution SigLIP2 checkpoints load
+    as the 'siglip' kind, NaFlex ones as 'siglip2'; the demo and the paper's grid use SigLIP2)."""
+    return {"siglip": "siglip2", "siglip2": "siglip2"}.get(kind, kind)
 
 
 # ---------------------------------------------------------------------------------------- data
@@ -146,12 +84,12 @@ class Data:
 
 
 def prepare_data(cache, cfg: TrainConfig) -> Data:
-    """Split ``cache``'s episodes by episode and index the windows of both sides."""
+    """Split ``cache``'s episodes by episode and index the windows (T = ``cfg.window``) of both sides."""
     episodes = list(getattr(cache, "episodes", []) or [])
     where = getattr(cache, "dir", None) or "the feature cache"
     if not episodes:
         raise TrainError(f"{where}: no episodes to train on (is the data folder empty, or did extraction fail?)")
-    train_names, val_names = sampling.split_episodes([e.name for e in episodes], cfg.val_fraction, cfg.seed)
+    train_names, val_names = sampling.split_episodes([e.name for e in episodes], cfg.data.val_fraction, cfg.seed)
     by_name = {e.name: e for e in episodes}
     longest = max(episodes, key=lambda e: int(e.length))
     if int(longest.length) < cfg.window:
@@ -159,18 +97,31 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
             f"{where}: window T={cfg.window} is longer than every episode (the longest, {longest.name}, has "
             f"{int(longest.length)} steps); use a smaller window"
         )
-    train = sampling.make_windows([by_name[n] for n in train_names], cfg.window, cfg.stride, "training episodes")
-    val = sampling.make_windows([by_name[n] for n in val_names], cfg.window, cfg.stride, "validation episodes")
+    stride = cfg.data.stride
+    train = sampling.make_windows([by_name[n] for n in train_names], cfg.window, stride, "training episodes")
+    val = sampling.make_windows([by_name[n] for n in val_names], cfg.window, stride, "validation episodes")
     return Data(train_names, val_names, train, val)
 
 
-class Prefetcher:
-    """Gathers batches of windows in a background thread into a bounded queue.
+def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None) -> tuple[dict, int]:
+    """The batch of windows ``idx`` on the default device, and how many of its rows are real.
 
-    ``Prefetcher(windows, index_batches, depth)`` iterates over ``(batch_dict, n_valid)``, the batch already
-    on the default device (``jax.device_put``); batches of
-    ``index_batches`` shorter than the longest are padded by repeating their first window
-    (``n_valid`` says how many rows are real). Errors in the thread are raised in the consumer.
+    ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B]}`` (:func:`sampling.gather`);
+    with ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window.
+    """
+    idx = np.asarray(idx)
+    n = idx.size
+    if pad_to is not None and n < pad_to:
+        idx = np.concatenate([idx, np.full(pad_to - n, idx[0])])
+    return jax.device_put(sampling.gather(windows, idx)), n
+
+
+class Prefetcher:
+    """Makes batches (:func:`make_batch`) in a background thread into a bounded queue.
+
+    ``Prefetcher(windows, index_batches, depth, pad_to)`` iterates over ``(batch_dict, n_valid)``, the batch
+    already on the device, so that the consumer's step does not wait on the copy. Errors in the thread are
+    raised in the consumer; ``close`` (or leaving the ``with``) stops the thread.
     """
 
     _END = object()
@@ -188,12 +139,7 @@ class Prefetcher:
     def _run(self):
         try:
             for idx in self.batches:
-                idx = np.asarray(idx)
-                n = idx.size
-                if self.pad_to is not None and n < self.pad_to:
-                    idx = np.concatenate([idx, np.full(self.pad_to - n, idx[0])])
-                # Transferred here, so that the consumer's step does not wait on the copy.
-                if not self._put((jax.device_put(sampling.gather(self.windows, idx)), n)):
+                if not self._put(make_batch(self.windows, idx, self.pad_to)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
@@ -227,15 +173,16 @@ def _decay_mask(params):
     return jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)
 
 
-def make_optimizer(cfg: TrainConfig, total_steps: int) -> optax.GradientTransformation:
-    warmup = int(round(cfg.warmup * total_steps))
+def make_optimizer(ocfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
+    """``ocfg``'s update rule over a run of ``total_steps`` steps (see :class:`OptimConfig`)."""
+    warmup = int(round(ocfg.warmup * total_steps))
     schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0 if warmup > 0 else cfg.lr, peak_value=cfg.lr, warmup_steps=warmup,
-        decay_steps=max(total_steps, warmup + 1), end_value=cfg.lr * 0.01,
+        init_value=0.0 if warmup > 0 else ocfg.lr, peak_value=ocfg.lr, warmup_steps=warmup,
+        decay_steps=max(total_steps, warmup + 1), end_value=ocfg.lr * 0.01,
     )
     return optax.chain(
-        optax.clip_by_global_norm(cfg.clip),
-        optax.adamw(schedule, weight_decay=cfg.weight_decay, mask=_decay_mask),
+        optax.clip_by_global_norm(ocfg.clip),
+        optax.adamw(schedule, weight_decay=ocfg.weight_decay, mask=_decay_mask),
     )
 
 
@@ -268,15 +215,6 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
     return step
 
 
-@functools.lru_cache(maxsize=8)
-def _compiled(acfg, lr: float, weight_decay: float, warmup: float, clip: float, total_steps: int):
-    """(optimizer, train step, eval step) for one adapter and schedule; cached so that runs with the same
-    configuration in one process (a resume, a test suite) compile once."""
-    probe = TrainConfig(lr=lr, weight_decay=weight_decay, warmup=warmup, clip=clip)
-    tx = make_optimizer(probe, total_steps)
-    return tx, make_train_step(acfg, tx), make_eval_step(acfg)
-
-
 def make_eval_step(acfg: adapters.AdapterConfig):
     """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted)."""
 
@@ -286,6 +224,14 @@ def make_eval_step(acfg: adapters.AdapterConfig):
         return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight)
 
     return evaluate
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int):
+    """(optimizer, train step, eval step) for one adapter and schedule; cached so that runs with the same
+    configuration in one process (a resume, a test suite) compile once."""
+    tx = make_optimizer(ocfg, total_steps)
+    return tx, make_train_step(acfg, tx), make_eval_step(acfg)
 
 
 def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None) -> dict:
@@ -316,108 +262,34 @@ def _val_record(m: dict) -> dict:
     }
 
 
-# ------------------------------------------------------------------------------------- checkpoints
+# ---------------------------------------------------------------------------------------- run files
 
 
-def save_checkpoint(path, params, opt_state, step: int, epoch: int, cfg: TrainConfig, acfg, ratio) -> None:
-    """Params, optimiser state (its leaves in tree order), the prior correction; config in the metadata."""
-    from safetensors.numpy import save
+@dataclass(frozen=True)
+class RunFiles:
+    """The files of one run folder."""
 
-    # np.array(copy, order C) keeps 0-d arrays 0-d (np.ascontiguousarray would make them 1-d)
-    tensors = {f"params/{k}": np.array(v, order="C") for k, v in flatten(jax.device_get(params)).items()}
-    for i, leaf in enumerate(jax.tree_util.tree_leaves(jax.device_get(opt_state))):
-        tensors[f"opt/{i:04d}"] = np.array(leaf, order="C")
-    tensors["prior/button_ratio"] = np.asarray(ratio[0], np.float32)
-    tensors["prior/camera_ratio"] = np.asarray(ratio[1], np.float32)
-    meta = {
-        "format": CKPT_FORMAT,
-        "step": str(int(step)),
-        "epoch": str(int(epoch)),
-        "train_config": json.dumps(cfg.to_dict(), sort_keys=True),
-        "adapter_config": json.dumps(adapters.config_to_dict(acfg), sort_keys=True),
-    }
-    atomic_write_bytes(path, save(tensors, metadata=meta))
+    dir: Path
 
+    @property
+    def name(self) -> str:
+        return self.dir.name
 
-def load_checkpoint(path) -> dict:
-    """``{"params", "opt_leaves", "ratio", "step", "epoch", "train_config", "adapter_config"}`` (numpy)."""
-    from safetensors import SafetensorError, safe_open
+    @property
+    def checkpoint(self) -> Path:
+        return self.dir / CHECKPOINT
 
-    path = Path(path)
-    if not path.is_file():
-        raise TrainError(f"{path}: no checkpoint")
-    try:
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError) as e:
-        raise TrainError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
-    if meta.get("format") != CKPT_FORMAT:
-        raise TrainError(f"{path}: not a jaxadapter training checkpoint (format {meta.get('format')!r})")
-    try:
-        train_cfg = json.loads(meta["train_config"])
-        acfg = adapters.config_from_dict(json.loads(meta["adapter_config"]))
-        step, epoch = int(meta["step"]), int(meta["epoch"])
-    except (KeyError, ValueError, TypeError, adapters.AdapterError) as e:
-        raise TrainError(f"{path}: damaged checkpoint metadata ({type(e).__name__}: {e})") from None
-    params = unflatten({k[len("params/"):]: v for k, v in tensors.items() if k.startswith("params/")})
-    opt = [tensors[k] for k in sorted(k for k in tensors if k.startswith("opt/"))]
-    ratio = (tensors.get("prior/button_ratio"), tensors.get("prior/camera_ratio"))
-    if ratio[0] is None or ratio[1] is None:
-        raise TrainError(f"{path}: damaged checkpoint (no prior correction)")
-    _check_tree(path, params, adapters.abstract(acfg))
-    return {"params": params, "opt_leaves": opt, "ratio": ratio, "step": step, "epoch": epoch,
-            "train_config": train_cfg, "adapter_config": acfg}
+    @property
+    def metrics(self) -> Path:
+        return self.dir / METRICS
 
+    @property
+    def run_json(self) -> Path:
+        return self.dir / RUN_JSON
 
-def _check_tree(path, params, abstract) -> None:
-    got = {k: tuple(v.shape) for k, v in flatten(params).items()}
-    want = {k: tuple(v.shape) for k, v in flatten(abstract).items()}
-    for k in sorted(set(got) | set(want)):
-        if k not in got:
-            raise TrainError(f"{path}: checkpoint lacks params/{k} {want[k]}")
-        if k not in want:
-            raise TrainError(f"{path}: checkpoint has params/{k}, which the adapter configuration does not")
-        if got[k] != want[k]:
-            raise TrainError(f"{path}: params/{k} has shape {got[k]} but the adapter configuration needs {want[k]}")
-
-
-def _restore_opt_state(path, leaves, template):
-    t_leaves, treedef = jax.tree_util.tree_flatten(template)
-    if len(leaves) != len(t_leaves):
-        raise TrainError(f"{path}: optimiser state has {len(leaves)} arrays, this configuration needs {len(t_leaves)}")
-    for i, (a, b) in enumerate(zip(leaves, t_leaves)):
-        if tuple(a.shape) != tuple(b.shape):
-            raise TrainError(f"{path}: optimiser array opt/{i:04d} has shape {tuple(a.shape)}, expected {tuple(b.shape)}")
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a, dtype=b.dtype) for a, b in zip(leaves, t_leaves)])
-
-
-def load_run(run_dir) -> dict:
-    """Everything needed to use a trained adapter: ``{"run", "params", "adapter_config", "ratio", "epoch"}``.
-
-    ``run`` is ``run.json``; ``params`` are jnp arrays; ``ratio`` the prior correction of each head.
-    """
-    run_dir = Path(run_dir)
-    rj = run_dir / RUN_JSON
-    if not rj.is_file():
-        raise TrainError(f"{run_dir}: not a training run folder (no {RUN_JSON}; make one with train.py)")
-    try:
-        run = json.loads(rj.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise TrainError(f"{rj}: unreadable ({type(e).__name__}: {e})") from None
-    if run.get("format") != RUN_FORMAT:
-        raise TrainError(f"{rj}: not a jaxadapter run file (format {run.get('format')!r})")
-    ck = load_checkpoint(run_dir / CHECKPOINT)
-    return {
-        "run": run,
-        "params": jax.tree_util.tree_map(jnp.asarray, ck["params"]),
-        "adapter_config": ck["adapter_config"],
-        "ratio": tuple(jnp.asarray(r) for r in ck["ratio"]),
-        "epoch": ck["epoch"],
-    }
-
-
-# ------------------------------------------------------------------------------------------ metrics
+    @property
+    def curves(self) -> Path:
+        return self.dir / CURVES
 
 
 def _read_metrics(path: Path) -> list[dict]:
@@ -454,17 +326,16 @@ def _json_float(v):
     return v if math.isfinite(v) else None
 
 
-# --------------------------------------------------------------------------------------------- train
-
-
 def _backbone_info(cache) -> dict:
     manifest = getattr(cache, "manifest", None) or {}
     path = manifest.get("backbone_path") or None
     n = manifest.get("num_params")
     if n is None and path:
         n = _count_saved_params(Path(path) / "params.safetensors")
+    kind = getattr(cache, "kind", manifest.get("kind"))
     return {
-        "kind": getattr(cache, "kind", manifest.get("kind")),
+        "kind": kind,
+        "label": backbone_label(kind),
         "identity": getattr(cache, "identity", manifest.get("identity")),
         "path": path,
         "feature_dim": int(cache.feature_dim),
@@ -484,162 +355,235 @@ def _count_saved_params(path: Path) -> int | None:
         return None
 
 
-def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> dict:
-    """Train ``cfg.adapter`` on ``cache`` into ``run_dir``; returns the run's record.
+# --------------------------------------------------------------------------------------------- train
 
-    ``{"backbone": cache.kind, "adapter", "params", "epochs": [{"epoch", "train_loss", "val_ce",
-    "val_ce_buttons", "val_ce_camera", "val_ce_camera_on", "val_mae", "val_acc_buttons",
-    "val_acc_camera", "step", "seconds"}, ...], "run_dir"}``. With ``resume`` a run whose checkpoint exists
-    continues after its last finished epoch (the configuration must be the same); without, the folder's
-    previous checkpoint and metrics are replaced.
-    """
-    if not isinstance(cfg, TrainConfig):
-        raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    name = run_dir.name
-    ckpt_path, metrics_path = run_dir / CHECKPOINT, run_dir / METRICS
 
+@dataclass
+class RunPlan:
+    """What one configuration makes of one cache: windows, sampler, batch and step counts, baselines."""
+
+    data: Data
+    sampler: sampling.BalancedSampler
+    ratio: tuple  # the prior correction, numpy (button [8641], camera [121])
+    batch: int
+    steps_per_epoch: int
+    total_steps: int
+    backbone: dict
+    prior_baseline: dict
+
+
+@dataclass
+class RunState:
+    """Where a run stands after its last finished epoch (``epoch`` 0: none yet)."""
+
+    params: dict
+    opt_state: object
+    step: int = 0
+    epoch: int = 0
+    epochs: list = field(default_factory=list)  # public per-epoch records
+    train_points: list = field(default_factory=list)  # (fractional epoch, train loss) as logged
+
+
+def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
+    """Split, windows and class-balanced sampler of ``cache`` under ``cfg``; logs what it found."""
+    if int(cache.feature_dim) != cfg.adapter.feature_dim:
+        raise TrainError(f"{getattr(cache, 'dir', None) or 'the feature cache'}: has {int(cache.feature_dim)}-d features "
+                         f"but the adapter configuration says feature_dim {cfg.adapter.feature_dim}")
     data = prepare_data(cache, cfg)
-    acfg = adapter_config(cfg, int(cache.feature_dim))
     if data.train.skipped or data.val.skipped:
         log(f"[{name}] skipped {len(data.train.skipped)} training and {len(data.val.skipped)} validation episodes "
             f"shorter than the window T={cfg.window}")
-    sampler = sampling.BalancedSampler(data.train, cfg.balance_power, cfg.balance_key)
-    ratio_np = sampler.log_prior_ratio()
-    ratio = (jnp.asarray(ratio_np[0]), jnp.asarray(ratio_np[1]))
-    batch = min(cfg.batch, len(data.train))
-    steps_per_epoch = max(len(data.train) // batch, 1)
-    total_steps = steps_per_epoch * cfg.epochs
+    sampler = sampling.BalancedSampler(data.train, cfg.data.balance_power, cfg.data.balance_key)
+    batch = min(cfg.data.batch, len(data.train))
+    steps = max(len(data.train) // batch, 1)
     log(f"[{name}] {len(data.train_names)} training episodes ({len(data.train)} windows), "
-        f"{len(data.val_names)} validation episodes ({len(data.val)} windows); T={cfg.window}, stride {cfg.stride}, "
-        f"batch {batch}, {steps_per_epoch} steps/epoch x {cfg.epochs} epochs")
+        f"{len(data.val_names)} validation episodes ({len(data.val)} windows); T={cfg.window}, "
+        f"stride {cfg.data.stride}, batch {batch}, {steps} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
+    return RunPlan(data, sampler, sampler.log_prior_ratio(), batch, steps, steps * cfg.epochs, _backbone_info(cache),
+                   _prior_baseline(data))
 
-    tx, train_step, eval_step = _compiled(acfg, cfg.lr, cfg.weight_decay, cfg.warmup, cfg.clip, total_steps)
-    params = adapters.init(jax.random.PRNGKey(cfg.seed), acfg)
-    params = adapters.set_output_prior(params, *sampler.sampled_log_prior())
-    n_params = adapters.param_count(params)
-    bb = _backbone_info(cache)
-    adapters.check_budget(n_params, bb["num_params"], log=lambda m: log(f"[{name}] {m}"))
-    opt_state = tx.init(params)
-    step, start_epoch = 0, 0
-    epochs: list[dict] = []
-    train_points: list[tuple[float, float]] = []
-    prior_base = _prior_baseline(data)
 
-    if resume and ckpt_path.is_file():
-        ck = load_checkpoint(ckpt_path)
-        if ck["train_config"] != cfg.to_dict():
-            old = ck["train_config"]
-            diffs = [f"{k}={old.get(k)!r} (now {v!r})" for k, v in cfg.to_dict().items() if old.get(k) != v]
-            raise TrainError(f"{ckpt_path}: cannot resume: the run was made with " + ", ".join(diffs) +
-                             "; resume with the same options or use another run folder")
-        if ck["adapter_config"] != acfg:
-            raise TrainError(f"{ckpt_path}: cannot resume: the checkpoint's adapter ({ck['adapter_config']}) differs "
-                             f"from this cache's ({acfg}); was the cache re-extracted with another backbone?")
-        params = jax.tree_util.tree_map(jnp.asarray, ck["params"])
-        opt_state = _restore_opt_state(ckpt_path, ck["opt_leaves"], opt_state)
-        step, start_epoch = ck["step"], ck["epoch"]
-        kept = [r for r in _read_metrics(metrics_path) if int(r.get("epoch", 0)) <= start_epoch]
-        _write_metrics(metrics_path, kept)
-        epochs = [_public_epoch(r) for r in kept if r.get("kind") == "epoch"]
-        train_points = [(r["epoch_frac"], r["loss"]) for r in kept if r.get("kind") == "train" and r.get("loss") is not None]
-        log(f"[{name}] resuming after epoch {start_epoch} (step {step}) from {ckpt_path}")
-    else:
-        if resume:
-            log(f"[{name}] nothing to resume in {run_dir}; starting a new run")
-        for p in (ckpt_path, metrics_path):
-            p.unlink(missing_ok=True)
-        _write_metrics(metrics_path, [])
+def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: bool, log) -> RunState:
+    """Fresh parameters (the output biases at the sampled prior) and optimiser state; or, with ``resume``
+    and a checkpoint in the folder, the checkpoint's, with the metrics cut back to its epoch."""
+    if resume and run.checkpoint.is_file():
+        like = jax.eval_shape(tx.init, adapters.abstract(cfg.adapter))
+        ck = checkpoint.load(run.checkpoint, expect=cfg, opt_like=like)
+        kept = [r for r in _read_metrics(run.metrics) if int(r.get("epoch", 0)) <= ck.epoch]
+        _write_metrics(run.metrics, kept)
+        log(f"[{run.name}] resuming after epoch {ck.epoch} (step {ck.step}) from {run.checkpoint}")
+        return RunState(ck.params, ck.opt_state, ck.step, ck.epoch,
+                        [_public_epoch(r) for r in kept if r.get("kind") == "epoch"],
+                        [(r["epoch_frac"], r["loss"]) for r in kept if r.get("kind") == "train" and r.get("loss") is not None])
+    if resume:
+        log(f"[{run.name}] nothing to resume in {run.dir}; starting a new run")
+    for p in (run.checkpoint, run.metrics):
+        p.unlink(missing_ok=True)
+    _write_metrics(run.metrics, [])
+    params = adapters.init(jax.random.PRNGKey(cfg.seed), cfg.adapter)
+    params = adapters.set_output_prior(params, *plan.sampler.sampled_log_prior())
+    return RunState(params, tx.init(params))
 
-    atomic_write_json(run_dir / RUN_JSON, {
+
+def _write_run_json(run: RunFiles, plan: RunPlan, cfg: TrainConfig, n_params: int, cache) -> None:
+    d = plan.data
+    atomic_write_json(run.run_json, {
         "format": RUN_FORMAT,
-        "name": name,
+        "name": run.name,
         "train_config": cfg.to_dict(),
-        "adapter_config": adapters.config_to_dict(acfg),
-        "backbone": bb,
+        "backbone": plan.backbone,
         "feature_dim": int(cache.feature_dim),
         "reader_options": (getattr(cache, "manifest", None) or {}).get("reader_options"),
         "params": n_params,
-        "split": {"seed": cfg.seed, "val_fraction": cfg.val_fraction, "train": data.train_names, "val": data.val_names},
-        "windows": {"train": len(data.train), "val": len(data.val), "skipped_train": list(data.train.skipped),
-                    "skipped_val": list(data.val.skipped)},
-        "sampler": sampler.histograms(),
-        "prior_baseline": prior_base,
-        "batch": batch,
-        "steps_per_epoch": steps_per_epoch,
+        "split": {"seed": cfg.seed, "val_fraction": cfg.data.val_fraction, "train": d.train_names, "val": d.val_names},
+        "windows": {"train": len(d.train), "val": len(d.val), "skipped_train": list(d.train.skipped),
+                    "skipped_val": list(d.val.skipped)},
+        "sampler": plan.sampler.histograms(),
+        "prior_baseline": plan.prior_baseline,
+        "batch": plan.batch,
+        "steps_per_epoch": plan.steps_per_epoch,
     })
 
-    last_good = start_epoch if start_epoch > 0 else None
 
-    for epoch in range(start_epoch + 1, cfg.epochs + 1):
+class _LossLog:
+    """The training losses of one epoch: kept on the device, checked and written every ``log_every`` steps.
+
+    Reading a loss back waits for its step, so they are read in groups; a non-finite one stops the run
+    (with an ``error`` line in the metrics) while the last epoch's checkpoint is still untouched.
+    """
+
+    def __init__(self, run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, epoch: int, bar):
+        self.run, self.state, self.plan, self.cfg, self.epoch, self.bar = run, state, plan, cfg, epoch, bar
+        self.pending: list = []  # (step, device loss)
+        self.losses: list[float] = []
+        self.t0 = time.perf_counter()
+
+    def add(self, step: int, loss) -> None:
+        self.pending.append((step, loss))
+        if len(self.pending) >= self.cfg.log_every:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        vals = np.asarray(jax.device_get([loss for _, loss in self.pending]), np.float64)
+        bad = np.flatnonzero(~np.isfinite(vals))
+        if bad.size:
+            self._stop(self.pending[int(bad[0])][0], vals[int(bad[0])])
+        self.losses.extend(vals.tolist())
+        step = self.pending[-1][0]
+        done = len(self.losses) * self.plan.batch
+        rec = {"kind": "train", "epoch": self.epoch, "step": step, "epoch_frac": step / self.plan.steps_per_epoch,
+               "loss": float(vals.mean()), "samples_per_s": done / max(time.perf_counter() - self.t0, 1e-9)}
+        _append_metrics(self.run.metrics, [rec])
+        self.state.train_points.append((rec["epoch_frac"], rec["loss"]))
+        self.bar.set_postfix_str(f"loss {rec['loss']:.4f}")
+        self.pending = []
+
+    def _stop(self, step: int, value: float):
+        _append_metrics(self.run.metrics, [{"kind": "error", "epoch": self.epoch, "step": step, "loss": None,
+                                            "message": f"non-finite loss {value}"}])
+        last = self.state.epoch
+        where = (f"the last good checkpoint, {self.run.checkpoint} (epoch {last}), is kept" if last
+                 else "no epoch had finished, so there is no checkpoint")
+        raise TrainError(f"{self.run.dir}: training loss became {value} at step {step} (epoch {self.epoch}); "
+                         f"stopped; {where}. Lower the learning rate (now {self.cfg.optim.lr:g}) or check the features")
+
+
+def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, epoch: int, train_step) -> dict:
+    """One pass over epoch ``epoch``'s draws, updating ``state`` in place; returns its timings and loss."""
+    t0 = time.perf_counter()
+    order = plan.sampler.epoch(np.random.default_rng([cfg.seed, epoch]))
+    order = order[: plan.steps_per_epoch * plan.batch].reshape(plan.steps_per_epoch, plan.batch)
+    wait = 0.0  # time the step loop spent waiting for the loader
+    with progress_bar(plan.steps_per_epoch * plan.batch, f"[{run.name}] epoch {epoch}/{cfg.epochs}",
+                      unit="samples") as bar, Prefetcher(plan.data.train, order, cfg.data.prefetch) as batches:
+        log = _LossLog(run, state, plan, cfg, epoch, bar)
+        it = iter(batches)
+        while True:
+            tw = time.perf_counter()
+            item = next(it, None)
+            wait += time.perf_counter() - tw
+            if item is None:
+                break
+            state.params, state.opt_state, loss = train_step(state.params, state.opt_state, item[0])
+            state.step += 1
+            log.add(state.step, loss)
+            bar.update(plan.batch)
+        log.flush()
+    seconds = time.perf_counter() - t0
+    return {"train_loss": float(np.mean(log.losses)), "train_seconds": seconds, "loader_wait_seconds": wait,
+            "train_samples_per_s": plan.steps_per_epoch * plan.batch / seconds}
+
+
+def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, rec: dict, log) -> None:
+    """Checkpoint, metrics line, curves and a log line for the epoch just finished (``rec``)."""
+    checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
+                    epoch=rec["epoch"], ratio=plan.ratio)
+    state.epoch = rec["epoch"]
+    _append_metrics(run.metrics, [rec])
+    state.epochs.append(_public_epoch(rec))
+    title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
+    training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
+    log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
+        f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
+        f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "
+        f"{rec['train_samples_per_s']:.0f} samples/s, {rec['seconds']:.1f}s")
+
+
+def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+    """Train ``cfg.adapter`` on ``cache`` into ``run_dir``; returns the run's record.
+
+    ``{"backbone": label, "adapter": kind, "params", "epochs": [{"epoch", "train_loss", "val_ce",
+    "val_ce_buttons", "val_ce_camera", "val_ce_camera_on", "val_mae", "val_acc_buttons",
+    "val_acc_camera", "step", "seconds", ...}, ...], "run_dir"}``. With ``resume`` a run whose checkpoint
+    exists continues after its last finished epoch (the configuration must be the same); without, the
+    folder's previous checkpoint and metrics are replaced.
+    """
+    if not isinstance(cfg, TrainConfig):
+        raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+    run = RunFiles(Path(run_dir))
+    plan = plan_run(cache, cfg, log, run.name)
+    tx, train_step, eval_step = _compiled(cfg.adapter, cfg.optim, plan.total_steps)
+    n_params = adapters.param_count(cfg.adapter)
+    adapters.check_budget(n_params, plan.backbone["num_params"], log=lambda m: log(f"[{run.name}] {m}"))
+    run.dir.mkdir(parents=True, exist_ok=True)
+    state = _init_or_resume(run, plan, cfg, tx, resume, log)
+    _write_run_json(run, plan, cfg, n_params, cache)
+    ratio = tuple(jnp.asarray(r) for r in plan.ratio)
+    for epoch in range(state.epoch + 1, cfg.epochs + 1):
         t0 = time.perf_counter()
-        order = sampler.epoch(np.random.default_rng([cfg.seed, epoch]))
-        order = order[: steps_per_epoch * batch].reshape(steps_per_epoch, batch)
-        pending: list = []  # (step, device loss) not yet checked
-        epoch_losses: list[float] = []
-        n_done = 0
-        wait = 0.0  # time the step loop spent waiting for the loader
-
-        def flush(final: bool):
-            nonlocal pending
-            if not pending:
-                return
-            vals = np.asarray(jax.device_get([loss for _, loss in pending]), np.float64)
-            bad = np.flatnonzero(~np.isfinite(vals))
-            if bad.size:
-                s_bad, v_bad = pending[int(bad[0])][0], vals[int(bad[0])]
-                _append_metrics(metrics_path, [{"kind": "error", "epoch": epoch, "step": s_bad, "loss": None,
-                                                "message": f"non-finite loss {v_bad}"}])
-                where = (f"the last good checkpoint, {ckpt_path} (epoch {last_good}), is kept" if last_good
-                         else "no epoch had finished, so there is no checkpoint")
-                raise TrainError(f"{run_dir}: training loss became {v_bad} at step {s_bad} (epoch {epoch}); "
-                                 f"stopped; {where}. Lower the learning rate (now {cfg.lr:g}) or check the features")
-            epoch_losses.extend(vals.tolist())
-            rec = {"kind": "train", "epoch": epoch, "step": pending[-1][0], "epoch_frac": pending[-1][0] / steps_per_epoch,
-                   "loss": float(vals.mean()), "samples_per_s": n_done * batch / max(time.perf_counter() - t0, 1e-9)}
-            _append_metrics(metrics_path, [rec])
-            train_points.append((rec["epoch_frac"], rec["loss"]))
-            bar.set_postfix_str(f"loss {rec['loss']:.4f}")
-            pending = []
-
-        with progress_bar(steps_per_epoch * batch, f"[{name}] epoch {epoch}/{cfg.epochs}", unit="samples") as bar, \
-                Prefetcher(data.train, order, cfg.prefetch) as pf:
-            it = iter(pf)
-            while True:
-                tw = time.perf_counter()
-                item = next(it, None)
-                wait += time.perf_counter() - tw
-                if item is None:
-                    break
-                params, opt_state, loss = train_step(params, opt_state, item[0])
-                step += 1
-                n_done += 1
-                pending.append((step, loss))
-                bar.update(batch)
-                if len(pending) >= cfg.log_every:
-                    flush(False)
-            flush(True)
-        train_time = time.perf_counter() - t0
+        stats = _train_epoch(run, state, plan, cfg, epoch, train_step)
         te = time.perf_counter()
-        m = evaluate(params, acfg, data.val, ratio, cfg.eval_batch, cfg.prefetch, eval_step)
-        eval_time = time.perf_counter() - te
-        rec = {"kind": "epoch", "epoch": epoch, "step": step, "train_loss": float(np.mean(epoch_losses)),
+        m = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch, eval_step)
+        rec = {"kind": "epoch", "epoch": epoch, "step": state.step, **stats,
                **{k: _json_float(v) for k, v in _val_record(m).items()},
-               "seconds": time.perf_counter() - t0, "train_seconds": train_time, "eval_seconds": eval_time,
-               "loader_wait_seconds": wait, "train_samples_per_s": steps_per_epoch * batch / train_time}
-        save_checkpoint(ckpt_path, params, opt_state, step, epoch, cfg, acfg, ratio_np)
-        last_good = epoch
-        _append_metrics(metrics_path, [rec])
-        epochs.append(_public_epoch(rec))
-        training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
-        log(f"[{name}] epoch {epoch}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
-            f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
-            f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "
-            f"{rec['train_samples_per_s']:.0f} samples/s, {rec['seconds']:.1f}s")
+               "seconds": time.perf_counter() - t0, "eval_seconds": time.perf_counter() - te}
+        _record_epoch(run, state, plan, cfg, rec, log)
+    return {"backbone": plan.backbone["label"], "adapter": cfg.adapter.kind, "params": n_params,
+            "epochs": state.epochs, "run_dir": str(run.dir)}
 
-    return {"backbone": bb["kind"], "adapter": cfg.adapter, "params": n_params, "epochs": epochs, "run_dir": str(run_dir)}
+
+def load_run(run_dir) -> dict:
+    """Everything needed to use a trained adapter: ``{"run", "config", "params", "ratio", "epoch"}``.
+
+    ``run`` is ``run.json``; ``config`` the :class:`TrainConfig` (``config.adapter`` the adapter's);
+    ``params`` are jnp arrays; ``ratio`` the prior correction of each head.
+    """
+    run = RunFiles(Path(run_dir))
+    if not run.run_json.is_file():
+        raise TrainError(f"{run.dir}: not a training run folder (no {RUN_JSON}; make one with train.py)")
+    try:
+        info = json.loads(run.run_json.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TrainError(f"{run.run_json}: unreadable ({type(e).__name__}: {e})") from None
+    if info.get("format") != RUN_FORMAT:
+        raise TrainError(f"{run.run_json}: not a jaxadapter run file of format {RUN_FORMAT} (format "
+                         f"{info.get('format')!r}); train it again")
+    ck = checkpoint.load(run.checkpoint)
+    return {"run": info, "config": ck.config, "params": ck.params,
+            "ratio": tuple(jnp.asarray(r) for r in ck.ratio), "epoch": ck.epoch}
 
 
 def _f(v, digits: int = 4) -> str:
@@ -703,16 +647,21 @@ def baselines(cache, cfg: TrainConfig) -> dict:
 
 
 __all__ = [
+    "DataConfig",
+    "OptimConfig",
+    "Prefetcher",
+    "RunFiles",
     "TrainConfig",
     "TrainError",
-    "adapter_config",
+    "backbone_label",
     "baselines",
     "evaluate",
-    "load_checkpoint",
     "load_run",
+    "make_batch",
+    "make_eval_step",
     "make_optimizer",
     "make_train_step",
+    "plan_run",
     "prepare_data",
-    "save_checkpoint",
     "train",
 ]
