@@ -13,6 +13,7 @@ Features are extracted into the cache first when missing (resuming a partial cac
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ from jaxadapter.cli import run
 from jaxadapter.data import contractor, synthetic
 from jaxadapter.errors import JaxAdapterError
 from jaxadapter.training import adapters, experiment
-from jaxadapter.training.config import DataConfig, OptimConfig, TrainConfig
+from jaxadapter.training.config import TrainConfig
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
@@ -51,6 +52,8 @@ def parse_args(argv):
     p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run of the same --name")
+    p.add_argument("--compile-cache", type=Path, default=Path("cache/xla"),
+                   help="where XLA keeps compiled train steps between runs (default cache/xla; '' to turn off)")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -63,17 +66,26 @@ ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": ada
 
 
 def train_config_factory(args):
-    """``(adapter kind, feature_dim) -> TrainConfig``: the defaults with the options given on the command line."""
+    """``(adapter kind, feature_dim, recorded) -> TrainConfig``: the options given on the command line over
+    the recorded configuration of the run being resumed (``--resume`` needs no options repeated), else over
+    the defaults."""
 
     def given(**kv):
         return {k: v for k, v in kv.items() if v is not None}
 
-    data = DataConfig(**given(batch=args.batch, stride=args.stride, balance_power=args.balance_power))
-    optim = OptimConfig(**given(lr=args.lr))
-    top = given(epochs=args.epochs, seed=args.seed)
-    window = given(window=args.window)
-    return lambda kind, feature_dim: TrainConfig(ADAPTER_CONFIGS[kind](feature_dim=feature_dim, **window),
-                                                 data=data, optim=optim, **top)
+    def make(kind: str, feature_dim: int, recorded: TrainConfig | None) -> TrainConfig:
+        if recorded is None or recorded.adapter.kind != kind:
+            recorded = TrainConfig(ADAPTER_CONFIGS[kind](feature_dim=feature_dim))
+        return dataclasses.replace(
+            recorded,
+            adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim, **given(window=args.window)),
+            data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
+                                                            balance_power=args.balance_power)),
+            optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
+            **given(epochs=args.epochs, seed=args.seed),
+        )
+
+    return make
 
 
 def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, episodes: int = DEMO_EPISODES,
@@ -105,6 +117,10 @@ def main(argv=None) -> int:
 
 def _train(args) -> int:
     start = time.perf_counter()
+    if str(args.compile_cache) not in ("", "."):
+        # A warm rerun (data and feature caches present) otherwise spends most of its first epochs compiling
+        # the same train and eval steps again, one pair per backbone x adapter.
+        jax.config.update("jax_compilation_cache_dir", str(args.compile_cache.resolve()))
     if args.resume and args.overwrite:
         raise JaxAdapterError("--resume continues a run and --overwrite replaces it: give one of them")
     demo = args.data is None and args.backbone is None

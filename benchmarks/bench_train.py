@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Training speed of the adapters: the jitted JAX step against the same adapter in PyTorch, on this CPU.
 
-For each adapter (transformer, FiLM) at the training defaults (``TrainConfig()``: width 128, 2 layers,
+For each adapter (transformer, FiLM) at the training defaults (``TrainConfig(make_config(kind, D, 16))``: width 128, 2 layers,
 4 heads, T = 16, batch 64) over ``--feature-dim``-d features (1024 = VPT 1x; 768 = SigLIP2 B/16):
 
 * ``jax``            : :func:`jaxadapter.training.make_train_step` (forward, hierarchical CE, gradients,
@@ -57,7 +57,7 @@ def bench_jax(cfg, acfg, batches):
     from jaxadapter.training import adapters
     from jaxadapter.training import loop as training
 
-    tx = training.make_optimizer(cfg, 1000)
+    tx = training.make_optimizer(cfg.optim, 1000)
     step = training.make_train_step(acfg, tx)
     batches = [jax.device_put(b) for b in batches]  # as the training loop's Prefetcher hands them over
     params = adapters.init(jax.random.PRNGKey(0), acfg)
@@ -97,8 +97,8 @@ def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last:
     model = load_jax_params(build(acfg, query_only_last), adapters.numpy_params(params)).train()
     decay = [p for p in model.parameters() if p.ndim >= 2]
     no_decay = [p for p in model.parameters() if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=cfg.lr)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.optim.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+                            lr=cfg.optim.lr)
     on = torch.from_numpy(np.array(actions.CAMERA_ON_TABLE))
     tb = [{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in b.items()} for b in batches]
     for b in tb:
@@ -112,7 +112,7 @@ def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last:
         bl, cl = fwd(b["feats"], b["prev"])
         loss = loss_torch(bl, cl, b["button"], b["camera"], on)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip)
         opt.step()
         return loss
 
@@ -186,9 +186,9 @@ def bench_loader(cfg, d: int, n_episodes: int = 8, length: int = 2000, batches: 
             feats = np.load(path, mmap_mode="r")
             eps.append(_Ep(f"ep{i}", feats, rng.integers(0, 8641, length), rng.integers(0, 121, length)))
         w = sampling.make_windows(eps, cfg.window)
-        order = rng.permutation(len(w))[: batches * cfg.batch].reshape(batches, cfg.batch)
+        order = rng.permutation(len(w))[: batches * cfg.data.batch].reshape(batches, cfg.data.batch)
         t = time.perf_counter()
-        with training.Prefetcher(w, order, cfg.prefetch) as pf:
+        with training.Prefetcher(w, order, cfg.data.prefetch) as pf:
             n = sum(b["feats"].shape[0] for b, _ in pf)
         return n / (time.perf_counter() - t)
 
@@ -215,11 +215,11 @@ def main(argv=None) -> int:
     results = {"peak_gflops": peak, "feature_dim": args.feature_dim, "adapters": {}}
     rng = np.random.default_rng(0)
     for kind in args.adapters:
-        cfg = training.TrainConfig(adapter=kind)
-        acfg = training.adapter_config(cfg, args.feature_dim)
-        batches = [_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
+        cfg = training.TrainConfig(adapters.make_config(kind, args.feature_dim, 16))
+        acfg = cfg.adapter
+        batches = [_batch(rng, cfg.data.batch, cfg.window, args.feature_dim) for _ in range(4)]
         n_params = adapters.param_count(acfg)
-        print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.batch}, T={cfg.window}, D={args.feature_dim}")
+        print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.data.batch}, T={cfg.window}, D={args.feature_dim}")
         j, params, run_jax = bench_jax(cfg, acfg, batches)
         peers = {"torch_eager": (False, False, "torch eager   ", "")}
         if kind == "transformer":  # the same shortcut as the JAX adapter: the last block updates the query only
@@ -236,7 +236,7 @@ def main(argv=None) -> int:
                 r[name] = {"error": f"{type(e).__name__}: {msg}"}
         step_s = interleaved(runs, args.steps)
         js = step_s["jax"]
-        sps = cfg.batch / js
+        sps = cfg.data.batch / js
         mfu = j["flops"] / js / 1e9 / peak
         r["jax"] = {"step_s": js, "compile_s": j["compile_s"], "flops": j["flops"], "loss": j["loss"](),
                     "samples_per_s": sps, "mfu": mfu}
@@ -247,12 +247,11 @@ def main(argv=None) -> int:
                 print(f"  {label}: unavailable ({r[name]['error']})")
                 continue
             ts, info = step_s[name], infos[name]
-            r[name] = {"step_s": ts, "first_step_s": info["first_step_s"], "loss": info["loss"](), "samples_per_s": cfg.batch / ts}
+            r[name] = {"step_s": ts, "first_step_s": info["first_step_s"], "loss": info["loss"](), "samples_per_s": cfg.data.batch / ts}
             r["jax_over_" + name] = ts / js
             first = f"  (first step {info['first_step_s']:.1f} s)" if name == "torch_compile" else ""
-            print(f"  {label}: {ts * 1e3:7.1f} ms/step  {cfg.batch / ts:8.0f} samples/s   -> jax is {ts / js:.2f}x{note}{first}")
+            print(f"  {label}: {ts * 1e3:7.1f} ms/step  {cfg.data.batch / ts:8.0f} samples/s   -> jax is {ts / js:.2f}x{note}{first}")
         results["adapters"][kind] = r
-    cfg = training.TrainConfig()
     lw = bench_loader(cfg, args.feature_dim)
     need = max(r["jax"]["samples_per_s"] for r in results["adapters"].values())
     results["loader_windows_per_s"] = lw

@@ -58,6 +58,9 @@ def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
 
     assert train.main(["--data", str(data), "--backbone", str(tmp_path)]) == 2
     assert "not a converted backbone folder" in capsys.readouterr().err
+    assert train.main(["--data", str(data), "--backbone", str(tmp_path / "weights" / "nosuch")]) == 2
+    assert "weights/nosuch: no such backbone folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no runs/<name>/ (nor anything else) left behind
 
     (tmp_path / "empty").mkdir()
     assert train.main(["--data", str(tmp_path / "empty"), "--backbone", str(vpt_bb)]) == 2
@@ -71,7 +74,46 @@ def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
     assert "cache-x" in capsys.readouterr().err
 
     assert train.main(["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(cache),
-                       "--window", "100000", "--runs", str(tmp_path / "runs")]) == 2
+                       "--window", "100000", "--runs", str(tmp_path / "runs"), "--name", "long"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "100000" in err
+    assert not (tmp_path / "runs" / "long").exists()
     shutil.rmtree(tmp_path / "runs", ignore_errors=True)
+
+
+def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, monkeypatch, capsys, tmp_path):
+    train, root, data, (vpt_bb, siglip_bb) = demo
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "runs"
+    common = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(tmp_path / "cache")]
+    argv = common + ["--epochs", "1", "--runs", str(runs), "--name", "r"]
+    assert train.main(argv) == 0
+    capsys.readouterr()
+    first = json.loads((runs / "r" / "summary.json").read_text())
+    (runs / "r" / "stale.txt").write_text("from before")
+
+    assert train.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{runs / 'r'}: a run of this name exists already" in err
+    assert "--resume" in err and "--overwrite" in err and "--name" in err
+    assert (runs / "r" / "stale.txt").is_file()
+
+    # the recorded configuration (1 epoch) is resumed without repeating the options; finished: the same numbers
+    assert train.main(common + ["--runs", str(runs), "--name", "r", "--resume"]) == 0
+    capsys.readouterr()
+    resumed = json.loads((runs / "r" / "summary.json").read_text())
+    assert resumed["runs"][0]["epochs"] == first["runs"][0]["epochs"]
+
+    assert train.main(argv + ["--overwrite", "--epochs", "2"]) == 0
+    capsys.readouterr()
+    assert not (runs / "r" / "stale.txt").exists()
+    again = json.loads((runs / "r" / "summary.json").read_text())
+    assert [e["epoch"] for e in again["runs"][0]["epochs"]] == [1, 2]
+
+    (runs / "mine").mkdir()
+    (runs / "mine" / "notes.txt").write_text("not a run")
+    assert train.main(argv[:-1] + ["mine", "--overwrite"]) == 2
+    assert "is not a training run folder" in capsys.readouterr().err
+    assert (runs / "mine" / "notes.txt").is_file()
+    assert train.main(argv + ["--overwrite", "--resume"]) == 2
+    assert "give one of them" in capsys.readouterr().err

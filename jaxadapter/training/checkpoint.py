@@ -85,8 +85,8 @@ def load(path, expect: TrainConfig | None = None, opt_like=None) -> Checkpoint:
     """
     path = Path(path)
     meta, tensors = _read(path)
+    config = _config(path, meta)
     try:
-        config = TrainConfig.from_dict(json.loads(meta["train_config"]), where=f"{path}: train_config")
         step, epoch = int(meta["step"]), int(meta["epoch"])
     except (KeyError, ValueError, TypeError) as e:
         raise TrainError(f"{path}: damaged checkpoint metadata ({type(e).__name__}: {e})") from None
@@ -100,6 +100,27 @@ def load(path, expect: TrainConfig | None = None, opt_like=None) -> Checkpoint:
     if ratio[0] is None or ratio[1] is None:
         raise TrainError(f"{path}: damaged checkpoint (no prior correction)")
     return Checkpoint(config, step, epoch, params, opt_state, ratio)
+
+
+def read_config(path) -> TrainConfig:
+    """The configuration a checkpoint was made with (from its metadata only)."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise TrainError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+    _check_format(path, meta)
+    return _config(path, meta)
+
+
+def _config(path: Path, meta: dict) -> TrainConfig:
+    try:
+        return TrainConfig.from_dict(json.loads(meta["train_config"]), where=f"{path}: train_config")
+    except (KeyError, ValueError, TypeError) as e:
+        raise TrainError(f"{path}: damaged checkpoint metadata ({type(e).__name__}: {e})") from None
 
 
 def restore_tree(path, tensors: dict, prefix: str, like, what: str):
@@ -143,12 +164,16 @@ def _read(path: Path) -> tuple[dict, dict]:
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError) as e:
         raise TrainError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+    _check_format(path, meta)
+    return meta, tensors
+
+
+def _check_format(path: Path, meta: dict) -> None:
     if meta.get("format") != FORMAT:
         old = meta.get("format", "")
         hint = ("; it was written by an older version that named optimiser arrays by position: train it again"
                 if str(old).startswith("jaxadapter.train/") else "")
         raise TrainError(f"{path}: not a jaxadapter training checkpoint of format {FORMAT} (format {old!r}){hint}")
-    return meta, tensors
 
 
-__all__ = ["FORMAT", "Checkpoint", "leaf_name", "load", "named_leaves", "restore_tree", "save"]
+__all__ = ["FORMAT", "Checkpoint", "leaf_name", "load", "named_leaves", "read_config", "restore_tree", "save"]

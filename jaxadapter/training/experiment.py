@@ -18,8 +18,8 @@ from ..data import features
 from ..data.extract import extract
 from ..errors import TrainError
 from ..utils import atomic_write_json
+from . import checkpoint, plots
 from . import loop as training
-from . import plots
 from .loop import backbone_label
 
 
@@ -69,13 +69,17 @@ def claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
 def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     """Extract, train every (backbone, adapter), evaluate baselines; write and return the summary.
 
-    ``train_cfg_for(adapter, feature_dim) -> TrainConfig``: the run's configuration for the adapter kind,
-    with the backbone's feature width (read from its cache here, the one place it is decided).
-    Runs land in ``run_dir/<backbone>-<adapter>/``. Every backbone is loaded before anything is written,
-    so a wrong path leaves no run folder behind; an existing run folder is refused unless ``spec.resume``
-    or ``spec.overwrite`` (:func:`claim_run_dir`).
+    ``train_cfg_for(adapter, feature_dim, recorded) -> TrainConfig``: the run's configuration for the adapter
+    kind, with the backbone's feature width (read from its cache here, the one place it is decided);
+    ``recorded`` is the configuration of the run being resumed (from its checkpoint), else None.
+    Runs land in ``run_dir/<backbone>-<adapter>/``. Every backbone is loaded and every configuration made
+    before anything is written, so a wrong path leaves no run folder behind; an existing run folder is
+    refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`).
     """
     loaded = [(Path(p), load_backbone(p)) for p in spec.backbones]
+    for _, backbone in loaded:  # a configuration that cannot be made fails before an old run is replaced
+        for adapter in spec.adapters:
+            train_cfg_for(adapter, int(backbone.feature_dim), None)
     claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
     names_seen: dict[str, int] = {}
@@ -90,17 +94,20 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         del backbone
         cache = features.open_cache(cache_dir)
         label = backbone_label(cache.kind)
+        base_cfg = None
         for adapter in spec.adapters:
-            cfg = train_cfg_for(adapter, int(cache.feature_dim))
             name = f"{label}-{adapter}"
             names_seen[name] = names_seen.get(name, 0) + 1
             if names_seen[name] > 1:
                 name = f"{name}-{names_seen[name]}"
+            ck = spec.run_dir / name / training.CHECKPOINT
+            recorded = checkpoint.read_config(ck) if spec.resume and ck.is_file() else None
+            cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
+            base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
             log(f"[{name}] training the {adapter} adapter on {bb_path.name} features")
             record = training.train(cache, spec.run_dir / name, cfg, resume=spec.resume, log=log)
             record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name})
             summary["runs"].append(record)
-        base_cfg = train_cfg_for(spec.adapters[0], int(cache.feature_dim))
         for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
         atomic_write_json(spec.run_dir / "summary.json", summary)

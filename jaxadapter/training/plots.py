@@ -44,7 +44,7 @@ def _style(ax, title: str, ylabel: str, last_epoch: float) -> None:
     ax.set_title(title, fontsize=11)
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
-    ax.set_xlim(0, max(last_epoch, 1))
+    ax.set_xlim(0, max(last_epoch, 1) * 1.03 + 0.05)  # room for the last marker
     ax.xaxis.set_major_locator(MaxNLocator(nbins=10, integer=True))
     ax.yaxis.set_major_locator(MaxNLocator(nbins=6, steps=[1, 2, 2.5, 5, 10], min_n_ticks=4))
     ax.margins(y=0.08)
