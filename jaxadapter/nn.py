@@ -7,61 +7,207 @@ reads like the checkpoint key it came from, but layouts are JAX's:
 * conv ``weight`` is HWIO ``[kh, kw, in, out]`` and activations are NHWC,
 * norms hold ``weight`` (scale) and ``bias`` (shift) of shape ``[C]``.
 
-Every ``*_init`` returns such a dict, float32, initialised like PyTorch's default so that a randomly
-built model behaves like a randomly built PyTorch one.
+Parameters are *described* before they exist: a model's ``param_spec(cfg)`` is a tree (dicts and lists, the
+checkpoint's names) of :class:`Param` leaves, each a shape and an initialiser. Everything else derives from that
+one description: :func:`init` fills it with random numbers (one jitted call), :func:`abstract` gives
+``jax.ShapeDtypeStruct`` leaves (what ``jax.eval_shape`` would), :func:`shapes` the flat ``{path: shape}``
+table a converter checks a checkpoint against. (The pattern is jax-ml/jax-llm-examples' llama3
+``ArrayInfo`` leaves with ``abstract(cfg)`` and ``init(key, cfg)``.)
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = dict
 
 
-# ---------------------------------------------------------------------------------------------- init
+# ---------------------------------------------------------------------------------------- parameters
+
+INITS = ("zeros", "ones", "fixed", "normal", "uniform", "torch_uniform", "fan_in_norm")
+_RANDOM = ("normal", "uniform", "torch_uniform", "fan_in_norm")
 
 
-def _uniform(key, shape, bound):
-    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+@dataclass(frozen=True)
+class Param:
+    """One parameter leaf: its ``shape`` and how :func:`init` fills it (``init`` is one of :data:`INITS`).
+
+    * ``"zeros"``, ``"ones"``;
+    * ``"fixed"``: ``values`` (one per element of the last axis, broadcast over the others);
+    * ``"normal"``: N(0, ``scale`` squared); ``"uniform"``: U(-``scale``, ``scale``);
+    * ``"torch_uniform"``: PyTorch's default for ``nn.Linear`` / ``nn.Conv2d`` weights and biases
+      (``kaiming_uniform_(a=sqrt(5))`` and its bias rule), U(+-1/sqrt(``fan_in``)). ``fan_in`` defaults to the
+      product of all but the last axis, which is the fan-in of a JAX-layout weight (dense ``[in, out]``,
+      conv HWIO); a bias names its weight's fan-in;
+    * ``"fan_in_norm"``: a uniform draw whose fan-in vector for each output unit (all but the last axis) is
+      rescaled to L2 norm ``scale``: VPT's ``FanInInitReLULayer`` / ``NormedLinear`` (the direction of a
+      PyTorch-default draw, the norm the constructor asks for).
+    """
+
+    shape: tuple[int, ...]
+    init: str = "zeros"
+    scale: float = 1.0
+    fan_in: int | None = None
+    values: tuple[float, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "shape", tuple(int(s) for s in self.shape))
+        object.__setattr__(self, "values", tuple(float(v) for v in self.values))
+        if self.init not in INITS:
+            raise ValueError(f"unknown initialiser {self.init!r} (known: {', '.join(INITS)})")
+        if self.init == "fixed" and (not self.shape or len(self.values) != self.shape[-1]):
+            raise ValueError(f"'fixed' needs one value per element of the last axis of {self.shape}, got {len(self.values)}")
+        if self.init in ("torch_uniform", "fan_in_norm") and not self.shape:
+            raise ValueError(f"{self.init!r} needs at least one axis")
+
+    @property
+    def bound(self) -> float:
+        """``torch_uniform``'s bound, 1/sqrt(fan_in)."""
+        return 1.0 / math.sqrt(self.fan_in if self.fan_in is not None else math.prod(self.shape[:-1]))
 
 
-def dense_init(key, d_in: int, d_out: int, bias: bool = True) -> Params:
-    """PyTorch ``nn.Linear`` default: U(-1/sqrt(in), 1/sqrt(in)) for weight and bias."""
-    k_w, k_b = jax.random.split(key)
-    bound = 1.0 / math.sqrt(d_in)
-    p = {"weight": _uniform(k_w, (d_in, d_out), bound)}
+def dense_spec(d_in: int, d_out: int, bias: bool = True) -> dict:
+    """``nn.Linear(d_in, d_out)`` as PyTorch initialises it; weight ``[in, out]``."""
+    p = {"weight": Param((d_in, d_out), "torch_uniform")}
     if bias:
-        p["bias"] = _uniform(k_b, (d_out,), bound)
+        p["bias"] = Param((d_out,), "torch_uniform", fan_in=d_in)
     return p
 
 
-def conv_init(key, kh: int, kw: int, c_in: int, c_out: int, bias: bool = True) -> Params:
-    """PyTorch ``nn.Conv2d`` default, HWIO layout."""
-    k_w, k_b = jax.random.split(key)
-    bound = 1.0 / math.sqrt(c_in * kh * kw)
-    p = {"weight": _uniform(k_w, (kh, kw, c_in, c_out), bound)}
+def conv_spec(kh: int, kw: int, c_in: int, c_out: int, bias: bool = True) -> dict:
+    """``nn.Conv2d(c_in, c_out, (kh, kw))`` as PyTorch initialises it; weight HWIO ``[kh, kw, in, out]``."""
+    p = {"weight": Param((kh, kw, c_in, c_out), "torch_uniform")}
     if bias:
-        p["bias"] = _uniform(k_b, (c_out,), bound)
+        p["bias"] = Param((c_out,), "torch_uniform", fan_in=kh * kw * c_in)
     return p
 
 
-def norm_init(c: int) -> Params:
-    """LayerNorm / GroupNorm / BatchNorm affine parameters: ones and zeros."""
-    return {"weight": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
+def norm_spec(c: int | tuple[int, ...]) -> dict:
+    """LayerNorm / GroupNorm affine parameters (``weight`` ones, ``bias`` zeros) of shape ``[C]`` (or a tuple)."""
+    shape = (c,) if isinstance(c, int) else tuple(c)
+    return {"weight": Param(shape, "ones"), "bias": Param(shape, "zeros")}
+
+
+def _path_name(path) -> str:
+    """A tree path as ``/``-joined names and list indices (``blocks/0/mlp/fc1/weight``), as files store it."""
+    parts = []
+    for k in path:
+        for attr in ("key", "idx", "name"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            raise TypeError(f"unexpected tree path entry {k!r}")
+    return "/".join(parts)
+
+
+def _leaves(spec) -> tuple[list[str], list[Param], jax.tree_util.PyTreeDef]:
+    flat, treedef = jax.tree_util.tree_flatten_with_path(spec)
+    names, leaves = [], []
+    for path, leaf in flat:
+        if not isinstance(leaf, Param):
+            raise TypeError(f"parameter spec leaf {_path_name(path)} is a {type(leaf).__name__}, not a Param")
+        names.append(_path_name(path))
+        leaves.append(leaf)
+    return names, leaves, treedef
+
+
+def shapes(spec) -> dict[str, tuple[int, ...]]:
+    """Flat ``{path: shape}`` of a spec (paths as :func:`jaxadapter.utils.flatten` writes them)."""
+    names, leaves, _ = _leaves(spec)
+    return {n: p.shape for n, p in zip(names, leaves)}
+
+
+def abstract(spec, dtype=jnp.float32):
+    """The spec's tree with ``jax.ShapeDtypeStruct`` leaves: shapes and dtypes, no memory."""
+    return jax.tree_util.tree_map(lambda p: jax.ShapeDtypeStruct(p.shape, dtype), spec)
+
+
+def init(key: jax.Array, spec, dtype=jnp.float32):
+    """Fill every leaf of ``spec`` in one jitted call; returns the same tree with arrays.
+
+    Each random leaf draws from ``key`` folded with a hash of its path, so adding, removing or reordering a
+    leaf leaves every other leaf's numbers unchanged. The draw is cut into blocks of :data:`DRAW_BLOCK`
+    numbers (block ``j`` of a leaf: its key folded with ``j``) so that one vectorised call makes every
+    block of every leaf: XLA:CPU compiles a random-bits kernel per distinct shape, seconds each under
+    load, and a model has dozens of distinct leaf sizes.
+    """
+    names, leaves, treedef = _leaves(spec)
+    return _init_jit(key, treedef, tuple(names), tuple(leaves), jnp.dtype(dtype))
+
+
+DRAW_BLOCK = 1024  # numbers per random block (a leaf wastes less than one block)
+
+
+def _path_words(name: str) -> tuple[int, int]:
+    """Two 32-bit words of a stable hash of a path (64 bits: distinct paths do not collide in practice)."""
+    h = hashlib.blake2b(name.encode(), digest_size=8).digest()
+    return int.from_bytes(h[:4], "little"), int.from_bytes(h[4:], "little")
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def _init_jit(key, treedef, names, leaves, dtype):
+    out: list = [None] * len(leaves)
+    blocks = []  # (path word 0, path word 1, block index) per block, leaf after leaf
+    first_block = {}
+    for i, p in enumerate(leaves):
+        if p.init in _RANDOM:
+            first_block[i] = len(blocks)
+            w0, w1 = _path_words(names[i])
+            blocks += [(w0, w1, j) for j in range(-(-math.prod(p.shape) // DRAW_BLOCK))]
+        elif p.init == "fixed":
+            out[i] = jnp.broadcast_to(jnp.asarray(p.values, jnp.float32), p.shape)
+        else:
+            out[i] = (jnp.ones if p.init == "ones" else jnp.zeros)(p.shape, jnp.float32)
+    if blocks:
+        words = jnp.asarray(np.asarray(blocks, np.uint32))
+
+        def block(w):
+            k = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, w[0]), w[1]), w[2])
+            return jax.random.uniform(k, (DRAW_BLOCK,), jnp.float32, -1.0, 1.0)
+
+        u_flat = jax.vmap(block)(words).reshape(-1)
+        for i, start in first_block.items():
+            p = leaves[i]
+            n = math.prod(p.shape)
+            out[i] = _from_uniform(p, u_flat[start * DRAW_BLOCK : start * DRAW_BLOCK + n].reshape(p.shape))
+    return jax.tree_util.tree_unflatten(treedef, [x.astype(dtype) for x in out])
+
+
+def _from_uniform(p: Param, u):
+    """A leaf from U(-1, 1) numbers of its shape."""
+    if p.init == "uniform":
+        return p.scale * u
+    if p.init == "torch_uniform":
+        return p.bound * u
+    if p.init == "normal":  # what jax.random.normal does: sqrt(2) erfinv(U(-1, 1)), kept off the boundary
+        lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
+        return p.scale * math.sqrt(2.0) * jax.scipy.special.erfinv(jnp.maximum(u, lo))
+    axes = tuple(range(len(p.shape) - 1))  # fan_in_norm
+    return u * (p.scale / jnp.sqrt(jnp.sum(jnp.square(u), axis=axes, keepdims=True)))
 
 
 # --------------------------------------------------------------------------------------------- apply
 
 
 def dense(p: Params, x_nd: jax.Array) -> jax.Array:
-    """``x @ weight + bias`` over the last axis: ``[..., in] -> [..., out]``."""
-    y = jnp.matmul(x_nd, p["weight"])
+    """``x @ weight + bias`` over the last axis: ``[..., in] -> [..., out]``, as one 2-D matmul.
+
+    XLA:CPU emits the weight gradient of a 3-D ``[B, T, in] @ [in, out]`` as a slower batched contraction;
+    folding the leading axes first makes forward and backward plain GEMMs (~1.4x faster in training).
+    """
+    lead = x_nd.shape[:-1]
+    y = jnp.matmul(x_nd.reshape(-1, x_nd.shape[-1]), p["weight"])
     if "bias" in p:
         y = y + p["bias"]
-    return y
+    return y.reshape(*lead, y.shape[-1])
 
 
 def conv2d(p: Params, x_bhwc: jax.Array, stride: int = 1, padding: int | str = "SAME") -> jax.Array:
@@ -112,11 +258,6 @@ def max_pool(x_bhwc: jax.Array, window: int, stride: int, padding: int) -> jax.A
     )
 
 
-def gelu_tanh(x: jax.Array) -> jax.Array:
-    """GELU with the tanh approximation (``gelu_pytorch_tanh``)."""
-    return jax.nn.gelu(x, approximate=True)
-
-
 def attention(
     q_bhtd: jax.Array,
     k_bhsd: jax.Array,
@@ -130,14 +271,17 @@ def attention(
     ``mask_bhts`` is boolean (True = may attend) and broadcasts over batch and heads; masked logits get
     a large negative value rather than -inf so a fully masked row yields a uniform average, not NaN.
     Returns ``[B, H, T, D]``.
+
+    The products are batched matmuls with the batch axes leading and ``scale`` applied to q (``T*D``
+    multiplies, not ``T*S``): the form SigLIP's encoder was tuned with on XLA:CPU.
     """
-    logits_bhts = jnp.einsum("bhtd,bhsd->bhts", q_bhtd, k_bhsd) * scale
+    logits_bhts = jnp.matmul(q_bhtd * scale, jnp.swapaxes(k_bhsd, -1, -2))
     if bias_bhts is not None:
         logits_bhts = logits_bhts + bias_bhts
     if mask_bhts is not None:
         logits_bhts = jnp.where(mask_bhts, logits_bhts, jnp.finfo(logits_bhts.dtype).min)
     weights_bhts = jax.nn.softmax(logits_bhts, axis=-1)
-    return jnp.einsum("bhts,bhsd->bhtd", weights_bhts, v_bhsd)
+    return jnp.matmul(weights_bhts, v_bhsd)
 
 
 def split_heads(x_btd: jax.Array, heads: int) -> jax.Array:

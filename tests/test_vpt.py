@@ -4,6 +4,7 @@ per-module and whole-policy parity, chunking and ``first`` semantics, the conver
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 
@@ -105,6 +106,36 @@ def test_1x_keys_and_shapes_match_released_layout():
         _, transform = vpt._rule(k)
         assert shapes[k.replace(".", "/")] == transform(np.empty(s, np.float32)).shape, k
     assert cfg.maxlen == 128 and cfg.head_dim == 64 and cfg.temperature == 2.0 and cfg.cnn_out_shape == (128, 16, 16)
+
+
+@pytest.mark.parametrize("kwargs", [SMALL, SMALL_VARIANT], ids=["small", "variant"])
+def test_init_follows_the_reference_constructors(kwargs):
+    """vpt.init against a freshly built reference policy (OpenAI's init): the same constants, the same fan-in
+    norms per output unit, the same distribution elsewhere (different draws)."""
+    torch.manual_seed(0)
+    ref = R.Policy(kwargs, HEAD)
+    cfg = vpt.VPTConfig.from_model_dict({"model": {"args": {"net": {"args": kwargs}, "pi_head_opts": HEAD}}})
+    ours = {k: np.asarray(v, np.float64) for k, v in flatten(vpt.init(jax.random.key(0), cfg)).items()}
+    assert jax.eval_shape(lambda k: vpt.init(k, cfg), jax.random.key(0)) == vpt.abstract(cfg)
+    fan_in = 0
+    for key, t in ref.state_dict().items():
+        path, transform = vpt._rule(key)
+        want = np.asarray(transform(t.numpy()), np.float64)
+        got = ours[path]
+        assert got.shape == want.shape, key
+        if np.isin(want, (0.0, 1.0)).all():  # constants: zero biases, norms, image statistics, the normaliser
+            np.testing.assert_array_equal(got, want, err_msg=key)
+        elif key.endswith("layer.weight") and not key.startswith(("pi_head", "value_head")):  # fan-in normalised
+            axes = tuple(range(want.ndim - 1))
+            np.testing.assert_allclose(np.sqrt((got**2).sum(axes)), np.sqrt((want**2).sum(axes)), rtol=1e-5, err_msg=key)
+            fan_in += 1
+        else:  # b_nd N(0, 0.2); the heads' linears at PyTorch's default, U(+-1/sqrt(hidsize))
+            rms = lambda a: np.sqrt(np.mean(a**2))  # noqa: E731
+            if want.size >= 100:
+                assert abs(rms(got) / rms(want) - 1) < 6 / math.sqrt(want.size), key
+            if key.startswith(("pi_head", "value_head")):
+                assert np.abs(got).max() <= 1 / math.sqrt(cfg.hidsize) and np.abs(want).max() <= 1 / math.sqrt(cfg.hidsize)
+    assert fan_in >= 15
 
 
 def test_config_json_round_trip():

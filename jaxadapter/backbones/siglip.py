@@ -276,94 +276,64 @@ def _read_hf_config(folder: str | os.PathLike) -> tuple[AnyConfig, str]:
 # ----------------------------------------------------------------------------------------------- init
 
 
-def param_shapes(cfg: AnyConfig) -> dict[str, tuple[int, ...]]:
-    """Flat ``{path: shape}`` of every parameter of ``cfg``'s tower (the converter's target table)."""
+def _layer_spec(d: int, f: int) -> Params:
+    """One encoder layer (HF ``SiglipEncoderLayer``): PyTorch-default linears, LayerNorms at 1 / 0."""
+    return {
+        "layer_norm1": nn.norm_spec(d),
+        "self_attn": {proj: nn.dense_spec(d, d) for proj in ("q_proj", "k_proj", "v_proj", "out_proj")},
+        "layer_norm2": nn.norm_spec(d),
+        "mlp": {"fc1": nn.dense_spec(d, f), "fc2": nn.dense_spec(f, d)},
+    }
+
+
+def param_spec(cfg: AnyConfig) -> Params:
+    """Every parameter of ``cfg``'s tower as an :class:`jaxadapter.nn.Param`, at its HF key's path.
+
+    Initialised like a fresh PyTorch module: linears and the FixRes patch conv at PyTorch's default
+    (U(+-1/sqrt(fan_in)) for weight and bias), LayerNorms 1 / 0, positions N(0, 1/D) (HF's ``_init_weights``),
+    the probe N(0, 1) (``torch.randn``), the MAP head's fused ``in_proj_bias`` 0 and its ``in_proj_weight``
+    at the Linear default for fan-in D.
+    """
     d, f, p, c = cfg.hidden_size, cfg.intermediate_size, cfg.patch_size, cfg.num_channels
-    s = {}
     if isinstance(cfg, SiglipVisionConfig):
-        s["embeddings/patch_embedding/weight"] = (p, p, c, d)
+        patch = nn.conv_spec(p, p, c, d)
     else:
-        s["embeddings/patch_embedding/weight"] = (p * p * c, d)
-    s["embeddings/patch_embedding/bias"] = (d,)
-    s["embeddings/position_embedding/weight"] = (cfg.num_positions, d)
-    for i in range(cfg.num_hidden_layers):
-        pre = f"encoder/layers/{i}/"
-        for ln in ("layer_norm1", "layer_norm2"):
-            s[pre + ln + "/weight"] = (d,)
-            s[pre + ln + "/bias"] = (d,)
-        for proj in ("q_proj", "k_proj", "v_proj", "out_proj"):
-            s[pre + f"self_attn/{proj}/weight"] = (d, d)
-            s[pre + f"self_attn/{proj}/bias"] = (d,)
-        s[pre + "mlp/fc1/weight"] = (d, f)
-        s[pre + "mlp/fc1/bias"] = (f,)
-        s[pre + "mlp/fc2/weight"] = (f, d)
-        s[pre + "mlp/fc2/bias"] = (d,)
-    s["post_layernorm/weight"] = (d,)
-    s["post_layernorm/bias"] = (d,)
+        patch = nn.dense_spec(p * p * c, d)
+    spec = {
+        "embeddings": {
+            "patch_embedding": patch,
+            "position_embedding": {"weight": nn.Param((cfg.num_positions, d), "normal", d**-0.5)},
+        },
+        "encoder": {"layers": [_layer_spec(d, f) for _ in range(cfg.num_hidden_layers)]},
+        "post_layernorm": nn.norm_spec(d),
+    }
     if cfg.vision_use_head:
-        s["head/probe"] = (1, 1, d)
-        s["head/attention/in_proj_weight"] = (d, 3 * d)
-        s["head/attention/in_proj_bias"] = (3 * d,)
-        s["head/attention/out_proj/weight"] = (d, d)
-        s["head/attention/out_proj/bias"] = (d,)
-        s["head/layernorm/weight"] = (d,)
-        s["head/layernorm/bias"] = (d,)
-        s["head/mlp/fc1/weight"] = (d, f)
-        s["head/mlp/fc1/bias"] = (f,)
-        s["head/mlp/fc2/weight"] = (f, d)
-        s["head/mlp/fc2/bias"] = (d,)
-    return s
+        spec["head"] = {
+            "probe": nn.Param((1, 1, d), "normal", 1.0),
+            "attention": {
+                "in_proj_weight": nn.Param((d, 3 * d), "torch_uniform"),
+                "in_proj_bias": nn.Param((3 * d,), "zeros"),
+                "out_proj": nn.dense_spec(d, d),
+            },
+            "layernorm": nn.norm_spec(d),
+            "mlp": {"fc1": nn.dense_spec(d, f), "fc2": nn.dense_spec(f, d)},
+        }
+    return spec
+
+
+def param_shapes(cfg: AnyConfig) -> dict[str, tuple[int, ...]]:
+    """Flat ``{path: shape}`` of :func:`param_spec` (the converter's target table)."""
+    return nn.shapes(param_spec(cfg))
 
 
 def abstract(cfg: AnyConfig):
     """The parameter tree as ``jax.ShapeDtypeStruct`` leaves (no memory), e.g. for ``jax.eval_shape``."""
-    return unflatten({k: jax.ShapeDtypeStruct(v, jnp.float32) for k, v in param_shapes(cfg).items()})
-
-
-def _init_kind(path: str, shapes: dict) -> tuple[str, float]:
-    """How :func:`init` fills a leaf: ``("uniform", bound)``, ``("normal", std)``, ``("ones"|"zeros", 0)``."""
-    leaf = path.rsplit("/", 1)[-1]
-    if path.endswith("position_embedding/weight"):
-        return "normal", shapes[path][-1] ** -0.5
-    if path == "head/probe":
-        return "normal", 1.0
-    if path == "head/attention/in_proj_bias":
-        return "zeros", 0.0
-    if "norm" in path:
-        return ("ones" if leaf == "weight" else "zeros"), 0.0
-    weight = shapes[path.rsplit("/", 1)[0] + "/weight"] if leaf == "bias" else shapes[path]
-    return "uniform", math.prod(weight[:-1]) ** -0.5  # PyTorch's default: U(+-1/sqrt(fan_in))
+    return nn.abstract(param_spec(cfg))
 
 
 def init(key: jax.Array, cfg: AnyConfig) -> Params:
-    """Random parameters for ``cfg``: PyTorch-default linears and conv (U(+-1/sqrt(fan_in)) for weight and
-    bias), LayerNorms at 1/0, positions N(0, 1/D), probe N(0, 1). One jitted call with two random draws
-    (threefry compiles slowly on CPU when called once per leaf).
-    """
-    return unflatten(_init_flat(key, cfg))
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def _init_flat(key: jax.Array, cfg: AnyConfig) -> dict:
-    shapes = param_shapes(cfg)
-    kinds = {k: _init_kind(k, shapes) for k in shapes}
-    sizes = {k: math.prod(v) for k, v in shapes.items()}
-    k_u, k_n = jax.random.split(key)
-    pools = {
-        "uniform": jax.random.uniform(k_u, (sum(sizes[k] for k in shapes if kinds[k][0] == "uniform"),), jnp.float32, -1.0, 1.0),
-        "normal": jax.random.normal(k_n, (sum(sizes[k] for k in shapes if kinds[k][0] == "normal"),), jnp.float32),
-    }
-    offsets = {"uniform": 0, "normal": 0}
-    out = {}
-    for k, shape in shapes.items():
-        how, scale = kinds[k]
-        if how in pools:
-            o = offsets[how]
-            out[k] = pools[how][o : o + sizes[k]].reshape(shape) * scale
-            offsets[how] = o + sizes[k]
-        else:
-            out[k] = (jnp.ones if how == "ones" else jnp.zeros)(shape, jnp.float32)
-    return out
+    """Random parameters from :func:`param_spec`, float32, in one jitted call."""
+    return nn.init(key, param_spec(cfg))
 
 
 # ---------------------------------------------------------------------------------------------- apply
@@ -387,10 +357,9 @@ def _self_attention(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Ar
     b, t, d = x_btd.shape
     h = cfg.num_attention_heads
     qkv = p["qkv"] if "qkv" in p else _fuse_qkv(p)
-    qkv_bt3hk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h)
-    q_bthk, k_bthk, v_bthk = qkv_bt3hk[:, :, 0], qkv_bt3hk[:, :, 1], qkv_bt3hk[:, :, 2]
-    out_bthk = _attend(q_bthk, k_bthk, v_bthk, mask_bn)
-    return nn.dense(p["out_proj"], out_bthk.reshape(b, t, d))
+    qkv_3bhtk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h).transpose(2, 0, 3, 1, 4)
+    out_bhtk = nn.attention(qkv_3bhtk[0], qkv_3bhtk[1], qkv_3bhtk[2], (d // h) ** -0.5, _key_mask(mask_bn))
+    return nn.dense(p["out_proj"], nn.merge_heads(out_bhtk))
 
 
 def _fuse_qkv(p: Params, xp=jnp) -> Params:
@@ -399,23 +368,6 @@ def _fuse_qkv(p: Params, xp=jnp) -> Params:
         "weight": xp.concatenate([p[n]["weight"] for n in names], axis=-1),
         "bias": xp.concatenate([p[n]["bias"] for n in names], axis=-1),
     }
-
-
-def _attend(q_bthk, k_bshk, v_bshk, mask_bn):
-    """``softmax(q k^T / sqrt(K), masked over keys) v``; takes and returns ``[B, T, H, K]``.
-
-    The products run in ``[B, H, T, K]`` layout: XLA:CPU's batched matmul is several times faster with the
-    batch dimensions leading than with an einsum over the ``bthk`` layout.
-    """
-    scale = q_bthk.shape[-1] ** -0.5
-    q_bhtk = (q_bthk * scale).transpose(0, 2, 1, 3)
-    k_bhks = k_bshk.transpose(0, 2, 3, 1)
-    v_bhsk = v_bshk.transpose(0, 2, 1, 3)
-    logits_bhts = jnp.matmul(q_bhtk, k_bhks)
-    if mask_bn is not None:
-        logits_bhts = jnp.where(_key_mask(mask_bn), logits_bhts, jnp.finfo(logits_bhts.dtype).min)
-    weights_bhts = jax.nn.softmax(logits_bhts, axis=-1)
-    return jnp.matmul(weights_bhts, v_bhsk).transpose(0, 2, 1, 3)
 
 
 def encoder_layer(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None = None) -> jax.Array:
@@ -490,10 +442,10 @@ def map_head(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | N
     w_q, w_kv = att["in_proj_weight"][:, :d], att["in_proj_weight"][:, d:]
     b_q, b_kv = att["in_proj_bias"][:d], att["in_proj_bias"][d:]
     q_1d = jnp.matmul(p["probe"][0], w_q) + b_q
-    kv_bn2hk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h)
-    q_b1hk = jnp.broadcast_to(q_1d.reshape(1, 1, h, d // h), (b, 1, h, d // h))
-    out_b1hk = _attend(q_b1hk, kv_bn2hk[:, :, 0], kv_bn2hk[:, :, 1], mask_bn)
-    y_bd = nn.dense(att["out_proj"], out_b1hk.reshape(b, d))
+    kv_2bhnk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h).transpose(2, 0, 3, 1, 4)
+    q_bh1k = jnp.broadcast_to(q_1d.reshape(1, h, 1, d // h), (b, h, 1, d // h))
+    out_bh1k = nn.attention(q_bh1k, kv_2bhnk[0], kv_2bhnk[1], (d // h) ** -0.5, _key_mask(mask_bn))
+    y_bd = nn.dense(att["out_proj"], out_bh1k.reshape(b, d))
     return y_bd + _mlp(p["mlp"], cfg, nn.layer_norm(p["layernorm"], y_bd, cfg.layer_norm_eps))
 
 
@@ -969,6 +921,7 @@ __all__ = [
     "config_to_dict",
     "config_from_dict",
     "read_hf_config",
+    "param_spec",
     "param_shapes",
     "abstract",
     "init",

@@ -274,107 +274,62 @@ def _check_config(cfg: VPTConfig, filename: str) -> None:
 # --------------------------------------------------------------------------------------------- init
 
 
-class _Draws:
-    """Random numbers for :func:`init`, sliced from one flat uniform draw.
-
-    XLA:CPU compiles a threefry kernel per distinct shape (seconds each); one draw of every number the
-    model needs compiles once. A first pass with ``key=None`` only counts (under ``jax.eval_shape``).
-    """
-
-    def __init__(self, key=None, total: int = 0):
-        self.used = 0
-        self.buf = None if key is None else jax.random.uniform(key, (max(total, 1),), jnp.float32, -1.0, 1.0)
-
-    def _take(self, shape):
-        n = math.prod(shape)
-        start, self.used = self.used, self.used + n
-        if self.buf is None:
-            return jnp.zeros(shape, jnp.float32)
-        return jax.lax.dynamic_slice_in_dim(self.buf, start, n).reshape(shape)
-
-    def uniform(self, shape, bound):
-        """U(-bound, bound), PyTorch's default for Linear / Conv2d (bound = 1/sqrt(fan_in))."""
-        return bound * self._take(shape)
-
-    def normal(self, shape, std):
-        u = jnp.clip(self._take(shape), -1.0 + 1e-7, 1.0 - 1e-7)
-        return std * math.sqrt(2.0) * jax.scipy.special.erfinv(u)
-
-
-def _fan_in_normalise(w, axes, scale):
-    # FanInInitReLULayer / NormedLinear: each output unit's fan-in weights get L2 norm `scale`.
-    return w * (scale / jnp.sqrt(jnp.sum(jnp.square(w), axis=axes, keepdims=True)))
-
-
-def _linear(rng: _Draws, d_in, d_out, bias=True):
-    """``nn.Linear`` default init, ``[in, out]``."""
-    bound = 1.0 / math.sqrt(d_in)
-    p = {"weight": rng.uniform((d_in, d_out), bound)}
-    if bias:
-        p["bias"] = rng.uniform((d_out,), bound)
-    return p
-
-
-def _fan_in_conv(rng: _Draws, c_in, c_out, norm_groups, scale=1.0):
-    p = {}
-    if norm_groups is not None:
-        p["norm"] = nn.norm_init(c_in)
-    layer = {"weight": _fan_in_normalise(rng.uniform((3, 3, c_in, c_out), 1.0), (0, 1, 2), scale)}
+def _fan_in_conv(c_in, c_out, norm_groups, scale=1.0) -> dict:
+    """``FanInInitReLULayer`` around a 3x3 conv: GroupNorm before it (when configured), else a zero bias."""
+    p = {} if norm_groups is None else {"norm": nn.norm_spec(c_in)}
+    layer = {"weight": nn.Param((3, 3, c_in, c_out), "fan_in_norm", scale)}
     if norm_groups is None:
-        layer["bias"] = jnp.zeros((c_out,), jnp.float32)
+        layer["bias"] = nn.Param((c_out,), "zeros")
     p["layer"] = layer
     return p
 
 
-def _normed_linear(rng: _Draws, d_in, d_out, scale, bias=True):
-    layer = {"weight": _fan_in_normalise(rng.uniform((d_in, d_out), 1.0), (0,), scale)}
+def _normed_linear(d_in, d_out, scale, bias=True) -> dict:
+    """``NormedLinear``: each output unit's fan-in weights at L2 norm ``scale``, zero bias; ``[in, out]``."""
+    layer = {"weight": nn.Param((d_in, d_out), "fan_in_norm", scale)}
     if bias:
-        layer["bias"] = jnp.zeros((d_out,), jnp.float32)
+        layer["bias"] = nn.Param((d_out,), "zeros")
     return layer
 
 
-def _fan_in_dense(rng: _Draws, d_in, d_out, layer_norm, scale=1.0):
-    p = {"norm": nn.norm_init(d_in)} if layer_norm else {}
-    p["layer"] = _normed_linear(rng, d_in, d_out, scale, bias=not layer_norm)
+def _fan_in_dense(d_in, d_out, layer_norm, scale=1.0) -> dict:
+    """``FanInInitReLULayer`` around a linear layer: a LayerNorm before it, or a (zero) bias without one."""
+    p = {"norm": nn.norm_spec(d_in)} if layer_norm else {}
+    p["layer"] = _normed_linear(d_in, d_out, scale, bias=not layer_norm)
     return p
 
 
-def init(key: jax.Array, cfg: VPTConfig) -> dict:
-    """Random parameters initialised the way OpenAI's constructors do (fan-in normalised, zero biases).
+def param_spec(cfg: VPTConfig) -> dict:
+    """Every parameter of the policy as an :class:`jaxadapter.nn.Param` (shape and initialiser), at its torch
+    key's path: ``{"net": ..., "pi_head": ..., "value_head": ...}``.
 
-    Returns the full policy tree: ``{"net": ..., "pi_head": ..., "value_head": ...}``.
+    Initialised the way OpenAI's constructors do: fan-in normalised weights with their ``init_scale``, zero
+    biases, the relative-attention basis ``b_nd`` N(0, 0.2), the policy and value heads' linears at PyTorch's
+    default, the value normaliser's buffers zero, the image statistics (when the model has them) 0 and 1.
     """
-    counter = _Draws()
-    jax.eval_shape(lambda: _build(counter, cfg))
-    return _build(_Draws(key, counter.used), cfg)
-
-
-def _build(rng: _Draws, cfg: VPTConfig) -> dict:
     chans = cfg.chans
-    n_stacks = len(chans)
     stacks = []
     c_in = cfg.img_shape[2]
-    stack_scale = math.sqrt(n_stacks)  # ImpalaCNN passes init_scale=sqrt(len(chans)) to each stack
+    stack_scale = math.sqrt(len(chans))  # ImpalaCNN passes init_scale=sqrt(len(chans)) to each stack
     for i, c in enumerate(chans):
         first_norm = cfg.conv_norm_groups if (i > 0 or cfg.first_conv_norm) else None
-        stack: dict[str, Any] = {"firstconv": _fan_in_conv(rng, c_in, c, first_norm)}
+        stack: dict[str, Any] = {"firstconv": _fan_in_conv(c_in, c, first_norm)}
         if cfg.post_pool_groups is not None:
-            stack["n"] = nn.norm_init(c)
+            stack["n"] = nn.norm_spec(c)
         s = math.sqrt(stack_scale / math.sqrt(N_BLOCK_PER_STACK))
         stack["blocks"] = [
-            {f"conv{j}": _fan_in_conv(rng, c, c, cfg.conv_norm_groups, s) for j in range(2)}
-            for _ in range(N_BLOCK_PER_STACK)
+            {f"conv{j}": _fan_in_conv(c, c, cfg.conv_norm_groups, s) for j in range(2)} for _ in range(N_BLOCK_PER_STACK)
         ]
         stacks.append(stack)
         c_in = c
-    cnn = {"stacks": stacks, "dense": _fan_in_dense(rng, math.prod(cfg.cnn_out_shape), CNN_OUTSIZE, cfg.dense_layer_norm, 1.4)}
+    cnn = {"stacks": stacks, "dense": _fan_in_dense(math.prod(cfg.cnn_out_shape), CNN_OUTSIZE, cfg.dense_layer_norm, 1.4)}
     net: dict[str, Any] = {}
     if cfg.img_statistics is not None:
         shape = cfg.img_stats_shape or tuple(cfg.img_shape)
-        net["img_preprocess"] = {"img_mean": jnp.zeros(shape, jnp.float32), "img_std": jnp.ones(shape, jnp.float32)}
-    net["img_process"] = {"cnn": cnn, "linear": _fan_in_dense(rng, CNN_OUTSIZE, cfg.hidsize, cfg.dense_layer_norm)}
+        net["img_preprocess"] = {"img_mean": nn.Param(shape, "zeros"), "img_std": nn.Param(shape, "ones")}
+    net["img_process"] = {"cnn": cnn, "linear": _fan_in_dense(CNN_OUTSIZE, cfg.hidsize, cfg.dense_layer_norm)}
     if cfg.use_pre_lstm_ln:
-        net["pre_lstm_ln"] = nn.norm_init(cfg.hidsize)
+        net["pre_lstm_ln"] = nn.norm_spec(cfg.hidsize)
 
     d, n_layers = cfg.hidsize, cfg.n_recurrence_layers
     blocks = []
@@ -383,49 +338,55 @@ def _build(rng: _Draws, cfg: VPTConfig) -> dict:
         s = block_scale * (2**-0.5 if (cfg.use_pointwise_layer and cfg.recurrence_is_residual) else 1.0)
         b: dict[str, Any] = {}
         if cfg.use_pointwise_layer:
-            b["mlp0"] = _fan_in_dense(rng, d, d * cfg.pointwise_ratio, True, 1.0)
-            b["mlp1"] = _fan_in_dense(rng, d * cfg.pointwise_ratio, d, False, s)
-        b["pre_r_ln"] = nn.norm_init(d)
+            b["mlp0"] = _fan_in_dense(d, d * cfg.pointwise_ratio, True, 1.0)
+            b["mlp1"] = _fan_in_dense(d * cfg.pointwise_ratio, d, False, s)
+        b["pre_r_ln"] = nn.norm_spec(d)
         sq = math.sqrt(s)  # AttentionLayerBase: s = sqrt(scale)
         b["r"] = {
             "orc_block": {
-                "q_layer": _normed_linear(rng, d, d, 0.1),
-                "k_layer": _normed_linear(rng, d, d, 0.2, bias=False),
-                "v_layer": _normed_linear(rng, d, d, 1.0 * sq, bias=False),
-                "proj_layer": _normed_linear(rng, d, d, 1.0 * sq),
-                "r_layer": _normed_linear(rng, d, N_BASIS * cfg.attention_heads, 0.1),
-                "b_nd": rng.normal((N_BASIS, cfg.maxlen), 0.2),
+                "q_layer": _normed_linear(d, d, 0.1),
+                "k_layer": _normed_linear(d, d, 0.2, bias=False),
+                "v_layer": _normed_linear(d, d, 1.0 * sq, bias=False),
+                "proj_layer": _normed_linear(d, d, 1.0 * sq),
+                "r_layer": _normed_linear(d, N_BASIS * cfg.attention_heads, 0.1),
+                "b_nd": nn.Param((N_BASIS, cfg.maxlen), "normal", 0.2),
             }
         }
         blocks.append(b)
     net["recurrent_layer"] = {"blocks": blocks}
-    net["lastlayer"] = _fan_in_dense(rng, d, d, cfg.dense_layer_norm)
-    net["final_ln"] = nn.norm_init(d)
+    net["lastlayer"] = _fan_in_dense(d, d, cfg.dense_layer_norm)
+    net["final_ln"] = nn.norm_spec(d)
 
     return {
         "net": net,
         "pi_head": {
-            "buttons": {"linear_layer": _linear(rng, d, N_BUTTON_CLASSES)},
-            "camera": {"linear_layer": _linear(rng, d, N_CAMERA_CLASSES)},
+            "buttons": {"linear_layer": nn.dense_spec(d, N_BUTTON_CLASSES)},
+            "camera": {"linear_layer": nn.dense_spec(d, N_CAMERA_CLASSES)},
         },
         "value_head": {
-            "linear": _linear(rng, d, 1),
+            "linear": nn.dense_spec(d, 1),
             "normalizer": {
-                "running_mean": jnp.zeros((1,), jnp.float32),
-                "running_mean_sq": jnp.zeros((1,), jnp.float32),
-                "debiasing_term": jnp.zeros((1,), jnp.float32),  # torch: shape (); kept 1-d so files round-trip
+                "running_mean": nn.Param((1,), "zeros"),
+                "running_mean_sq": nn.Param((1,), "zeros"),
+                "debiasing_term": nn.Param((1,), "zeros"),  # torch: shape (); kept 1-d so files round-trip
             },
         },
     }
 
 
-_init_jit = jax.jit(init, static_argnums=(1,))
+def init(key: jax.Array, cfg: VPTConfig) -> dict:
+    """Random parameters from :func:`param_spec`, float32, in one jitted call."""
+    return nn.init(key, param_spec(cfg))
+
+
+def abstract(cfg: VPTConfig) -> dict:
+    """:func:`init`'s tree as ``jax.ShapeDtypeStruct`` leaves (no memory, no work)."""
+    return nn.abstract(param_spec(cfg))
 
 
 def param_shapes(cfg: VPTConfig) -> dict[str, tuple[int, ...]]:
-    """Flat ``{path: shape}`` of :func:`init`'s tree, without computing anything."""
-    tree = jax.eval_shape(lambda k: init(k, cfg), jax.random.key(0))
-    return {k: tuple(v.shape) for k, v in flatten(tree).items()}
+    """Flat ``{path: shape}`` of :func:`param_spec`: the converter's target table."""
+    return nn.shapes(param_spec(cfg))
 
 
 # -------------------------------------------------------------------------------------------- state
@@ -924,7 +885,7 @@ class VPTBackbone:
     def random(cls, cfg: VPTConfig | None = None, seed: int = 0) -> VPTBackbone:
         """Random weights (for demos): ``demo_config()`` unless told otherwise."""
         cfg = cfg or demo_config()
-        return cls(cfg, _init_jit(jax.random.key(seed), cfg), source={"random": seed})
+        return cls(cfg, init(jax.random.key(seed), cfg), source={"random": seed})
 
     def _prepare(self, frames) -> np.ndarray:
         frames = np.asarray(frames)
@@ -961,7 +922,9 @@ class VPTBackbone:
 
 __all__ = [
     "VPTConfig",
+    "param_spec",
     "init",
+    "abstract",
     "param_shapes",
     "initial_state",
     "forward",

@@ -146,123 +146,78 @@ def config_from_dict(d: dict) -> AdapterConfig:
 # ---------------------------------------------------------------------------------------------- init
 
 
-class _Draws:
-    """Random numbers for a whole parameter tree from one uniform and one normal draw.
-
-    Compiling one threefry call per tensor costs seconds on XLA:CPU (40 small draws: ~4 s; one big
-    draw: ~0.3 s), so the builders below run twice: once to count how many numbers they need (``plan``),
-    then to slice them, in the same order, out of two big draws.
-    """
-
-    def __init__(self, uniform=None, normal=None):
-        self.u, self.n = uniform, normal
-        self.nu = self.nn = 0
-
-    def uniform(self, shape, bound: float):
-        size = math.prod(shape)
-        out = jnp.zeros(shape, jnp.float32) if self.u is None else bound * self.u[self.nu : self.nu + size].reshape(shape)
-        self.nu += size
-        return out
-
-    def normal(self, shape, std: float):
-        size = math.prod(shape)
-        out = jnp.zeros(shape, jnp.float32) if self.n is None else std * self.n[self.nn : self.nn + size].reshape(shape)
-        self.nn += size
-        return out
-
-    def dense(self, d_in: int, d_out: int) -> dict:
-        """PyTorch ``nn.Linear``'s default: weight and bias U(-1/sqrt(in), 1/sqrt(in)), weight ``[in, out]``."""
-        bound = 1.0 / math.sqrt(d_in)
-        return {"weight": self.uniform((d_in, d_out), bound), "bias": self.uniform((d_out,), bound)}
+def _attn_spec(d: int) -> dict:
+    return {"q": nn.dense_spec(d, d), "k": nn.dense_spec(d, d), "v": nn.dense_spec(d, d), "o": nn.dense_spec(d, d)}
 
 
-def _attn_init(r: _Draws, d: int) -> dict:
-    return {"q": r.dense(d, d), "k": r.dense(d, d), "v": r.dense(d, d), "o": r.dense(d, d)}
-
-
-def _recency_init(heads: int) -> jax.Array:
+def _recency_spec(heads: int) -> nn.Param:
     """Per-head slopes of the recency bias, 1, 1/2, 1/4, ...: head 0 looks mostly at the latest step."""
-    return jnp.asarray([2.0 ** -h for h in range(heads)], jnp.float32)
+    return nn.Param((heads,), "fixed", values=tuple(2.0**-h for h in range(heads)))
 
 
-def _heads_init(r: _Draws, d: int, cfg) -> dict:
+def _heads_spec(d: int, cfg) -> dict:
     return {
-        "buttons": {"weight": r.normal((d, cfg.n_button_classes), 0.01), "bias": jnp.zeros((cfg.n_button_classes,))},
-        "camera": {"weight": r.normal((d, cfg.n_camera_classes), 0.01), "bias": jnp.zeros((cfg.n_camera_classes,))},
+        "buttons": {"weight": nn.Param((d, cfg.n_button_classes), "normal", 0.01), "bias": nn.Param((cfg.n_button_classes,))},
+        "camera": {"weight": nn.Param((d, cfg.n_camera_classes), "normal", 0.01), "bias": nn.Param((cfg.n_camera_classes,))},
     }
 
 
-def _transformer_build(r: _Draws, cfg: TransformerAdapterConfig) -> dict:
+def _transformer_spec(cfg: TransformerAdapterConfig) -> dict:
     d, t = cfg.width, cfg.window
-    params = {
-        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": r.dense(cfg.feature_dim, d)},
-        "pos_visual": r.normal((t, d), 0.02),
-        "action_embed": r.dense(cfg.action_dim, d),
-        "query": r.normal((d,), 0.02),
-        "pos_action": r.normal((t, d), 0.02),
-        "blocks": [],
-        "final_norm": nn.norm_init(d),
-        "head": _heads_init(r, d, cfg),
+    block = {
+        "self_norm": nn.norm_spec(d),
+        "self_attn": _attn_spec(d),
+        "self_recency": _recency_spec(cfg.heads),
+        "cross_norm": nn.norm_spec(d),
+        "cross_kv_norm": nn.norm_spec(d),
+        "cross_attn": _attn_spec(d),
+        "cross_recency": _recency_spec(cfg.heads),
+        "gate": nn.Param((1,), "zeros"),
+        "mlp_norm": nn.norm_spec(d),
+        "mlp": {"fc1": nn.dense_spec(d, cfg.mlp_ratio * d), "fc2": nn.dense_spec(cfg.mlp_ratio * d, d)},
     }
-    for _ in range(cfg.depth):
-        params["blocks"].append(
-            {
-                "self_norm": nn.norm_init(d),
-                "self_attn": _attn_init(r, d),
-                "self_recency": _recency_init(cfg.heads),
-                "cross_norm": nn.norm_init(d),
-                "cross_kv_norm": nn.norm_init(d),
-                "cross_attn": _attn_init(r, d),
-                "cross_recency": _recency_init(cfg.heads),
-                "gate": jnp.zeros((1,), jnp.float32),
-                "mlp_norm": nn.norm_init(d),
-                "mlp": {"fc1": r.dense(d, cfg.mlp_ratio * d), "fc2": r.dense(cfg.mlp_ratio * d, d)},
-            }
-        )
-    return params
+    return {
+        "visual": {"norm": nn.norm_spec(cfg.feature_dim), "proj": nn.dense_spec(cfg.feature_dim, d)},
+        "pos_visual": nn.Param((t, d), "normal", 0.02),
+        "action_embed": nn.dense_spec(cfg.action_dim, d),
+        "query": nn.Param((d,), "normal", 0.02),
+        "pos_action": nn.Param((t, d), "normal", 0.02),
+        "blocks": [block] * cfg.depth,  # specs are immutable: one description serves every block
+        "final_norm": nn.norm_spec(d),
+        "head": _heads_spec(d, cfg),
+    }
 
 
-def _film_build(r: _Draws, cfg: FilmAdapterConfig) -> dict:
+def _film_spec(cfg: FilmAdapterConfig) -> dict:
     d, t = cfg.width, cfg.window
-    params = {
-        "visual": {"norm": nn.norm_init(cfg.feature_dim), "proj": r.dense(cfg.feature_dim, d)},
-        "history": r.dense((t - 1) * cfg.action_dim, cfg.context),
-        "film": {"weight": jnp.zeros((cfg.context, 2 * d)), "bias": jnp.zeros((2 * d,))},
-        "mlp": [],
-        "final_norm": nn.norm_init(cfg.hidden),
-        "head": _heads_init(r, cfg.hidden, cfg),
+    d_ins = [t * d] + [cfg.hidden] * (cfg.depth - 1)
+    return {
+        "visual": {"norm": nn.norm_spec(cfg.feature_dim), "proj": nn.dense_spec(cfg.feature_dim, d)},
+        "history": nn.dense_spec((t - 1) * cfg.action_dim, cfg.context),
+        "film": {"weight": nn.Param((cfg.context, 2 * d)), "bias": nn.Param((2 * d,))},
+        "mlp": [nn.dense_spec(d_in, cfg.hidden) for d_in in d_ins],
+        "final_norm": nn.norm_spec(cfg.hidden),
+        "head": _heads_spec(cfg.hidden, cfg),
     }
-    d_in = t * d
-    for _ in range(cfg.depth):
-        params["mlp"].append(r.dense(d_in, cfg.hidden))
-        d_in = cfg.hidden
-    return params
 
 
-def _init(key, cfg):
-    build = _transformer_build if isinstance(cfg, TransformerAdapterConfig) else _film_build
-    plan = _Draws()
-    build(plan, cfg)
-    k_u, k_n = jax.random.split(key)
-    draws = _Draws(
-        jax.random.uniform(k_u, (plan.nu,), jnp.float32, -1.0, 1.0), jax.random.normal(k_n, (plan.nn,), jnp.float32)
-    )
-    return build(draws, cfg)
+def param_spec(cfg: AdapterConfig) -> dict:
+    """Every parameter of either adapter as an :class:`jaxadapter.nn.Param` (shape and initialiser).
 
-
-_init_jit = jax.jit(_init, static_argnums=1)
+    Dense layers start as PyTorch's ``nn.Linear`` does (U(+-1/sqrt(in))), learned positions and the
+    query N(0, 0.02), head weights N(0, 0.01), norms 1 / 0, the gate, the head biases and the FiLM
+    generator 0, the recency slopes 1, 1/2, 1/4, ...
+    """
+    if isinstance(cfg, TransformerAdapterConfig):
+        return _transformer_spec(cfg)
+    if isinstance(cfg, FilmAdapterConfig):
+        return _film_spec(cfg)
+    raise AdapterError(f"not an adapter config: {type(cfg).__name__}")
 
 
 def init(key, cfg: AdapterConfig) -> dict:
-    """Fresh parameters for either adapter (float32 pytree of dicts and lists), in one jitted call.
-
-    Dense layers start as PyTorch's ``nn.Linear`` does (U(+-1/sqrt(in))), learned positions and the
-    query N(0, 0.02), head weights N(0, 0.01), norms 1 / 0, the gate and the FiLM generator 0, the
-    recency slopes 1, 1/2, 1/4, ...
-    """
-    if not isinstance(cfg, (TransformerAdapterConfig, FilmAdapterConfig)):
-        raise AdapterError(f"not an adapter config: {type(cfg).__name__}")
-    return _init_jit(key, cfg)
+    """Fresh parameters for either adapter from :func:`param_spec` (float32 dicts and lists), one jitted call."""
+    return nn.init(key, param_spec(cfg))
 
 
 def transformer_init(key, cfg: TransformerAdapterConfig) -> dict:
@@ -275,7 +230,7 @@ def film_init(key, cfg: FilmAdapterConfig) -> dict:
 
 def abstract(cfg: AdapterConfig) -> dict:
     """Shapes and dtypes of :func:`init`'s output (``jax.ShapeDtypeStruct`` leaves), computed without work."""
-    return jax.eval_shape(lambda k: _init(k, cfg), jax.random.PRNGKey(0))
+    return nn.abstract(param_spec(cfg))
 
 
 def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
@@ -299,34 +254,23 @@ def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
 # --------------------------------------------------------------------------------------------- apply
 
 
-def _dense(p: dict, x) -> jax.Array:
-    """``x @ weight + bias`` as one 2-D matmul: ``[..., in] -> [..., out]``.
-
-    XLA:CPU emits the weight gradient of a 3-D ``[B, T, in] @ [in, out]`` as a slower batched
-    contraction; folding the leading axes first makes forward and backward plain GEMMs (~1.4x faster).
-    """
-    lead = x.shape[:-1]
-    y = x.reshape(-1, x.shape[-1]) @ p["weight"] + p["bias"]
-    return y.reshape(*lead, y.shape[-1])
-
-
 def _gelu(x) -> jax.Array:
     """Exact (erf) GELU: on XLA:CPU it costs a third of the tanh approximation's time, forward and back."""
     return jax.nn.gelu(x, approximate=False)
 
 
 def _mha(p: dict, x_btd, kv_bsd, heads: int, mask_ts, slopes_h, dist_ts) -> jax.Array:
-    q = nn.split_heads(_dense(p["q"], x_btd), heads)
-    k = nn.split_heads(_dense(p["k"], kv_bsd), heads)
-    v = nn.split_heads(_dense(p["v"], kv_bsd), heads)
+    q = nn.split_heads(nn.dense(p["q"], x_btd), heads)
+    k = nn.split_heads(nn.dense(p["k"], kv_bsd), heads)
+    v = nn.split_heads(nn.dense(p["v"], kv_bsd), heads)
     scale = 1.0 / math.sqrt(q.shape[-1])
     bias_hts = -slopes_h[:, None, None] * dist_ts
     out_bhtd = nn.attention(q, k, v, scale, mask_bhts=mask_ts[None, None], bias_bhts=bias_hts[None])
-    return _dense(p["o"], nn.merge_heads(out_bhtd))
+    return nn.dense(p["o"], nn.merge_heads(out_bhtd))
 
 
 def _mlp(p: dict, x):
-    return _dense(p["fc2"], _gelu(_dense(p["fc1"], x)))
+    return nn.dense(p["fc2"], _gelu(nn.dense(p["fc1"], x)))
 
 
 def _check_inputs(cfg, feats_btd, prev_bsa):
@@ -350,14 +294,14 @@ def _visual_tokens(p: dict, cfg, feats_btd):
     xhat_btd = nn.layer_norm(None, feats_btd.astype(jnp.float32), cfg.ln_eps)
     w_dk = p["norm"]["weight"][:, None] * p["proj"]["weight"]
     bias_k = p["norm"]["bias"] @ p["proj"]["weight"] + p["proj"]["bias"]
-    return _dense({"weight": w_dk, "bias": bias_k}, xhat_btd)
+    return nn.dense({"weight": w_dk, "bias": bias_k}, xhat_btd)
 
 
 def _transformer_forward(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa, query_only: bool):
     _check_inputs(cfg, feats_btd, prev_bsa)
     b, t = feats_btd.shape[0], cfg.window
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd) + params["pos_visual"]
-    act_bsd = _dense(params["action_embed"], prev_bsa.astype(jnp.float32))
+    act_bsd = nn.dense(params["action_embed"], prev_bsa.astype(jnp.float32))
     query_b1d = jnp.broadcast_to(params["query"], (b, 1, cfg.width))
     a_btd = jnp.concatenate([act_bsd, query_b1d], axis=1) + params["pos_action"]
     # One mask and one distance serve both attentions: token t may see tokens and frames s <= t.
@@ -387,7 +331,7 @@ def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, p
 
 
 def _heads(p: dict, h_bd):
-    return _dense(p["buttons"], h_bd), _dense(p["camera"], h_bd)
+    return nn.dense(p["buttons"], h_bd), nn.dense(p["camera"], h_bd)
 
 
 def transformer_apply(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa):
@@ -401,12 +345,12 @@ def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
     _check_inputs(cfg, feats_btd, prev_bsa)
     b = feats_btd.shape[0]
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd)
-    ctx_bc = _gelu(_dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
-    gamma_bd, beta_bd = jnp.split(_dense(params["film"], ctx_bc), 2, axis=-1)
+    ctx_bc = _gelu(nn.dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
+    gamma_bd, beta_bd = jnp.split(nn.dense(params["film"], ctx_bc), 2, axis=-1)
     v_btd = v_btd * (1.0 + gamma_bd[:, None, :]) + beta_bd[:, None, :]
     h = v_btd.reshape(b, -1)
     for layer in params["mlp"]:
-        h = _gelu(_dense(layer, h))
+        h = _gelu(nn.dense(layer, h))
     return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps))
 
 
