@@ -559,6 +559,42 @@ class World:
                     return True
         return False
 
+    def selected_slot(self, it: Intent, prev: Intent) -> int:
+        """The hotbar slot after ``it``: a newly pressed digit key selects its slot (the last one wins), then the
+        scroll wheel moves the selection; with the GUI open neither does anything."""
+        if self.gui_open:
+            return self.hotbar
+        slot = self.hotbar
+        new_keys = it.keys - prev.keys
+        for i, k in enumerate(KEY_DIGITS):
+            if k in new_keys:
+                slot = i
+        if it.wheel:
+            slot = (slot - int(np.sign(it.wheel))) % 9
+        return slot
+
+    def state(self, milli: int, server_tick_ms: float | None = None) -> dict:
+        """The state fields of a recorder line (the frame's state, before the line's action), in the recorder's
+        order; ``serverTickDurationMs`` only when ``server_tick_ms`` is given (it is the server's, not the world's)."""
+        s = {
+            "isGuiOpen": self.gui_open,
+            "isGuiInventory": self.gui_open,
+            "hotbar": self.hotbar,
+            "yaw": round((self.yaw + 180) % 360 - 180, 3),
+            "pitch": round(self.pitch, 3),
+            "xpos": round(self.x, 4),
+            "ypos": round(64.0 + self.z, 4),
+            "zpos": round(self.y, 4),
+            "tick": self.tick,
+            "milli": int(milli),
+            "inventory": [{"type": s[0], "quantity": int(s[1])} for s in self.inventory if s is not None],
+            "serverTick": self.tick,
+        }
+        if server_tick_ms is not None:
+            s["serverTickDurationMs"] = server_tick_ms
+        s["stats"] = dict(self.stats)
+        return s
+
     def step(self, it: Intent, prev: Intent, rays: Rays) -> dict:
         """Apply one frame's intent; returns the events (``broke``: block id, ``opened``/``closed``)."""
         events: dict = {}
@@ -590,11 +626,7 @@ class World:
 
         self.yaw = (self.yaw + it.dx * CAMERA_SCALER) % 360.0
         self.pitch = float(_clamp(self.pitch + it.dy * CAMERA_SCALER, -89.0, 89.0))
-        for i, k in enumerate(KEY_DIGITS):
-            if k in new_keys:
-                self.hotbar = i
-        if it.wheel:
-            self.hotbar = (self.hotbar - int(np.sign(it.wheel))) % 9
+        self.hotbar = self.selected_slot(it, prev)
         self.sneaking = KEY_SHIFT in it.keys
         fwd = (KEY_W in it.keys) - (KEY_S in it.keys)
         strafe = (KEY_D in it.keys) - (KEY_A in it.keys)
@@ -942,6 +974,48 @@ def segment_names(seed: int, index: int, frames: int, segment_frames: int | None
     return names
 
 
+class Simulation:
+    """One episode frame by frame: the world, the scripted player and the clock of episode ``(seed, index)``.
+
+    The loop the recorder (:func:`simulate_episode`) and the environment (:mod:`jaxadapter.data.env`) share::
+
+        frame, state = sim.observe()     # ray hits, the frame (BGR) and the line's state fields
+        intent = sim.decide()            # the scripted player's choice for this frame
+        events = sim.step(intent)        # the world's rules (World.step) with any intent
+
+    ``observe`` and ``decide`` draw from the episode's one random stream in the recorder's order, so a
+    :class:`Simulation` stepped with its own decisions is the recorded episode exactly; stepped with other
+    intents, the world follows the same rules and the player goes on deciding what it would do.
+    """
+
+    def __init__(self, seed: int, index: int):
+        self.rng = _rng(seed, index, 0)
+        self.world = World(self.rng)
+        self.player = Player(self.rng, stuck_attack=(index % 4 == 3))
+        self.t0_ms = int(_start_time(seed, index).replace(tzinfo=_dt.timezone.utc).timestamp() * 1000)
+        self.frame_index = 0
+        self.prev = Intent()  # the intent applied last (the world's "new key" reference)
+        self.rays: Rays | None = None
+
+    def observe(self, render: bool = True) -> tuple[np.ndarray | None, dict]:
+        """Ray hits of the current frame, the frame (BGR ``[360, 640, 3]``, None without ``render``) and its state."""
+        self.rays = self.world.raycast()
+        frame = self.world.render(self.rays) if render else None
+        tick_ms = round(float(self.rng.uniform(8, 30)), 3)
+        return frame, self.world.state(self.t0_ms + 50 * self.frame_index, tick_ms)
+
+    def decide(self) -> Intent:
+        """What the scripted player does in the frame last observed."""
+        return self.player.decide(self.world, self.rays)
+
+    def step(self, it: Intent) -> dict:
+        """Apply ``it`` to the frame last observed; returns the world's events (see :meth:`World.step`)."""
+        events = self.world.step(it, self.prev, self.rays)
+        self.prev = it
+        self.frame_index += 1
+        return events
+
+
 def simulate_episode(seed: int, index: int, frames: int, render: bool = True) -> Iterator[tuple[np.ndarray | None, dict, dict]]:
     """Play episode ``index``: yields ``(frame BGR [360, 640, 3] or None, jsonl record, truth)`` per frame.
 
@@ -950,33 +1024,14 @@ def simulate_episode(seed: int, index: int, frames: int, render: bool = True) ->
     ``gui_open`` (the state shown in the frame). With ``render=False`` no pixels are made (the player still
     sees the same ray hits), which is much faster.
     """
-    rng = _rng(seed, index, 0)
-    world = World(rng)
-    player = Player(rng, stuck_attack=(index % 4 == 3))
-    stuck = player.stuck_attack
+    sim = Simulation(seed, index)
+    world = sim.world
+    stuck = sim.player.stuck_attack
     prev = Intent()
-    t0_ms = int(_start_time(seed, index).replace(tzinfo=_dt.timezone.utc).timestamp() * 1000)
     for i in range(frames):
-        rays = world.raycast()
-        frame = world.render(rays) if render else None
-        state = {
-            "isGuiOpen": world.gui_open,
-            "isGuiInventory": world.gui_open,
-            "hotbar": world.hotbar,
-            "yaw": round((world.yaw + 180) % 360 - 180, 3),
-            "pitch": round(world.pitch, 3),
-            "xpos": round(world.x, 4),
-            "ypos": round(64.0 + world.z, 4),
-            "zpos": round(world.y, 4),
-            "tick": world.tick,
-            "milli": t0_ms + 50 * i,
-            "inventory": [{"type": s[0], "quantity": int(s[1])} for s in world.inventory if s is not None],
-            "serverTick": world.tick,
-            "serverTickDurationMs": round(float(rng.uniform(8, 30)), 3),
-            "stats": dict(world.stats),
-        }
+        frame, state = sim.observe(render)
         cursor = list(world.cursor) if world.gui_open else [640.0, 360.0]
-        it = player.decide(world, rays)
+        it = sim.decide()
         rec_new = it.buttons - prev.buttons  # the recorder reports real presses
         if stuck and i > 0 and 0 in rec_new:
             stuck = False
@@ -1010,7 +1065,7 @@ def simulate_episode(seed: int, index: int, frames: int, render: bool = True) ->
             "gui_open": state["isGuiOpen"],
         }
         yield frame, rec, truth
-        world.step(it, prev, rays)
+        sim.step(it)
         prev = it
 
 
