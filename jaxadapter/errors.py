@@ -47,3 +47,8 @@ class AgentError(JaxAdapterError):
 
 class PredictError(JaxAdapterError):
     """The inputs of a prediction cannot be used; the message names the file."""
+
+
+class EnvError(JaxAdapterError, ValueError):
+    """An environment action or call cannot be used (unknown key, wrong shape, NaN camera, a step after the
+    episode's end); the message names the step and the key. Rollouts that cannot run as asked raise it too."""
