@@ -25,12 +25,14 @@ from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.cli import run
 from jaxadapter.data import contractor, synthetic
 from jaxadapter.errors import JaxAdapterError
+from jaxadapter.rollout import online_column
 from jaxadapter.training import experiment
 from jaxadapter.training.loop import TrainConfig
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
+DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 2, 300, 1.0
 
 
 def parse_args(argv):
@@ -51,6 +53,8 @@ def parse_args(argv):
     p.add_argument("--seed", type=int)
     p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    p.add_argument("--rollouts", type=int, metavar="N", help="after training, play every run's agent N episodes in the "
+                   f"synthetic world (python -m jaxadapter.rollout; demo default {DEMO_ROLLOUTS}, else off)")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -130,6 +134,10 @@ def _train(args) -> int:
     print()
     print(experiment.format_table(summary))
     print()
+    n_rollouts = args.rollouts if args.rollouts is not None else (DEMO_ROLLOUTS if demo else 0)
+    if n_rollouts > 0:  # the online column: every run's agent plays the synthetic world
+        print(online_column(summary, spec.run_dir, n_rollouts, ROLLOUT_FRAMES, temperature=ROLLOUT_TEMPERATURE))
+        print()
     for r in summary["runs"]:
         print(f"curves: {spec.run_dir / r['name'] / 'curves.png'}")
     print(f"comparison: {spec.run_dir / 'compare.png'}")

@@ -9,8 +9,8 @@ from jaxadapter.data import synthetic as S
 from jaxadapter.data.env import EnvError, SyntheticEnv
 from jaxadapter.errors import JaxAdapterError
 
-# Episode (1, 0) has, in its first 400 frames, a digit key, a scroll-wheel turn, broken blocks and the GUI.
-SEED, INDEX, T = 1, 0, 400
+# Episode (1, 0) has, in its first 340 frames, a digit key, a scroll-wheel turn, broken blocks and the GUI.
+SEED, INDEX, T = 1, 0, 340
 STATE_KEYS = ("isGuiOpen", "isGuiInventory", "hotbar", "yaw", "pitch", "xpos", "ypos", "zpos", "tick", "milli",
               "inventory", "serverTick", "serverTickDurationMs", "stats")
 

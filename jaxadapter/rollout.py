@@ -1,0 +1,428 @@
+"""Rollouts: a trained agent plays the synthetic world, scored beside the scripted player, a random and the null agent.
+
+    python -m jaxadapter.rollout --run RUN_DIR --episodes N --frames T --seed S [--temperature X] [--video]
+
+The agent (:class:`jaxadapter.agent.Agent`: the run's backbone and adapter, its own frame and action
+histories; argmax, or sampling at ``--temperature``) plays N episodes of T steps in
+:class:`jaxadapter.data.env.SyntheticEnv` worlds ``seed = S, S+1, ..., S+N-1`` (episode index 0). These
+must be held out: a world that is one of the run's training or validation episodes is refused. On the
+same worlds play
+
+* ``scripted``: the scripted player that made the recordings (its actions, in env-dict form, are the
+  recorded episode exactly): the upper bound;
+* ``random``: button and camera classes drawn independently from the run's training prior (the smoothed
+  class frequencies of its training targets, :func:`jaxadapter.data.sampling.prior_log_probs`, from the
+  run's feature cache; the camera class only where the button class turns the camera on);
+* ``null``: no button, no camera move.
+
+Scores of one episode (``SCORES``), counted by the world:
+
+* ``blocks_broken``: blocks broken; ``items_collected``: logs and ores among them (each drops its item);
+* ``distance``: blocks walked (horizontal path length);
+* ``stuck_fraction``: steps where a move was asked and the walls let less than 0.02 blocks through;
+* ``gui_fraction``: steps taken with the inventory GUI open;
+* ``agreement_buttons`` / ``agreement_camera``: steps where the policy's button class / camera class
+  equals the scripted player's in the same state (the env's player decides on every frame whoever acts).
+  The player's action is labelled as the reader labels a recording (with the run's reader options, so
+  the camera is truncated to whole degrees by default), a policy's action as the class it chose. The
+  scripted player agrees with itself: 1.
+
+``RUN_DIR/rollouts/summary.json`` (written atomically)::
+
+    {"episodes": N, "frames": T, "seed": S, "agent": SCORES,
+     "baselines": {"scripted": SCORES, "random": SCORES, "null": SCORES},
+     "per_episode": [{"seed": s, "agent": SCORES, "scripted": SCORES, "random": SCORES, "null": SCORES}, ...]}
+
+with the top-level SCORES the means over the episodes. ``--video`` also writes
+``RUN_DIR/rollouts/seed-<s>.mp4`` per agent episode: the frames it saw with its action drawn on them
+(the buttons it holds, an arrow for the camera move, the scripted player's choice below) and the score so far.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jaxadapter.actions as A
+
+from .agent import Agent, to_env
+from .cli import run
+from .data import sampling
+from .data.contractor import ReaderOptions
+from .data.env import SyntheticEnv, is_target
+from .data.features import open_cache
+from .data.synthetic import FPS, HEIGHT, WIDTH, session_prefix
+from .errors import CacheError, EnvError
+from .training import loop as training
+from .utils import atomic_write_json
+
+SCORES = ("blocks_broken", "items_collected", "distance", "stuck_fraction", "gui_fraction", "agreement_buttons",
+          "agreement_camera")
+POLICIES = ("agent", "scripted", "random", "null")
+BASELINES = ("scripted", "random", "null")
+DEFAULT_SEED = 1000  # far from the demo data's seed 0
+ROLLOUTS = "rollouts"
+
+
+# ------------------------------------------------------------------------------------------ labels
+
+
+def policy_classes(action: dict) -> tuple[int, int]:
+    """(button class, camera class) of an action a policy chose (camera degrees at bin centres)."""
+    buttons, cam = A.env_to_factored([action])
+    bc, cc = A.factored_to_classes(buttons, A.camera_to_bins(cam))
+    return int(bc[0]), int(cc[0])
+
+
+def label_classes(action: dict, truncate_camera: bool = True) -> tuple[int, int]:
+    """(button class, camera class) the reader gives an action made with the mouse (the scripted player's):
+    degrees truncated towards zero as VPT's pipeline does unless ``truncate_camera`` is False."""
+    buttons, cam = A.env_to_factored([action])
+    if truncate_camera:
+        cam = np.trunc(cam)
+    bc, cc = A.factored_to_classes(buttons, A.camera_to_bins(cam))
+    return int(bc[0]), int(cc[0])
+
+
+# ---------------------------------------------------------------------------------------- policies
+
+
+class AgentPolicy:
+    """The trained agent; its sampler is reseeded with each episode's seed."""
+
+    raw_camera = False
+
+    def __init__(self, agent: Agent):
+        self.agent = agent
+
+    def reset(self, seed: int) -> None:
+        self.agent.seed = int(seed)
+        self.agent.reset()
+
+    def act(self, obs: dict, scripted: dict) -> dict:
+        return self.agent.act(obs["pov"])
+
+
+class ScriptedPolicy:
+    """The scripted player of the recordings (what the env says it would do)."""
+
+    raw_camera = True
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def act(self, obs: dict, scripted: dict) -> dict:
+        return scripted
+
+
+class RandomPolicy:
+    """Button and camera classes drawn from a prior (``log p`` over 8641 and 121 classes)."""
+
+    raw_camera = False
+
+    def __init__(self, log_prior_button, log_prior_camera):
+        self.p_b = _probs(log_prior_button, A.N_BUTTON_CLASSES, "button")
+        self.p_c = _probs(log_prior_camera, A.N_CAMERA_CLASSES, "camera")
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng([int(seed), 1])
+
+    def act(self, obs: dict, scripted: dict) -> dict:
+        b = int(self.rng.choice(self.p_b.size, p=self.p_b))
+        c = int(self.rng.choice(self.p_c.size, p=self.p_c))
+        if not A.CAMERA_ON_TABLE[b]:
+            c = A.CAMERA_NULL_CLASS
+        return to_env(b, c)
+
+
+class NullPolicy:
+    """No button, no camera move."""
+
+    raw_camera = False
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def act(self, obs: dict, scripted: dict) -> dict:
+        return {k: 0 for k in A.ENV_KEYS} | {"camera": np.zeros(2)}
+
+
+def _probs(logp, n: int, what: str) -> np.ndarray:
+    lp = np.asarray(logp, np.float64)
+    if lp.shape != (n,) or not np.isfinite(lp).all():
+        raise EnvError(f"random agent: the {what} prior must be {n} finite log-probabilities, got shape {lp.shape}")
+    p = np.exp(lp - lp.max())
+    return p / p.sum()
+
+
+def training_prior(run_dir, run: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The run's training prior ``(log p_button [8641], log p_camera [121])``: the smoothed class frequencies of
+    its training targets (its split and windows), as the ``prior`` baseline of training uses them."""
+    cache_dir = (run.get("backbone") or {}).get("cache_dir")
+    if not cache_dir:
+        raise EnvError(f"{Path(run_dir) / training.RUN_JSON}: records no feature cache, so the random agent has no "
+                       "training prior")
+    try:
+        cache = open_cache(cache_dir)
+    except CacheError as e:
+        raise EnvError(f"{run_dir}: the random agent draws from the run's training prior, which needs its feature "
+                       f"cache: {e}") from None
+    data = training.prepare_data(cache, training.TrainConfig.from_dict(run["train_config"]))
+    return sampling.prior_log_probs(data.train.target_button, data.train.target_camera)
+
+
+# ------------------------------------------------------------------------------------------ playing
+
+
+def play(env: SyntheticEnv, policy, seed: int, truncate_camera: bool = True, on_step=None) -> dict:
+    """One episode of ``policy`` in ``env`` (reset here); returns its SCORES.
+
+    ``on_step(obs, action, scripted, tally)`` is called before each step (for the video).
+    """
+    obs = env.reset()
+    policy.reset(seed)
+    tally = {"blocks_broken": 0, "items_collected": 0, "distance": 0.0, "stuck": 0, "gui": 0, "agree_b": 0,
+             "agree_c": 0, "steps": 0}
+    done = False
+    while not done:
+        scripted = env.scripted_action
+        action = policy.act(obs, scripted)
+        mine = label_classes(action, truncate_camera) if policy.raw_camera else policy_classes(action)
+        theirs = label_classes(scripted, truncate_camera)
+        tally["agree_b"] += mine[0] == theirs[0]
+        tally["agree_c"] += mine[1] == theirs[1]
+        tally["gui"] += bool(obs["isGuiOpen"])
+        if on_step is not None:
+            on_step(obs, action, scripted, tally)
+        obs, _, done, info = env.step(action)
+        broke = info["events"].get("broke")
+        if broke is not None:
+            tally["blocks_broken"] += 1
+            tally["items_collected"] += is_target(broke)
+        tally["distance"] += info["moved"]
+        tally["stuck"] += info["stuck"]
+        tally["steps"] += 1
+    return _scores(tally)
+
+
+def _scores(t: dict) -> dict:
+    n = max(t["steps"], 1)
+    return {"blocks_broken": int(t["blocks_broken"]), "items_collected": int(t["items_collected"]),
+            "distance": float(t["distance"]), "stuck_fraction": t["stuck"] / n, "gui_fraction": t["gui"] / n,
+            "agreement_buttons": t["agree_b"] / n, "agreement_camera": t["agree_c"] / n}
+
+
+def mean_scores(rows: list[dict]) -> dict:
+    return {k: float(np.mean([r[k] for r in rows])) for k in SCORES}
+
+
+def held_out_check(run: dict, run_dir, seeds) -> None:
+    """Refuse a rollout world that is one of the run's recorded episodes (its training or validation data)."""
+    split = run.get("split") or {}
+    names = list(split.get("train", [])) + list(split.get("val", []))
+    for s in seeds:
+        prefix = session_prefix(s, 0)
+        hit = next((n for n in names if Path(n).name.startswith(prefix)), None)
+        if hit is not None:
+            raise EnvError(f"{run_dir}: rollout world seed {s} is the run's recorded episode {hit!r}; rollouts play "
+                           f"held-out worlds, choose a --seed whose worlds the data does not hold (e.g. {DEFAULT_SEED})")
+
+
+def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, temperature: float | None = None,
+                 video: bool = False, backbone=None, log=print) -> dict:
+    """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs)."""
+    run_dir = Path(run_dir)
+    for name, v in (("episodes", episodes), ("frames", frames)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise EnvError(f"rollouts: {name} must be a positive integer, got {v!r}")
+    if temperature is not None and not temperature > 0:
+        raise EnvError(f"rollouts: temperature must be > 0, got {temperature}")
+    loaded = training.load_run(run_dir)
+    run_info = loaded["run"]
+    seeds = [int(seed) + k for k in range(episodes)]
+    held_out_check(run_info, run_dir, seeds)
+    truncate = bool((run_info.get("reader_options") or {}).get("truncate_camera", ReaderOptions().truncate_camera))
+    agent = Agent(backbone, run_dir, sample=temperature is not None, temperature=temperature or 1.0)
+    policies = {"agent": AgentPolicy(agent), "scripted": ScriptedPolicy(),
+                "random": RandomPolicy(*training_prior(run_dir, run_info)), "null": NullPolicy()}
+    out_dir = run_dir / ROLLOUTS
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_episode = []
+    seconds = dict.fromkeys(POLICIES, 0.0)
+    for s in seeds:
+        row: dict = {"seed": s}
+        for name, policy in policies.items():
+            env = SyntheticEnv(seed=s, episode_frames=frames)
+            t0 = time.perf_counter()
+            if name == "agent" and video:
+                row[name] = _play_with_video(env, policy, s, truncate, out_dir / f"seed-{s}.mp4")
+            else:
+                row[name] = play(env, policy, s, truncate)
+            seconds[name] += time.perf_counter() - t0
+        per_episode.append(row)
+        a = row["agent"]
+        log(f"[{run_dir.name}] rollout seed {s}: agent broke {a['blocks_broken']} blocks "
+            f"(scripted {row['scripted']['blocks_broken']}), agreement buttons {a['agreement_buttons']:.3f} "
+            f"camera {a['agreement_camera']:.3f}")
+    summary = {"episodes": int(episodes), "frames": int(frames), "seed": int(seed),
+               "agent": mean_scores([r["agent"] for r in per_episode]),
+               "baselines": {b: mean_scores([r[b] for r in per_episode]) for b in BASELINES},
+               "per_episode": per_episode}
+    atomic_write_json(out_dir / "summary.json", summary)
+    steps = episodes * frames
+    log(f"[{run_dir.name}] rollouts: {episodes} x {frames} steps; agent {steps / max(seconds['agent'], 1e-9):.0f} steps/s, "
+        f"baselines {3 * steps / max(seconds['scripted'] + seconds['random'] + seconds['null'], 1e-9):.0f} steps/s")
+    return summary
+
+
+# -------------------------------------------------------------------------------------------- video
+
+
+def _play_with_video(env, policy, seed: int, truncate: bool, path: Path) -> dict:
+    import cv2
+
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (WIDTH, HEIGHT))
+    if not vw.isOpened():
+        raise OSError(f"{tmp}: cv2.VideoWriter cannot write mp4v video here")
+    try:
+        def draw(obs, action, scripted, tally):
+            vw.write(annotate(obs["pov"], action, scripted, tally))
+
+        scores = play(env, policy, seed, truncate, on_step=draw)
+        vw.release()
+        os.replace(tmp, path)
+    finally:
+        vw.release()
+        tmp.unlink(missing_ok=True)
+    return scores
+
+
+def _pressed(action: dict) -> list[str]:
+    return [k for k in A.ENV_KEYS if k != "camera" and int(np.asarray(action.get(k, 0)).reshape(-1)[0])]
+
+
+def annotate(pov_rgb: np.ndarray, action: dict, scripted: dict, tally: dict) -> np.ndarray:
+    """A video frame (BGR): the observation with the chosen action (buttons, a camera arrow of 12 px a degree
+    from the crosshair), the scripted player's choice, and the score so far."""
+    import cv2
+
+    img = cv2.cvtColor(pov_rgb, cv2.COLOR_RGB2BGR)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+
+    def text(s, y, colour):
+        cv2.putText(img, s, (8, y), font, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, s, (8, y), font, 0.5, colour, 1, cv2.LINE_AA)
+
+    pitch, yaw = np.asarray(action.get("camera", (0.0, 0.0)), np.float64).reshape(2)
+    cx, cy = WIDTH // 2, HEIGHT // 2
+    tip = (int(round(cx + 12 * np.clip(yaw, -15, 15))), int(round(cy + 12 * np.clip(pitch, -15, 15))))
+    if tip != (cx, cy):
+        cv2.arrowedLine(img, (cx, cy), tip, (0, 0, 0), 4, cv2.LINE_AA, tipLength=0.25)
+        cv2.arrowedLine(img, (cx, cy), tip, (0, 255, 255), 2, cv2.LINE_AA, tipLength=0.25)
+    t = tally["steps"]
+    text(f"agent: {' '.join(_pressed(action)) or '-'}  camera {pitch:+.1f} {yaw:+.1f}", 20, (255, 255, 255))
+    sp, sy = np.asarray(scripted["camera"], np.float64).reshape(2)
+    text(f"scripted: {' '.join(_pressed(scripted)) or '-'}  camera {sp:+.1f} {sy:+.1f}", 40, (200, 200, 200))
+    n = max(t, 1)
+    text(f"t {t / FPS:5.1f}s  blocks {tally['blocks_broken']}  items {tally['items_collected']}  "
+         f"dist {tally['distance']:.1f}  agree btn {tally['agree_b'] / n:.2f} cam {tally['agree_c'] / n:.2f}",
+         HEIGHT - 40, (120, 255, 120))
+    return img
+
+
+# ------------------------------------------------------------------------------------------- table
+
+
+def format_table(summary: dict, title: str = "") -> str:
+    """The summary as a table: the agent, then each baseline, one line each (means over the episodes)."""
+    head = f"{'policy':<10} {'blocks':>7} {'items':>6} {'distance':>9} {'stuck':>6} {'gui':>6} {'agree btn':>9} {'agree cam':>9}"
+    lines = [title] if title else []
+    lines.append(head)
+    rows = [("agent", summary["agent"])] + [(b, summary["baselines"][b]) for b in BASELINES]
+    for name, s in rows:
+        lines.append(score_line(name, s, 10))
+    return "\n".join(lines)
+
+
+def score_line(name: str, s: dict, width: int) -> str:
+    return (f"{name:<{width}} {s['blocks_broken']:>7.2f} {s['items_collected']:>6.2f} {s['distance']:>9.1f} "
+            f"{s['stuck_fraction']:>6.3f} {s['gui_fraction']:>6.3f} {s['agreement_buttons']:>9.3f} "
+            f"{s['agreement_camera']:>9.3f}")
+
+
+def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED,
+                  temperature: float | None = 1.0, log=print) -> str:
+    """Rollouts for every run of a grid (``train.py --rollouts N``): each run gets ``rollouts`` in the grid's
+    ``summary.json`` (its rollout summary without ``per_episode``, and where that summary is); returns the
+    table of val CE and MAE beside the online scores."""
+    grid_dir = Path(grid_dir)
+    for r in summary["runs"]:
+        run_dir = Path(r.get("run_dir") or grid_dir / r["name"])
+        ro = run_rollouts(run_dir, episodes, frames, seed, temperature, log=log)
+        r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
+        r["rollouts"]["temperature"] = temperature
+        r["rollouts"]["summary"] = str(run_dir / ROLLOUTS / "summary.json")
+    atomic_write_json(grid_dir / "summary.json", summary)
+    how = "argmax" if temperature is None else f"sampled at temperature {temperature:g}"
+    head = (f"{'run':<24} {'val CE':>8} {'val MAE':>8} {'blocks':>7} {'items':>6} {'distance':>9} {'stuck':>6} "
+            f"{'gui':>6} {'agree btn':>9} {'agree cam':>9}")
+    lines = [f"online: {episodes} x {frames} steps in held-out synthetic worlds (seeds {seed}..{seed + episodes - 1}), "
+             f"agents {how}", head]
+    for r in summary["runs"]:
+        last = r["epochs"][-1] if r.get("epochs") else {}
+        ce, mae = last.get("val_ce"), last.get("val_mae")
+        cells = f"{_num(ce, 4):>8} {_num(mae, 4):>8}"
+        lines.append(f"{r['name']:<24} {cells} " + score_line("", r["rollouts"]["agent"], 0).lstrip())
+    if summary["runs"]:
+        base = summary["runs"][0]["rollouts"]["baselines"]  # the same worlds for every run
+        for b in BASELINES:
+            lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8} " + score_line("", base[b], 0).lstrip())
+    return "\n".join(lines)
+
+
+def _num(v, digits: int) -> str:
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+# ------------------------------------------------------------------------------------- command line
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.rollout", description=__doc__.split("\n")[0])
+    ap.add_argument("--run", type=Path, required=True, help="a training run folder (runs/NAME/<backbone>-<adapter>)")
+    ap.add_argument("--episodes", type=int, default=4, help="worlds to play (seeds S .. S+N-1)")
+    ap.add_argument("--frames", type=int, default=600, help="steps per episode (20 per second)")
+    ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"first world seed (default {DEFAULT_SEED})")
+    ap.add_argument("--temperature", type=float, help="sample the agent's actions at this temperature (default: argmax)")
+    ap.add_argument("--video", action="store_true", help="write rollouts/seed-<s>.mp4 of each agent episode")
+    ap.add_argument("--backbone", type=Path, help="converted backbone folder (default: the one the run records)")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.episodes < 1 or args.frames < 1 or args.seed < 0:
+        ap.error(f"--episodes and --frames must be >= 1 and --seed >= 0, got {args.episodes}, {args.frames}, {args.seed}")
+    if args.temperature is not None and not args.temperature > 0:
+        ap.error(f"--temperature must be > 0, got {args.temperature}")
+    return run(lambda: _main(args))
+
+
+def _main(args) -> int:
+    t0 = time.perf_counter()
+    summary = run_rollouts(args.run, args.episodes, args.frames, args.seed, args.temperature, args.video, args.backbone)
+    seeds = f"seeds {args.seed}..{args.seed + args.episodes - 1}"
+    print()
+    print(format_table(summary, f"rollouts of {args.run} ({args.episodes} x {args.frames} steps, {seeds}):"))
+    print(f"summary: {args.run / ROLLOUTS / 'summary.json'}  ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["SCORES", "AgentPolicy", "NullPolicy", "RandomPolicy", "ScriptedPolicy", "format_table", "label_classes",
+           "main", "play", "policy_classes", "run_rollouts", "training_prior"]

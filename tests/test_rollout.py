@@ -1,0 +1,166 @@
+"""jaxadapter.rollout: a small demo-like run plays the synthetic world against the scripted, random and null agents."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from jaxadapter import actions as A
+from jaxadapter import rollout as R
+from jaxadapter.backbones import siglip
+from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.data import synthetic as S
+from jaxadapter.data.env import SyntheticEnv
+from jaxadapter.data.extract import extract
+from jaxadapter.data.features import open_cache
+from jaxadapter.errors import EnvError
+from jaxadapter.training import loop as training
+
+ROOT = Path(__file__).resolve().parents[1]
+# demo-like: the demo's SigLIP2-shaped random backbone, synthetic episodes of seed 0, a small transformer adapter
+EPISODES, FRAMES = 8, 400
+CFG = training.TrainConfig(epochs=4, width=64, depth=1, heads=2, batch=64, window=8)
+
+
+def quiet(*_):
+    pass
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rollout")
+    S.write_dataset(root / "data", EPISODES, FRAMES, seed=0, progress=False)
+    cfg = siglip.demo_config()
+    save_converted(root / "bb", "siglip", siglip.config_to_dict(cfg), siglip.init(jax.random.PRNGKey(0), cfg),
+                   source={"random_init": True})
+    extract(root / "bb", root / "data", root / "cache", progress=False, log=quiet)
+    training.train(open_cache(root / "cache"), root / "run", CFG, log=quiet)
+    return root
+
+
+@pytest.fixture(scope="module")
+def played(trained):
+    return R.run_rollouts(trained / "run", episodes=3, frames=300, seed=1000, temperature=1.0, log=quiet)
+
+
+def test_summary_shape_and_the_trained_agent_beats_random_and_null(trained, played):
+    on_disk = json.loads((trained / "run" / "rollouts" / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(played))
+    assert list(on_disk) == ["episodes", "frames", "seed", "agent", "baselines", "per_episode"]
+    assert (on_disk["episodes"], on_disk["frames"], on_disk["seed"]) == (3, 300, 1000)
+    assert set(on_disk["baselines"]) == {"scripted", "random", "null"}
+    assert [e["seed"] for e in on_disk["per_episode"]] == [1000, 1001, 1002]
+    for e in on_disk["per_episode"]:
+        assert set(e) == {"seed", "agent", "scripted", "random", "null"}
+        assert all(list(e[p]) == list(R.SCORES) for p in R.POLICIES)
+    mean = np.mean([e["agent"]["distance"] for e in on_disk["per_episode"]])
+    assert on_disk["agent"]["distance"] == pytest.approx(mean, rel=1e-12)
+
+    agent, base = played["agent"], played["baselines"]
+    scripted, rand, null = base["scripted"], base["random"], base["null"]
+    assert scripted["agreement_buttons"] == scripted["agreement_camera"] == 1.0
+    assert null["blocks_broken"] == null["distance"] == null["gui_fraction"] == 0.0
+    assert scripted["blocks_broken"] >= 1 and scripted["distance"] > 10
+    # measured (3 worlds x 300 steps, temperature 1): agent blocks MEASURED_BLOCKS, random and null 0;
+    # agreement on buttons agent MEASURED_AGREE vs random MEASURED_RAND, null MEASURED_NULL
+    assert agent["blocks_broken"] >= max(rand["blocks_broken"], null["blocks_broken"]) + 0.5
+    assert agent["agreement_buttons"] >= max(rand["agreement_buttons"], null["agreement_buttons"]) + 0.02
+
+
+def test_scripted_scores_count_what_the_recorder_records():
+    """The scripted player in the env is the recorded episode: its scores from the recorder's own lines."""
+    t = 200
+    recs = [r for _, r, _ in S.simulate_episode(1003, 0, t + 1, render=False)]
+    got = R.play(SyntheticEnv(seed=1003, episode_frames=t), R.ScriptedPolicy(), 1003)
+    mined = {k: v for k, v in recs[t]["stats"].items() if k.startswith("minecraft.mine_block")}
+    assert got["blocks_broken"] == sum(mined.values())
+    targets = ("oak_log", "coal_ore", "iron_ore", "diamond_ore")
+    assert got["items_collected"] == sum(v for k, v in mined.items() if k.rsplit(".", 1)[1] in targets)
+    path = sum(np.hypot(b["xpos"] - a["xpos"], b["zpos"] - a["zpos"]) for a, b in zip(recs[:-1], recs[1:t + 1]))
+    assert got["distance"] == pytest.approx(path, abs=2e-4 * t)  # the lines round positions to 1e-4
+    assert got["gui_fraction"] == np.mean([r["isGuiOpen"] for r in recs[:t]])
+    assert got["agreement_buttons"] == got["agreement_camera"] == 1.0
+
+
+def test_rollouts_are_reproducible_by_seed(trained, played, tmp_path):
+    again = R.run_rollouts(trained / "run", episodes=1, frames=300, seed=1001, temperature=1.0, log=quiet)
+    assert again["per_episode"][0] == played["per_episode"][1]
+    argmax = [R.play(SyntheticEnv(seed=1002, episode_frames=40), R.AgentPolicy(_agent(trained)), 1002) for _ in range(2)]
+    assert argmax[0] == argmax[1]
+
+
+def _agent(trained, **kw):
+    from jaxadapter.agent import Agent
+
+    return Agent(None, trained / "run", **kw)
+
+
+def test_random_agent_draws_from_the_training_prior(trained):
+    lb, lc = R.training_prior(trained / "run", json.loads((trained / "run" / "run.json").read_text()))
+    cache = open_cache(trained / "cache")
+    train_names = set(json.loads((trained / "run" / "run.json").read_text())["split"]["train"])
+    counts = np.zeros(A.N_BUTTON_CLASSES)
+    for e in cache.episodes:
+        if e.name in train_names:
+            np.add.at(counts, np.asarray(e.button_class[CFG.window - 1 :], np.int64), 1)
+    assert int(np.argmax(lb)) == int(np.argmax(counts))
+    seen = counts > 0
+    assert np.allclose(np.exp(lb)[seen] / np.exp(lb)[seen].sum(), counts[seen] / counts.sum(), rtol=1e-5)
+    pol = R.RandomPolicy(lb, lc)
+    pol.reset(7)
+    drawn = np.array([R.policy_classes(pol.act({}, {}))[0] for _ in range(3000)])
+    for c in np.argsort(-counts)[:3]:
+        p = float(np.exp(lb[c]))
+        assert abs((drawn == c).mean() - p) < 4 * np.sqrt(p * (1 - p) / 3000), c
+
+
+def test_video_and_command_line(trained, capsys):
+    run = trained / "run"
+    assert R.main(["--run", str(run), "--episodes", "1", "--frames", "30", "--seed", "1005", "--video"]) == 0
+    out = capsys.readouterr().out
+    assert "policy" in out and "scripted" in out and "summary:" in out
+    mp4 = run / "rollouts" / "seed-1005.mp4"
+    cap = cv2.VideoCapture(str(mp4))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    assert len(frames) == 30 and frames[0].shape == (360, 640, 3)
+    assert not list((run / "rollouts").glob(".*partial*"))
+    raw = cv2.cvtColor(SyntheticEnv(seed=1005, episode_frames=1).reset()["pov"], cv2.COLOR_RGB2BGR)
+    diff = np.abs(frames[0].astype(int) - raw).mean(axis=2)
+    assert diff[:50].mean() > 3 * max(diff[100:250, :250].mean(), 0.5)  # the text lines at the top are drawn
+    # errors: one line, exit 2
+    assert R.main(["--run", str(trained / "nope"), "--frames", "5"]) == 2
+    assert "not a training run folder" in capsys.readouterr().err
+    assert R.main(["--run", str(run), "--episodes", "1", "--frames", "5", "--seed", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rollout world seed 0 is the run's recorded episode" in err[0]
+    with pytest.raises(SystemExit):
+        R.main(["--run", str(run), "--episodes", "0"])
+    with pytest.raises(EnvError, match="temperature must be > 0"):
+        R.run_rollouts(run, 1, 5, temperature=0.0)
+
+
+def test_train_py_rollouts_flag(trained, monkeypatch, capsys, tmp_path):
+    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    monkeypatch.setattr(train, "ROLLOUT_FRAMES", 20)
+    monkeypatch.chdir(tmp_path)
+    argv = ["--data", str(trained / "data"), "--backbone", str(trained / "bb"), "--cache", str(trained / "cache"),
+            "--epochs", "1", "--window", "8", "--runs", str(tmp_path / "runs"), "--name", "g", "--rollouts", "1"]
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
+    summary = json.loads((tmp_path / "runs" / "g" / "summary.json").read_text())
+    (r,) = summary["runs"]
+    assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
+    assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()
