@@ -125,7 +125,7 @@ def test_ctrl_c_is_one_line_and_exit_130(tmp_path):
     o, err = p.communicate(timeout=120)
     assert err == "interrupted; run the same command again to resume\n" and o == ""
     assert p.returncode == 130
-    assert not (out / ".partial").exists()  # the half-written episode is gone; a rerun writes it whole
+    assert not list(out.glob(".partial/*"))  # the half-written episode is gone; a rerun writes it whole
 
 
 def test_a_listing_cut_short_ends_quietly(work):

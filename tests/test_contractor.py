@@ -4,6 +4,7 @@ where ``VPT_REPO`` names it), frames with the cursor, episodes, bad input."""
 import copy
 import json
 import os
+import struct
 from pathlib import Path
 
 import cv2
@@ -299,9 +300,13 @@ def test_bad_input_messages(tmp_path):
     assert f"{jsonl}:2: not valid UTF-8" in msg and "0xff" in msg
     msg, (mp4, jsonl) = err("missing_field")
     assert f"{jsonl}:2: missing field 'mouse.dx'" in msg
-    for case in ("truncated_mp4", "corrupt_mp4"):
+    for case, why in (("truncated_mp4", "(truncated: its 'mdat' box at byte "), ("corrupt_mp4", "(not an mp4: it does not")):
         msg, (mp4, jsonl) = err(case, frames=True)
-        assert str(mp4) in msg and "cannot open the video" in msg
+        assert f"{mp4}: cannot open the video {why}" in msg
+    # an mp4 whose boxes are whole but which has no index: the recorder stopped before writing it
+    mp4 = tmp_path / "no-moov.mp4"
+    mp4.write_bytes(struct.pack(">I4s", 16, b"ftyp") + b"isom\0\0\0\0" + struct.pack(">I4s", 12, b"mdat") + b"abcd")
+    assert C.video_problem(mp4).startswith("no 'moov' box")
     msg, (mp4, jsonl) = err("more_lines")
     assert str(mp4) in msg and "6 frames" in msg and "8 lines" in msg and "frame_slack=2" in msg
     msg, (mp4, jsonl) = err("fewer_lines", frames=True)
