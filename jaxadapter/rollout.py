@@ -234,8 +234,12 @@ def held_out_check(run: dict, run_dir, seeds) -> None:
 
 
 def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, temperature: float | None = None,
-                 video: bool = False, backbone=None, log=print) -> dict:
-    """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs)."""
+                 video: bool = False, backbone=None, log=print, shared: dict | None = None) -> dict:
+    """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs).
+
+    ``shared``: a dict kept across calls (the runs of a grid) in which the scripted and null agents' scores,
+    which do not depend on the run, are reused by world and reader options instead of played again.
+    """
     run_dir = Path(run_dir)
     for name, v in (("episodes", episodes), ("frames", frames)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -257,6 +261,10 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
     for s in seeds:
         row: dict = {"seed": s}
         for name, policy in policies.items():
+            key = (name, s, frames, truncate)
+            if shared is not None and key in shared:
+                row[name] = dict(shared[key])
+                continue
             env = SyntheticEnv(seed=s, episode_frames=frames)
             t0 = time.perf_counter()
             if name == "agent" and video:
@@ -264,6 +272,8 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
             else:
                 row[name] = play(env, policy, s, truncate)
             seconds[name] += time.perf_counter() - t0
+            if shared is not None and name in ("scripted", "null"):
+                shared[key] = dict(row[name])
         per_episode.append(row)
         a = row["agent"]
         log(f"[{run_dir.name}] rollout seed {s}: agent broke {a['blocks_broken']} blocks "
@@ -275,8 +285,8 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
                "per_episode": per_episode}
     atomic_write_json(out_dir / "summary.json", summary)
     steps = episodes * frames
-    log(f"[{run_dir.name}] rollouts: {episodes} x {frames} steps; agent {steps / max(seconds['agent'], 1e-9):.0f} steps/s, "
-        f"baselines {3 * steps / max(seconds['scripted'] + seconds['random'] + seconds['null'], 1e-9):.0f} steps/s")
+    log(f"[{run_dir.name}] rollouts: {episodes} x {frames} steps; agent {steps / max(seconds['agent'], 1e-9):.0f} steps/s "
+        f"({seconds['agent']:.0f} s), baselines {sum(seconds[b] for b in BASELINES):.0f} s")
     return summary
 
 
@@ -362,9 +372,10 @@ def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int
     ``summary.json`` (its rollout summary without ``per_episode``, and where that summary is); returns the
     table of val CE and MAE beside the online scores."""
     grid_dir = Path(grid_dir)
+    shared: dict = {}
     for r in summary["runs"]:
         run_dir = Path(r.get("run_dir") or grid_dir / r["name"])
-        ro = run_rollouts(run_dir, episodes, frames, seed, temperature, log=log)
+        ro = run_rollouts(run_dir, episodes, frames, seed, temperature, log=log, shared=shared)
         r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
         r["rollouts"]["temperature"] = temperature
         r["rollouts"]["summary"] = str(run_dir / ROLLOUTS / "summary.json")

@@ -65,8 +65,9 @@ def test_summary_shape_and_the_trained_agent_beats_random_and_null(trained, play
     assert scripted["agreement_buttons"] == scripted["agreement_camera"] == 1.0
     assert null["blocks_broken"] == null["distance"] == null["gui_fraction"] == 0.0
     assert scripted["blocks_broken"] >= 1 and scripted["distance"] > 10
-    # measured (3 worlds x 300 steps, temperature 1): agent blocks MEASURED_BLOCKS, random and null 0;
-    # agreement on buttons agent MEASURED_AGREE vs random MEASURED_RAND, null MEASURED_NULL
+    # measured (3 worlds x 300 steps, temperature 1): blocks broken agent 1.0 (2, 0, 1), random and null 0;
+    # button-class agreement agent 0.210 (0.210, 0.087, 0.333), random 0.142, null 0.046. (Camera-class agreement is
+    # not better than the null agent's, 0.061 vs 0.072: the scripted player mostly wants to turn towards targets.)
     assert agent["blocks_broken"] >= max(rand["blocks_broken"], null["blocks_broken"]) + 0.5
     assert agent["agreement_buttons"] >= max(rand["agreement_buttons"], null["agreement_buttons"]) + 0.02
 
@@ -86,9 +87,13 @@ def test_scripted_scores_count_what_the_recorder_records():
     assert got["agreement_buttons"] == got["agreement_camera"] == 1.0
 
 
-def test_rollouts_are_reproducible_by_seed(trained, played, tmp_path):
-    again = R.run_rollouts(trained / "run", episodes=1, frames=300, seed=1001, temperature=1.0, log=quiet)
-    assert again["per_episode"][0] == played["per_episode"][1]
+def test_rollouts_are_reproducible_by_seed(trained, played):
+    """An episode's scores depend on its seed only (not on the episodes played before it in the process)."""
+    sampled = R.AgentPolicy(_agent(trained, sample=True, temperature=1.0))
+    assert R.play(SyntheticEnv(seed=1001, episode_frames=300), sampled, 1001) == played["per_episode"][1]["agent"]
+    run = json.loads((trained / "run" / "run.json").read_text())
+    rand = R.RandomPolicy(*R.training_prior(trained / "run", run))
+    assert R.play(SyntheticEnv(seed=1002, episode_frames=300), rand, 1002) == played["per_episode"][2]["random"]
     argmax = [R.play(SyntheticEnv(seed=1002, episode_frames=40), R.AgentPolicy(_agent(trained)), 1002) for _ in range(2)]
     assert argmax[0] == argmax[1]
 

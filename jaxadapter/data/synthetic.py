@@ -23,6 +23,9 @@ dominate and the next action is predictable from the frames and the past actions
 episodes start with the recorder's "stuck attack" (mouse button 0 reported down until the player first
 presses it), which the reader's fix removes.
 
+The frame loop, :class:`Simulation` (observe, the player decides, the world steps), is the one the
+environment of :mod:`jaxadapter.data.env` runs, with any policy's actions in place of the player's.
+
 A line's state fields (``hotbar``, ``isGuiOpen``, ``yaw``, ``pitch``, positions, ``inventory``) describe
 the frame it is paired with, i.e. the state *before* the line's action takes effect. Everything is
 deterministic in ``(seed, episode index)``; an episode of T frames is the first T frames of a longer one.
