@@ -4,6 +4,12 @@
         [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
 
 The job itself is :mod:`jaxadapter.data.extract`; the cache :mod:`jaxadapter.data.features`.
+
+Exit status: 0 when every episode asked for is in the cache (encoded now or before); 1 when the run went
+through but some episode failed (unreadable, frames and actions that do not match) or a file had no pair
+(an .mp4 without its .jsonl or the reverse) — the summary line is printed and the good episodes are kept;
+2 when nothing could be done (an ``error:`` line: no data, a cache made otherwise, a bad option); 130 when
+interrupted (run the same command again to resume).
 """
 
 from __future__ import annotations
@@ -14,6 +20,8 @@ from .cli import run
 from .data import features as F
 from .data.contractor import ReaderOptions
 from .data.extract import extract, parse_shard
+
+EXIT_INCOMPLETE = 1  # the run went through, but some episode failed or had no pair
 
 
 def main(argv=None) -> int:
@@ -40,11 +48,11 @@ def _extract(args) -> int:
         join_segments=args.join_segments,
         frame_slack=args.frame_slack,
     )
-    extract(
+    summary = extract(
         args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
         progress=not args.no_progress, chunk=args.chunk,
     )
-    return 0
+    return 0 if summary["ok"] else EXIT_INCOMPLETE
 
 
 if __name__ == "__main__":

@@ -206,7 +206,7 @@ def test_mismatched_cache_is_refused(vpt_cache, siglip_bb, vpt_bb, data_dir):
     assert open_cache(out, expect={"identity": vpt_bb.identity, "dtype": "float32"}).kind == "vpt"
 
 
-def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir):
+def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir, capsys):
     import shutil
 
     bad = work / "data-bad"
@@ -227,6 +227,58 @@ def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir):
     # The other episodes are exactly what a clean run stores.
     clean = tree_bytes(work / "cache-siglip16" / "episodes" / episode_dirname(eps[0].name))
     assert tree_bytes(out / "episodes" / episode_dirname(eps[0].name)) == clean
+    # The command line says so with exit 1 (not 0, not 2), after the summary; the good episodes stay.
+    argv = ["--backbone", str(work / "siglip-demo"), "--data", str(bad), "--out", str(out), "--no-progress"]
+    assert main(argv) == 1
+    assert "2 skipped (already cached), 1 failed" in capsys.readouterr().out
+    assert [e.name for e in open_cache(out).episodes] == [eps[0].name, eps[2].name]
+
+
+class _Bar:
+    """Records what the extraction tells its progress bar."""
+
+    made: list = []
+
+    def __init__(self, total, desc, unit="it", **_):
+        self.total, self.n, self.totals = total, 0, [total]
+        _Bar.made.append(self)
+
+    def update(self, n):
+        assert n >= 0
+        self.n += n
+        self.totals.append(self.total)
+
+    def set_postfix_str(self, _):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_missing_pair_is_counted_and_the_bar_total_does_not_move(work, siglip_bb, siglip_cache, data_dir, capsys,
+                                                                 monkeypatch):
+    import shutil
+
+    import jaxadapter.data.extract as job
+
+    data = work / "data-orphan"
+    shutil.copytree(data_dir, data)
+    eps, _ = reader_episodes(data_dir)
+    shutil.copy(next(s for s in job._sources(eps[0]) if s.endswith(".mp4")), data / "orphan.mp4")
+    rows = sum(len(Path(s).read_text().splitlines()) for e in eps for s in job._sources(e) if s.endswith(".jsonl"))
+    monkeypatch.setattr(job, "progress_bar", _Bar)
+    _Bar.made.clear()
+    out = work / "cache-orphan"
+    summary = extract(siglip_bb, data, out, progress=True, log=quiet, chunk=CHUNK)
+    assert summary["no_pair"] == 1 and summary["done"] == 3 and summary["failed"] == 0 and not summary["ok"]
+    assert summary["null_dropped"] > 0  # so that frames encoded < rows read: the case where the total used to shrink
+    (bar,) = _Bar.made
+    assert set(bar.totals) == {rows} and bar.n == rows == summary["frames"] + summary["null_dropped"]
+    assert tree_bytes(out / "episodes") == tree_bytes(siglip_cache[0] / "episodes")
+    argv = ["--backbone", str(work / "siglip-demo"), "--out", str(out), "--no-progress", "--data"]
+    assert main(argv + [str(data)]) == 1
+    assert "1 skipped: no pair" in capsys.readouterr().out
+    assert main(argv + [str(data_dir)]) == 0  # everything there, nothing unpaired
 
 
 def test_damaged_cache_file_names_the_file(work, siglip_cache):

@@ -19,12 +19,10 @@ recorded under ``failed/`` and counted; it never stops the job.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import os
 import queue
-import sys
 import threading
 import time
 from pathlib import Path
@@ -34,8 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxadapter.actions as actions
-from ..backbones import load_backbone
-from ..backbones import vpt
+
+from ..backbones import load_backbone, vpt
 from ..errors import ExtractError
 from ..utils import progress_bar, put_until_stopped
 from . import contractor
@@ -278,33 +276,32 @@ def _zero_shot_host(logp: dict, bcls, ccls):
     return b[rows, np.asarray(bcls)], c[rows, np.asarray(ccls)], np.asarray(actions.binary_marginals(b, c), np.float32)
 
 
-def extract(
-    backbone,
-    data_dir,
-    cache_dir=None,
-    *,
-    options=None,
-    dtype: str = "float16",
-    shard: tuple[int, int] = (0, 1),
-    progress: bool = True,
-    log=print,
-    chunk: int | None = None,
-    prefetch: int = PREFETCH,
-) -> dict:
-    """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
+# ------------------------------------------------------------------------------------------- plan
 
-    ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
-    ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
-    bytes do not depend on it beyond float rounding.
-    Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
-    ``failed``, ``failures`` (messages), ``frames`` (encoded now), ``null_dropped``, ``seconds``.
-    Raises :class:`ExtractError` (no episodes), :class:`~jaxadapter.features.CacheError` (a cache made
-    otherwise) or :class:`~jaxadapter.errors.CheckpointError` (not a backbone folder).
+
+@dataclasses.dataclass
+class Plan:
+    """What one extraction run will do: the cache it writes, this shard's episodes and what is left of them.
+
+    ``no_pair``: the reader's sentences for files without their pair (an ``.mp4`` without its ``.jsonl``
+    or the reverse), which are skipped and counted; ``rows``: per pending episode, its ``.jsonl`` rows.
     """
-    t0 = time.perf_counter()
-    options = options if options is not None else contractor.ReaderOptions()
-    bb = _load_backbone(backbone)
-    chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
+
+    data_dir: Path
+    cache_dir: Path
+    cache: F.CacheWriter
+    mine: list
+    pending: list
+    no_pair: list[str]
+    rows: dict[str, int]
+
+
+def plan(bb, data_dir, cache_dir, options, dtype: str, shard: tuple[int, int], log=print) -> Plan:
+    """Find the episodes, open (or create) the cache, and list what this shard still has to encode.
+
+    Raises :class:`ExtractError` (no data folder, no episodes, two episodes of one name) or
+    :class:`~jaxadapter.errors.CacheError` (the folder holds a cache made otherwise, or something else).
+    """
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise ExtractError(f"{data_dir}: no such data folder")
@@ -324,92 +321,208 @@ def extract(
     cache = F.CacheWriter(cache_dir, header, sources=names)
     cache.clean_stale([e.name for e in mine])
     pending = [e for e in mine if not cache.is_done(e.name)]
-    summary = {
-        "cache": str(cache_dir),
-        "episodes": len(mine),
-        "done": 0,
-        "skipped": len(mine) - len(pending),
-        "failed": 0,
-        "failures": [],
-        "frames": 0,
-        "null_dropped": 0,
-    }
-    shard_txt = f" (shard {shard[0]}/{shard[1]})" if shard[1] > 1 else ""
-    log(
-        f"extract: {len(mine)} episodes{shard_txt}, {summary['skipped']} already cached, {len(pending)} to do -> {cache_dir} "
-        f"[{bb.kind} {bb.identity[:8]}, {bb.feature_dim}-d {dtype}]"
-    )
-    estimates = {e.name: _estimate_frames(e) for e in pending}
-    bar = progress_bar(sum(estimates.values()) or None, "extract", unit="frames") if progress and pending else None
+    rows = {e.name: _estimate_frames(e) for e in pending}
+    return Plan(data_dir, cache_dir, cache, mine, pending, list(problems), rows)
 
-    def fail(ep, msg):
-        summary["failed"] += 1
-        summary["failures"].append(msg)
-        cache.record_failure(ep.name, msg)
-        log(f"skipping episode {ep.name}: {msg}")
 
-    producer = _Producer(contractor, pending, options, tuple(bb.input_size), chunk, prefetch)
-    producer.start()
-    job: _EpisodeJob | None = None
-    last_manifest = time.monotonic()
+# -------------------------------------------------------------------------------------- the tally
+
+
+@dataclasses.dataclass
+class Tally:
+    """What happened to each episode of a run, and the progress bar that shows it.
+
+    The bar counts ``.jsonl`` rows, a total known before the first frame and never changed: every encoded
+    frame advances it by one, and when an episode ends the rows it did not encode (null actions dropped,
+    a tail cut by ``--frame-slack``, the rest of a failed episode) are added at once.
+    """
+
+    plan: Plan
+    log: object = print
+    bar: object = None
+    done: int = 0
+    skipped_cached: int = 0
+    failed: int = 0
+    failures: list = dataclasses.field(default_factory=list)
+    frames: int = 0
+    null_dropped: int = 0
+    _advanced: dict = dataclasses.field(default_factory=dict)
+
+    def start_bar(self, progress: bool) -> None:
+        if progress and self.plan.pending:
+            self.bar = progress_bar(sum(self.plan.rows.values()), "extract", unit="rows")
+
+    def encoded(self, ep, n: int) -> None:
+        """``n`` more frames of ``ep`` are in the cache."""
+        if self.bar is not None:
+            step = min(n, self.plan.rows.get(ep.name, 0) - self._advanced.get(ep.name, 0))
+            self._advanced[ep.name] = self._advanced.get(ep.name, 0) + max(step, 0)
+            self.bar.update(max(step, 0))
+
+    def _close_episode(self, ep) -> None:
+        if self.bar is not None:
+            left = self.plan.rows.get(ep.name, 0) - self._advanced.pop(ep.name, 0)
+            self.bar.update(max(left, 0))
+            self.bar.set_postfix_str(f"{self.done}/{len(self.plan.pending)} episodes, {self.frames} frames")
+
+    def finished(self, ep, length: int, nulls: int, committed: bool) -> None:
+        if committed:
+            self.done += 1
+            self.frames += length
+            self.null_dropped += nulls
+        else:  # another process finished the same episode first; its folder is kept
+            self.skipped_cached += 1
+        self._close_episode(ep)
+
+    def fail(self, ep, msg: str) -> None:
+        self.failed += 1
+        self.failures.append(msg)
+        self.plan.cache.record_failure(ep.name, msg)
+        self.log(f"skipping episode {ep.name}: {msg}")
+        self._close_episode(ep)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# --------------------------------------------------------------------------------- one episode
+
+
+def _messages(producer: _Producer):
+    """The producer's items until it is done; a crash in its thread is raised here."""
+    while True:
+        kind, ep, payload = producer.q.get()
+        if kind == "done":
+            return
+        if kind == "crash":
+            raise payload
+        yield kind, ep, payload
+
+
+def encode_episode(cache: F.CacheWriter, bb, ep, loaded: dict, messages, dtype: str, chunk: int, tally: Tally,
+                   data_dir: Path) -> None:
+    """Encode ``ep`` from its ``("frames", ...)`` items up to its ``"end"`` (or ``"error"``) and commit it.
+
+    ``loaded``: :func:`load_actions`'s result. Bad data (unreadable video, frames and rows that do not
+    match) is recorded as a failure in ``tally``; anything else propagates, and the half-written episode
+    is removed either way.
+    """
+    job = _EpisodeJob(cache, bb, ep, loaded["rows"], dtype, chunk)
+    error = None
     try:
-        while True:
-            kind, ep, payload = producer.q.get()
-            if kind == "done":
-                break
-            if kind == "crash":
-                raise payload
-            if kind == "start":
-                job = _EpisodeJob(cache, bb, ep, payload["rows"], dtype, chunk)
-                nulls = payload["null_dropped"]
-                continue
+        for kind, _, payload in messages:
+            if kind == "frames":
+                if error is None:
+                    try:
+                        job.feed(payload)
+                        tally.encoded(ep, len(payload))
+                    except _Mismatch as e:
+                        error = str(e)
+                continue  # after a mismatch, the rest of the episode's frames are read and dropped
             if kind == "error":
-                if job is not None and job.ep is ep:
-                    job.abort()
-                    job = None
-                fail(ep, str(payload))
-            elif job is None or job.ep is not ep:
-                continue  # the rest of an episode that already failed
-            elif kind == "frames":
+                error = error or str(payload)
+            elif error is None:  # "end"
                 try:
-                    job.feed(payload)
+                    committed = job.finish(_relative(_sources(ep), data_dir), loaded["null_dropped"])
                 except _Mismatch as e:
-                    job.abort()
-                    job = None
-                    fail(ep, str(e))
-                    continue
-                if bar is not None:
-                    bar.update(len(payload))
-            elif kind == "end":
-                try:
-                    job.finish(_relative(_sources(ep), data_dir), nulls)
-                except _Mismatch as e:
-                    job.abort()
-                    fail(ep, str(e))
+                    error = str(e)
                 else:
-                    summary["done"] += 1
-                    summary["frames"] += job.length
-                    summary["null_dropped"] += nulls
-                    if bar is not None:  # replace the estimate by the true length
-                        bar.total = max(bar.total - estimates[ep.name] + job.length, bar.n) if bar.total else None
-                        bar.set_postfix_str(f"{summary['done']}/{len(pending)} episodes")
-                job = None
-                if time.monotonic() - last_manifest > 30:
-                    cache.rebuild_manifest()
-                    last_manifest = time.monotonic()
-    except BaseException:
+                    tally.finished(ep, job.length, loaded["null_dropped"], committed)
+                    job = None
+            break
+    finally:
         if job is not None:
             job.abort()
-        raise
+    if error is not None:
+        tally.fail(ep, error)
+
+
+def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: int, tally: Tally) -> None:
+    """Decode (in a background thread) and encode every pending episode in turn, refreshing the manifest
+    at most every 30 s and once at the end (also when interrupted)."""
+    producer = _Producer(contractor, plan_.pending, options, tuple(bb.input_size), chunk, prefetch)
+    producer.start()
+    last_manifest = time.monotonic()
+    try:
+        messages = _messages(producer)
+        for kind, ep, payload in messages:
+            if kind == "error":  # the actions could not be read: no frames follow
+                tally.fail(ep, str(payload))
+            else:  # "start"
+                encode_episode(plan_.cache, bb, ep, payload, messages, dtype, chunk, tally, plan_.data_dir)
+            if time.monotonic() - last_manifest > 30:
+                plan_.cache.rebuild_manifest()
+                last_manifest = time.monotonic()
     finally:
         producer.close()
-        if bar is not None:
-            bar.close()
-        cache.rebuild_manifest()
-    summary["seconds"] = round(time.perf_counter() - t0, 3)
+        tally.close()
+        plan_.cache.rebuild_manifest()
+
+
+# -------------------------------------------------------------------------------------- summary
+
+
+def summarise(tally: Tally, seconds: float, log=print) -> dict:
+    """The run's summary (also logged as one line); ``ok`` is False when any episode failed or had no pair."""
+    p = tally.plan
+    summary = {
+        "cache": str(p.cache_dir),
+        "episodes": len(p.mine),
+        "done": tally.done,
+        "skipped": len(p.mine) - len(p.pending) + tally.skipped_cached,
+        "failed": tally.failed,
+        "failures": list(tally.failures),
+        "no_pair": len(p.no_pair),
+        "frames": tally.frames,
+        "null_dropped": tally.null_dropped,
+        "seconds": round(seconds, 3),
+    }
+    summary["ok"] = summary["failed"] == 0 and summary["no_pair"] == 0
     log(
         f"extract: {summary['done']} episodes done, {summary['skipped']} skipped (already cached), "
-        f"{summary['failed']} failed; {summary['frames']} frames, {summary['null_dropped']} null frames dropped; "
-        f"{summary['seconds']:.1f}s -> {cache_dir}"
+        f"{summary['failed']} failed, {summary['no_pair']} skipped: no pair; {summary['frames']} frames, "
+        f"{summary['null_dropped']} null frames dropped; {summary['seconds']:.1f}s -> {p.cache_dir}"
     )
     return summary
+
+
+def extract(
+    backbone,
+    data_dir,
+    cache_dir=None,
+    *,
+    options=None,
+    dtype: str = "float16",
+    shard: tuple[int, int] = (0, 1),
+    progress: bool = True,
+    log=print,
+    chunk: int | None = None,
+    prefetch: int = PREFETCH,
+) -> dict:
+    """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
+
+    ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
+    ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
+    bytes do not depend on it beyond float rounding.
+    Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
+    ``failed``, ``failures`` (messages), ``no_pair`` (files without their .mp4/.jsonl pair, in the whole
+    folder), ``frames`` (encoded now), ``null_dropped``, ``seconds``, ``ok`` (nothing failed, nothing
+    without its pair). Raises :class:`ExtractError` (no episodes),
+    :class:`~jaxadapter.features.CacheError` (a cache made otherwise) or
+    :class:`~jaxadapter.errors.CheckpointError` (not a backbone folder).
+    """
+    t0 = time.perf_counter()
+    options = options if options is not None else contractor.ReaderOptions()
+    bb = _load_backbone(backbone)
+    chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
+    p = plan(bb, data_dir, cache_dir, options, dtype, shard, log)
+    shard_txt = f" (shard {shard[0]}/{shard[1]})" if shard[1] > 1 else ""
+    log(
+        f"extract: {len(p.mine)} episodes{shard_txt}, {len(p.mine) - len(p.pending)} already cached, "
+        f"{len(p.pending)} to do -> {p.cache_dir} [{bb.kind} {bb.identity[:8]}, {bb.feature_dim}-d {dtype}]"
+    )
+    tally = Tally(p, log)
+    tally.start_bar(progress)
+    encode_pending(p, bb, options, dtype, chunk, prefetch, tally)
+    return summarise(tally, time.perf_counter() - t0, log)
