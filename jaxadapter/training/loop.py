@@ -44,6 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+import jaxadapter.distributed as distributed
+
 from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
 from ..data import sampling
 from ..errors import TrainError
@@ -168,15 +170,17 @@ class Prefetcher:
     """Gathers batches of windows in a background thread into a bounded queue.
 
     ``Prefetcher(windows, index_batches, depth)`` iterates over ``(batch_dict, n_valid)``, the batch already
-    on the default device (``jax.device_put``); batches of
+    on the device(s) (``put``, default ``jax.device_put``; the training loop puts this process's rows of
+    each batch split over the data mesh, :func:`jaxadapter.distributed.put_batch`); batches of
     ``index_batches`` shorter than the longest are padded by repeating their first window
     (``n_valid`` says how many rows are real). Errors in the thread are raised in the consumer.
     """
 
     _END = object()
 
-    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None):
+    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None, put=None):
         self.windows, self.batches, self.pad_to = windows, list(index_batches), pad_to
+        self.put = put or jax.device_put
         self.q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="jaxadapter-prefetch", daemon=True)
@@ -193,7 +197,7 @@ class Prefetcher:
                 if self.pad_to is not None and n < self.pad_to:
                     idx = np.concatenate([idx, np.full(self.pad_to - n, idx[0])])
                 # Transferred here, so that the consumer's step does not wait on the copy.
-                if not self._put((jax.device_put(sampling.gather(self.windows, idx)), n)):
+                if not self._put((self.put(sampling.gather(self.windows, idx)), n)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
@@ -252,14 +256,22 @@ def _cpu_compiler_options() -> dict | None:
     return {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
-def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformation):
-    """``step(params, opt_state, batch) -> (params, opt_state, loss)``, jitted, params/opt_state donated."""
+def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformation, mesh=None):
+    """``step(params, opt_state, batch) -> (params, opt_state, loss)``, jitted, params/opt_state donated.
+
+    With ``mesh`` (:func:`jaxadapter.distributed.data_mesh`) the step is compiled for the batch split over
+    its ``"data"`` axis and everything else replicated: XLA averages the gradients across devices itself.
+    """
+    shardings = {}
+    if mesh is not None:
+        repl, rows = distributed.replicated(mesh), distributed.batch_sharding(mesh)
+        shardings = {"in_shardings": (repl, repl, rows), "out_shardings": (repl, repl, repl)}
 
     def loss_fn(params, batch):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.training_loss(bl, cl, batch["button"], batch["camera"])
 
-    @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options())
+    @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options(), **shardings)
     def step(params, opt_state, batch):
         loss, grads = jax.value_and_grad(loss_fn)(params, batch)
         updates, opt_state = tx.update(grads, opt_state, params)
@@ -269,18 +281,23 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled(acfg, lr: float, weight_decay: float, warmup: float, clip: float, total_steps: int):
+def _compiled(acfg, lr: float, weight_decay: float, warmup: float, clip: float, total_steps: int, mesh=None):
     """(optimizer, train step, eval step) for one adapter and schedule; cached so that runs with the same
     configuration in one process (a resume, a test suite) compile once."""
     probe = TrainConfig(lr=lr, weight_decay=weight_decay, warmup=warmup, clip=clip)
     tx = make_optimizer(probe, total_steps)
-    return tx, make_train_step(acfg, tx), make_eval_step(acfg)
+    return tx, make_train_step(acfg, tx, mesh), make_eval_step(acfg, mesh)
 
 
-def make_eval_step(acfg: adapters.AdapterConfig):
-    """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted)."""
+def make_eval_step(acfg: adapters.AdapterConfig, mesh=None):
+    """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted; with ``mesh``,
+    batch and weights split over ``"data"``, the sums replicated)."""
+    shardings = {}
+    if mesh is not None:
+        repl, rows = distributed.replicated(mesh), distributed.batch_sharding(mesh)
+        shardings = {"in_shardings": (repl, rows, rows, repl, repl), "out_shardings": repl}
 
-    @jax.jit
+    @partial(jax.jit, **shardings)
     def evaluate(params, batch, weight, ratio_b, ratio_c):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight)
@@ -288,17 +305,30 @@ def make_eval_step(acfg: adapters.AdapterConfig):
     return evaluate
 
 
-def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None) -> dict:
-    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`)."""
-    eval_step = eval_step or make_eval_step(acfg)
+def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None,
+             mesh=None) -> dict:
+    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`).
+
+    Batches are split over ``mesh`` (default: every device) as in training, each process gathering only
+    its rows; the batch is rounded up to a multiple of the devices, padding rows weigh 0.
+    """
+    mesh = mesh if mesh is not None else distributed.data_mesh()
+    eval_step = eval_step or make_eval_step(acfg, mesh)
     n = len(windows)
-    bs = min(eval_batch, n)
-    batches = [np.arange(i, min(i + bs, n)) for i in range(0, n, bs)]
+    bs = -(-min(eval_batch, n) // mesh.size) * mesh.size
+    rows = distributed.local_rows(mesh, bs)
+    batches, weights = [], []
+    for i in range(0, n, bs):
+        idx = np.arange(i, min(i + bs, n))
+        w = np.zeros(bs, np.float32)
+        w[: idx.size] = 1.0
+        idx = np.concatenate([idx, np.full(bs - idx.size, idx[0])])
+        batches.append(idx[rows])
+        weights.append(distributed.put_batch({"w": w[rows]}, mesh, bs)["w"])
+    params, ratio = distributed.replicate((params, tuple(ratio)), mesh)
     total = None
-    with Prefetcher(windows, batches, prefetch, pad_to=bs) as pf:
-        for batch, valid in pf:
-            w = np.zeros(bs, np.float32)
-            w[:valid] = 1.0
+    with Prefetcher(windows, batches, prefetch, put=lambda b: distributed.put_batch(b, mesh, bs)) as pf:
+        for (batch, _), w in zip(pf, weights):
             s = eval_step(params, batch, w, ratio[0], ratio[1])
             total = s if total is None else jax.tree_util.tree_map(jnp.add, total, s)
     return losses.metrics_from_sums(jax.device_get(total))
@@ -508,7 +538,11 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
     sampler = sampling.BalancedSampler(data.train, cfg.balance_power, cfg.balance_key)
     ratio_np = sampler.log_prior_ratio()
     ratio = (jnp.asarray(ratio_np[0]), jnp.asarray(ratio_np[1]))
-    batch = min(cfg.batch, len(data.train))
+    mesh = distributed.data_mesh()  # data-parallel over every device of every process
+    distributed.check_batch(cfg.batch, mesh)
+    batch = max(min(cfg.batch, len(data.train)) // mesh.size, 1) * mesh.size
+    rows = distributed.local_rows(mesh, batch)  # this process gathers only these rows of each batch
+    write = distributed.is_main()  # only process 0 writes the run folder
     steps_per_epoch = max(len(data.train) // batch, 1)
     total_steps = steps_per_epoch * cfg.epochs
     log(f"[{name}] {len(data.train_names)} training episodes ({len(data.train)} windows), "
@@ -516,7 +550,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         f"batch {batch}, {steps_per_epoch} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
 
-    tx, train_step, eval_step = _compiled(acfg, cfg.lr, cfg.weight_decay, cfg.warmup, cfg.clip, total_steps)
+    tx, train_step, eval_step = _compiled(acfg, cfg.lr, cfg.weight_decay, cfg.warmup, cfg.clip, total_steps, mesh)
     params = adapters.init(jax.random.PRNGKey(cfg.seed), acfg)
     params = adapters.set_output_prior(params, *sampler.sampled_log_prior())
     n_params = adapters.param_count(params)
@@ -542,18 +576,21 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         opt_state = _restore_opt_state(ckpt_path, ck["opt_leaves"], opt_state)
         step, start_epoch = ck["step"], ck["epoch"]
         kept = [r for r in _read_metrics(metrics_path) if int(r.get("epoch", 0)) <= start_epoch]
-        _write_metrics(metrics_path, kept)
+        if write:
+            _write_metrics(metrics_path, kept)
         epochs = [_public_epoch(r) for r in kept if r.get("kind") == "epoch"]
         train_points = [(r["epoch_frac"], r["loss"]) for r in kept if r.get("kind") == "train" and r.get("loss") is not None]
         log(f"[{name}] resuming after epoch {start_epoch} (step {step}) from {ckpt_path}")
     else:
         if resume:
             log(f"[{name}] nothing to resume in {run_dir}; starting a new run")
-        for p in (ckpt_path, metrics_path):
-            p.unlink(missing_ok=True)
-        _write_metrics(metrics_path, [])
+        if write:
+            for p in (ckpt_path, metrics_path):
+                p.unlink(missing_ok=True)
+            _write_metrics(metrics_path, [])
 
-    atomic_write_json(run_dir / RUN_JSON, {
+    params, opt_state = distributed.replicate((params, opt_state), mesh)
+    write and atomic_write_json(run_dir / RUN_JSON, {
         "format": RUN_FORMAT,
         "name": name,
         "train_config": cfg.to_dict(),
@@ -590,7 +627,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             bad = np.flatnonzero(~np.isfinite(vals))
             if bad.size:
                 s_bad, v_bad = pending[int(bad[0])][0], vals[int(bad[0])]
-                _append_metrics(metrics_path, [{"kind": "error", "epoch": epoch, "step": s_bad, "loss": None,
+                write and _append_metrics(metrics_path, [{"kind": "error", "epoch": epoch, "step": s_bad, "loss": None,
                                                 "message": f"non-finite loss {v_bad}"}])
                 where = (f"the last good checkpoint, {ckpt_path} (epoch {last_good}), is kept" if last_good
                          else "no epoch had finished, so there is no checkpoint")
@@ -599,13 +636,13 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             epoch_losses.extend(vals.tolist())
             rec = {"kind": "train", "epoch": epoch, "step": pending[-1][0], "epoch_frac": pending[-1][0] / steps_per_epoch,
                    "loss": float(vals.mean()), "samples_per_s": n_done * batch / max(time.perf_counter() - t0, 1e-9)}
-            _append_metrics(metrics_path, [rec])
+            write and _append_metrics(metrics_path, [rec])
             train_points.append((rec["epoch_frac"], rec["loss"]))
             bar.set_postfix_str(f"loss {rec['loss']:.4f}")
             pending = []
 
         with progress_bar(steps_per_epoch * batch, f"[{name}] epoch {epoch}/{cfg.epochs}", unit="samples") as bar, \
-                Prefetcher(data.train, order, cfg.prefetch) as pf:
+                Prefetcher(data.train, order[:, rows], cfg.prefetch, put=lambda b: distributed.put_batch(b, mesh, batch)) as pf:
             it = iter(pf)
             while True:
                 tw = time.perf_counter()
@@ -623,17 +660,18 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             flush(True)
         train_time = time.perf_counter() - t0
         te = time.perf_counter()
-        m = evaluate(params, acfg, data.val, ratio, cfg.eval_batch, cfg.prefetch, eval_step)
+        m = evaluate(params, acfg, data.val, ratio, cfg.eval_batch, cfg.prefetch, eval_step, mesh)
         eval_time = time.perf_counter() - te
         rec = {"kind": "epoch", "epoch": epoch, "step": step, "train_loss": float(np.mean(epoch_losses)),
                **{k: _json_float(v) for k, v in _val_record(m).items()},
                "seconds": time.perf_counter() - t0, "train_seconds": train_time, "eval_seconds": eval_time,
                "loader_wait_seconds": wait, "train_samples_per_s": steps_per_epoch * batch / train_time}
-        save_checkpoint(ckpt_path, params, opt_state, step, epoch, cfg, acfg, ratio_np)
+        if write:
+            save_checkpoint(ckpt_path, params, opt_state, step, epoch, cfg, acfg, ratio_np)
+            _append_metrics(metrics_path, [rec])
         last_good = epoch
-        _append_metrics(metrics_path, [rec])
         epochs.append(_public_epoch(rec))
-        training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
+        write and training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
         log(f"[{name}] epoch {epoch}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
             f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
             f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "

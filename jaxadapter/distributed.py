@@ -1,0 +1,214 @@
+"""Devices and hosts, on JAX's own runtime: the process group, the data mesh, and how batches are placed.
+
+Training is data-parallel over every device JAX sees (all hosts together): a 1-D mesh with one axis,
+``"data"``; each batch is split along it, parameters and optimiser state are replicated, and the one
+jitted step is compiled for those shardings, so XLA inserts the collective that averages the gradients
+(no hand-written all-reduce, no ``pmap``). On one device this is the single-device step.
+
+Several processes (one per host, or one per GPU) join one group with :func:`initialize`: from
+``--coordinator HOST:PORT --num-processes N --process-id I`` (handed to ``jax.distributed.initialize``),
+or, with none of them, by ``jax.distributed.initialize()``'s own detection where a cluster manager it
+knows has started the processes (SLURM with more than one task, Open MPI with more than one rank). Each
+process then holds only its part of every batch (:func:`local_rows`): the rows its devices keep, and
+:func:`put_batch` assembles the global array from those parts without moving data between hosts.
+
+A process that dies is noticed by the coordination service's heartbeat: the others stop with an error
+within ``heartbeat_timeout`` seconds instead of hanging in a collective; a process that never arrives
+makes :func:`initialize` fail after ``initialization_timeout`` seconds.
+
+Imports nothing of the package but :mod:`jaxadapter.errors`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .errors import JaxAdapterError
+
+AXIS = "data"
+INIT_TIMEOUT_S = 120  # a process that never joins: the others give up after this
+HEARTBEAT_TIMEOUT_S = 30  # a process that stops answering: the others stop after about this
+
+
+class DistributedError(JaxAdapterError):
+    """The process group cannot be formed as asked (incomplete flags, a coordinator that never answers)."""
+
+
+# ------------------------------------------------------------------------------------ process group
+
+
+@dataclasses.dataclass(frozen=True)
+class Processes:
+    """Where this process stands: ``index`` of ``count`` processes, with ``local_devices`` of ``devices``."""
+
+    index: int
+    count: int
+    local_devices: int
+    devices: int
+
+    @property
+    def main(self) -> bool:
+        """Process 0: the one that writes checkpoints, metrics, plots and summaries."""
+        return self.index == 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every distributed command takes (see :func:`initialize`)."""
+    g = parser.add_argument_group("several processes or hosts (jax.distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator (all processes the same)")
+    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes take part")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's number, 0..N-1")
+
+
+def cluster_detected(environ=None) -> str | None:
+    """The cluster manager that started this process as one of several, if ``jax.distributed`` knows it.
+
+    SLURM (``SLURM_JOB_ID`` with ``SLURM_NTASKS`` > 1) and Open MPI (``OMPI_COMM_WORLD_SIZE`` > 1); a job
+    of one task is one process and needs no group.
+    """
+    env = os.environ if environ is None else environ
+    if "SLURM_JOB_ID" in env and _int(env.get("SLURM_NTASKS") or env.get("SLURM_NPROCS")) > 1:
+        return "slurm"
+    if _int(env.get("OMPI_COMM_WORLD_SIZE")) > 1:
+        return "openmpi"
+    return None
+
+
+def _int(v) -> int:
+    try:
+        return int(v)
+    except (TypeError, ValueError):
+        return 0
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               *, environ=None, init_timeout_s: int = INIT_TIMEOUT_S,
+               heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S) -> Processes:
+    """Join the process group if one is asked for (the flags) or set up by a cluster manager; else nothing.
+
+    Must run before anything touches a device. ``coordinator`` ``HOST:PORT`` needs ``num_processes`` and
+    ``process_id`` with it (raising :class:`DistributedError` naming what is missing or wrong).
+    """
+    given = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
+    if any(v is not None for v in given.values()):
+        missing = [k for k, v in given.items() if v is None]
+        if missing:
+            raise DistributedError(f"{', '.join(missing)} missing: give --coordinator, --num-processes and "
+                                   "--process-id together (or none, under SLURM / Open MPI)")
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit():
+            raise DistributedError(f"--coordinator {coordinator!r}: expected HOST:PORT, e.g. 10.0.0.1:1234")
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise DistributedError(f"--process-id {process_id} --num-processes {num_processes}: need 0 <= I < N")
+        if num_processes > 1:
+            _join(dict(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id),
+                  init_timeout_s, heartbeat_timeout_s, f"coordinator {coordinator}")
+    elif (manager := cluster_detected(environ)) is not None:
+        _join({}, init_timeout_s, heartbeat_timeout_s, f"the {manager} job's coordinator")
+    return processes()
+
+
+def _join(kwargs: dict, init_timeout_s: int, heartbeat_timeout_s: int, where: str) -> None:
+    if jax.distributed.is_initialized():
+        return
+    # CPU collectives across processes need an implementation (gloo comes with jaxlib); GPUs and TPUs
+    # ignore this setting. Asking the backend first would start it, and it must not start before this.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(initialization_timeout=init_timeout_s,
+                                   heartbeat_timeout_seconds=heartbeat_timeout_s, **kwargs)
+    except (RuntimeError, ValueError) as e:  # jaxlib's XlaRuntimeError is a RuntimeError
+        raise DistributedError(f"cannot join the process group at {where} within {init_timeout_s} s: "
+                               f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+
+
+def processes() -> Processes:
+    return Processes(jax.process_index(), jax.process_count(), jax.local_device_count(), jax.device_count())
+
+
+def is_main() -> bool:
+    return jax.process_index() == 0
+
+
+# ------------------------------------------------------------------------------------------ mesh
+
+
+def data_mesh(devices=None) -> Mesh:
+    """A 1-D mesh with axis ``"data"`` over ``devices`` (default: every device of every process, in
+    ``jax.devices()`` order, so each process's devices are neighbours and hold neighbouring rows)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices, dtype=object), (AXIS,))
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """Leading (batch) axis split over ``"data"``, the rest whole."""
+    return NamedSharding(mesh, PartitionSpec(AXIS))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def check_batch(batch: int, mesh: Mesh, what: str = "--batch") -> None:
+    """The global batch must split evenly over the devices (raises :class:`DistributedError` naming both)."""
+    n = mesh.size
+    if batch % n:
+        lo, hi = (batch // n) * n, -(-batch // n) * n
+        raise DistributedError(f"{what} {batch} does not split over the {n} devices of the data mesh; use a "
+                               f"multiple of {n} (e.g. {hi}{f' or {lo}' if lo else ''})")
+
+
+def local_rows(mesh: Mesh, global_batch: int) -> slice:
+    """The rows of a global batch that this process's devices hold (all of them with one process)."""
+    idx = batch_sharding(mesh).addressable_devices_indices_map((global_batch,))
+    starts = sorted((s[0].start or 0, global_batch if s[0].stop is None else s[0].stop) for s in idx.values())
+    lo, hi = starts[0][0], starts[-1][1]
+    if hi - lo != sum(b - a for a, b in set(starts)):
+        raise DistributedError("this process's devices do not hold neighbouring rows of the batch; build the mesh "
+                               "from jax.devices() order")
+    return slice(lo, hi)
+
+
+def put_batch(local: dict, mesh: Mesh, global_batch: int) -> dict:
+    """This process's rows of a batch (numpy, leading axis) -> global arrays split over ``"data"``."""
+    sharding = batch_sharding(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(local, sharding)
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v), (global_batch, *np.shape(v)[1:]))
+            for k, v in local.items()}
+
+
+def replicate(tree, mesh: Mesh):
+    """A pytree of host or device arrays (the same in every process) -> copies on every device of ``mesh``."""
+    sharding = replicated(mesh)
+
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+__all__ = [
+    "AXIS",
+    "DistributedError",
+    "Processes",
+    "add_arguments",
+    "batch_sharding",
+    "check_batch",
+    "cluster_detected",
+    "data_mesh",
+    "initialize",
+    "is_main",
+    "local_rows",
+    "processes",
+    "put_batch",
+    "replicate",
+    "replicated",
+]
