@@ -26,6 +26,7 @@ import dataclasses
 import os
 
 import jax
+import jax.extend.backend
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -120,6 +121,11 @@ def _join(kwargs: dict, init_timeout_s: int, heartbeat_timeout_s: int, where: st
     # CPU collectives across processes need an implementation (gloo comes with jaxlib); GPUs and TPUs
     # ignore this setting. Asking the backend first would start it, and it must not start before this.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if not jax.live_arrays():
+        # Importing the package already starts the backend (backbones/vpt.py asks jax.default_backend() at
+        # import to pick compiler options); with no array made yet the client can be dropped, and must be,
+        # for jax.distributed.initialize to start it again as part of the group.
+        jax.extend.backend.clear_backends()
     try:
         jax.distributed.initialize(initialization_timeout=init_timeout_s,
                                    heartbeat_timeout_seconds=heartbeat_timeout_s, **kwargs)
@@ -134,6 +140,23 @@ def processes() -> Processes:
 
 def is_main() -> bool:
     return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Wait until every process has got here (nothing to wait for with one process). A process that died
+    makes the others fail here within the heartbeat timeout instead of waiting for ever."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils  # only needed, and only imported, with several processes
+
+        multihost_utils.sync_global_devices(name)
+
+
+def process_shard(shard: tuple[int, int], procs: Processes | None = None) -> tuple[int, int]:
+    """``--shard i/n`` dealt further to the processes: process ``p`` of ``P`` takes every P-th episode of
+    shard i/n, which is shard ``(i + n*p) / (n*P)`` of the sorted list, by the same rule."""
+    procs = procs or processes()
+    i, n = shard
+    return i + n * procs.index, n * procs.count
 
 
 # ------------------------------------------------------------------------------------------ mesh
@@ -200,6 +223,7 @@ __all__ = [
     "DistributedError",
     "Processes",
     "add_arguments",
+    "barrier",
     "batch_sharding",
     "check_batch",
     "cluster_detected",
@@ -207,6 +231,7 @@ __all__ = [
     "initialize",
     "is_main",
     "local_rows",
+    "process_shard",
     "processes",
     "put_batch",
     "replicate",

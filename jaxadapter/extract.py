@@ -2,6 +2,12 @@
 
     python -m jaxadapter.extract --backbone weights/NAME --data DIR [--out CACHE] [--dtype float16|float32]
         [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
+        [--coordinator HOST:PORT --num-processes N --process-id I]
+
+Several processes (hosts) share the work through ``jax.distributed`` (:mod:`jaxadapter.distributed`): with
+the three flags, or with none under SLURM / Open MPI; episodes are dealt to processes by the rule of
+``--shard`` (process p of P takes shard p/P, of the given shard when both are used) and every process
+waits for the others before it exits. Within a process the episodes go side by side to its devices.
 
 The job itself is :mod:`jaxadapter.data.extract`; the cache :mod:`jaxadapter.data.features`.
 
@@ -15,6 +21,8 @@ interrupted (run the same command again to resume).
 from __future__ import annotations
 
 import argparse
+
+import jaxadapter.distributed as distributed
 
 from .cli import run
 from .data import features as F
@@ -37,11 +45,13 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-slack", type=int, default=0, help="tolerated |frames - lines| per segment (tail dropped)")
     ap.add_argument("--chunk", type=int, default=None, help="frames per encode step (default: the backbone's)")
     ap.add_argument("--no-progress", action="store_true")
+    distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     return run(lambda: _extract(args))
 
 
 def _extract(args) -> int:
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)  # before any device is touched
     options = ReaderOptions(
         drop_null=not args.keep_null,
         truncate_camera=not args.float_camera,

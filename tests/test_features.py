@@ -480,3 +480,35 @@ def test_default_cache_dir_rule(work, siglip_bb, data_dir):
     assert default_cache_dir(data_dir, work / "siglip-demo") == d
     opts = contractor.ReaderOptions(drop_null=False, join_segments=True)
     assert default_cache_dir(data_dir, siglip_bb, options=opts, dtype="float32").name.endswith("-f32-keepnull-joined")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_fill_the_cache_of_one(work, siglip_cache, data_dir):
+    """jax.distributed on localhost (CPU collectives over gloo): the processes share the episodes and the
+    cache is byte for byte the one-process one, whichever process finishes last."""
+    out = work / "cache-2proc"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    port = _free_port()
+    argv = [sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
+            str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress", "--coordinator",
+            f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [subprocess.Popen(argv + ["--process-id", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=240) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    done = [int(o[0].split("extract: ")[-1].split(" episodes done")[0]) for o in outs]
+    assert sorted(done) == [1, 2]  # 3 episodes dealt as shards 0/2 and 1/2
+    assert tree_bytes(out) == tree_bytes(siglip_cache[0])

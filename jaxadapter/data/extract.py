@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxadapter.actions as actions
+import jaxadapter.distributed as distributed
 
 from ..backbones import load_backbone, vpt
 from ..errors import ExtractError
@@ -516,6 +517,8 @@ def extract(
     options = options if options is not None else contractor.ReaderOptions()
     bb = _load_backbone(backbone)
     chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
+    procs = distributed.processes()
+    shard = distributed.process_shard(shard, procs)  # unchanged with one process
     p = plan(bb, data_dir, cache_dir, options, dtype, shard, log)
     shard_txt = f" (shard {shard[0]}/{shard[1]})" if shard[1] > 1 else ""
     log(
@@ -525,4 +528,5 @@ def extract(
     tally = Tally(p, log)
     tally.start_bar(progress)
     encode_pending(p, bb, options, dtype, chunk, prefetch, tally)
+    distributed.barrier("jaxadapter.extract")  # the cache is whole once every process is here
     return summarise(tally, time.perf_counter() - t0, log)
