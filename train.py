@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jax
 
+import jaxadapter.distributed as distributed
 from jaxadapter.backbones import siglip, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.cli import run
@@ -56,6 +57,7 @@ def parse_args(argv):
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
     r.add_argument("--join-segments", action="store_true", help="join a session's 5-minute segments into one episode")
     r.add_argument("--frame-slack", type=int, default=0, help="accept up to K more frames than lines or fewer")
+    distributed.add_arguments(p)
     return p.parse_args(argv)
 
 
@@ -100,6 +102,7 @@ def main(argv=None) -> int:
 
 def _train(args) -> int:
     start = time.perf_counter()
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)  # before any device is touched
     demo = args.data is None and args.backbone is None
     if demo:
         data, backbones = prepare_demo()

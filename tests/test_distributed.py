@@ -78,21 +78,34 @@ TRAIN_SCRIPT = textwrap.dedent(
     from jaxadapter.training import loop
     from tests.test_training import make_standin
 
+    if len(sys.argv) > 2:  # --coordinator HOST:PORT N I: one of several processes
+        distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
     out, devices = sys.argv[1], jax.device_count()
     cache = make_standin(n_episodes=6, length=60, dim=16, seed=3)
     cfg = loop.TrainConfig(window=8, batch=16, epochs=1, width=32, depth=1, heads=2, hidden=32, log_every=1,
                            eval_batch=36, seed=5)
     result = {"devices": devices}
     try:
-        loop.train(cache, out + "-bad", loop.TrainConfig(window=8, batch=10, epochs=1), log=lambda *a: None)
+        if devices == 4:
+            loop.train(cache, out + "-bad", loop.TrainConfig(window=8, batch=10, epochs=1), log=lambda *a: None)
     except distributed.DistributedError as e:
         result["bad_batch"] = str(e)
     record = loop.train(cache, out, cfg, log=lambda *a: None)
+    result["process"] = jax.process_index()
     result["val_ce"] = record["epochs"][-1]["val_ce"]
     result["val_mae"] = record["epochs"][-1]["val_mae"]
     print("RESULT " + json.dumps(result))
     """
 )
+
+
+def _result(stdout: str) -> dict:
+    return json.loads(next(line for line in stdout.splitlines() if line.startswith("RESULT "))[7:])
+
+
+def _losses(run: Path) -> list[float]:
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in records if r["kind"] == "train"]
 
 
 def _train(tmp_path: Path, devices: int | None) -> tuple[dict, list[float]]:
@@ -102,14 +115,16 @@ def _train(tmp_path: Path, devices: int | None) -> tuple[dict, list[float]]:
     p = subprocess.run([sys.executable, str(script), str(run)], env=env_with(devices), capture_output=True, text=True,
                        timeout=300, cwd=REPO)
     assert p.returncode == 0, p.stderr[-3000:]
-    result = json.loads(next(line for line in p.stdout.splitlines() if line.startswith("RESULT "))[7:])
-    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    losses = [r["loss"] for r in records if r["kind"] == "train"]
-    return result, losses
+    return _result(p.stdout), _losses(run)
 
 
-def test_four_devices_train_as_one(tmp_path):
-    one, losses_1 = _train(tmp_path, None)
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    return _train(tmp_path_factory.mktemp("one-device"), None)
+
+
+def test_four_devices_train_as_one(tmp_path, one_device):
+    one, losses_1 = one_device
     four, losses_4 = _train(tmp_path, 4)
     assert one["devices"] == 1 and four["devices"] == 4
     assert "bad_batch" not in one
@@ -119,3 +134,34 @@ def test_four_devices_train_as_one(tmp_path):
     assert rel[:5].max() <= 1e-5, rel
     assert abs(four["val_ce"] - one["val_ce"]) / abs(one["val_ce"]) <= 1e-4
     assert abs(four["val_mae"] - one["val_mae"]) / abs(one["val_mae"]) <= 1e-4
+
+
+def test_two_processes_train_as_one(tmp_path, one_device):
+    """Two processes on localhost (jax.distributed, CPU collectives over gloo), one device each: each gathers
+    half of every batch, and the run is the one-device run; only process 0 writes the run folder."""
+    import socket
+
+    one, losses_1 = one_device
+    script = tmp_path / "train_dp.py"
+    script.write_text(TRAIN_SCRIPT)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run = tmp_path / "run-2proc"
+    procs = [subprocess.Popen([sys.executable, str(script), str(run), f"127.0.0.1:{port}", "2", str(i)], env=env_with(),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO) for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    results = [_result(o[0]) for o in outs]
+    assert [r["devices"] for r in results] == [2, 2] and [r["process"] for r in results] == [0, 1]
+    losses_2 = _losses(run)  # written by process 0 alone: one record per step, not two
+    assert len(losses_2) == len(losses_1)
+    rel = np.abs(np.subtract(losses_2, losses_1)) / np.abs(losses_1)
+    assert rel[:5].max() <= 1e-5, rel
+    for r in results:
+        assert abs(r["val_ce"] - one["val_ce"]) / abs(one["val_ce"]) <= 1e-4
