@@ -512,3 +512,18 @@ def test_two_processes_fill_the_cache_of_one(work, siglip_cache, data_dir):
     done = [int(o[0].split("extract: ")[-1].split(" episodes done")[0]) for o in outs]
     assert sorted(done) == [1, 2]  # 3 episodes dealt as shards 0/2 and 1/2
     assert tree_bytes(out) == tree_bytes(siglip_cache[0])
+
+
+def test_four_devices_side_by_side_fill_the_cache_of_one(work, siglip_cache, data_dir):
+    """Four fake CPU devices in one process: the episodes are encoded side by side, one per device, into
+    the same bytes as on one device."""
+    out = work / "cache-4dev"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=4"])
+    p = subprocess.run([sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
+                        str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress"],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "on 4 devices" in p.stdout and "3 episodes done" in p.stdout
+    assert tree_bytes(out) == tree_bytes(siglip_cache[0])

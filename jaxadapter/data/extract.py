@@ -13,12 +13,15 @@ the per-frame zero-shot baseline arrays (log-prob of the true classes and the bi
 
 Resumable and shardable: finished episodes are skipped, a half-written one is never taken for
 finished, and ``--shard i/n`` takes every n-th episode of the sorted list starting at i, so n processes
-(or machines sharing the folder) fill one cache between them. One unreadable episode is reported,
+(or machines sharing the folder) fill one cache between them. Under ``jax.distributed`` the processes
+deal the episodes among themselves by the same rule, and within a process the episodes go side by side
+to its devices, one worker thread (and one decoder thread) per device. One unreadable episode is reported,
 recorded under ``failed/`` and counted; it never stops the job.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -348,6 +351,7 @@ class Tally:
     frames: int = 0
     null_dropped: int = 0
     _advanced: dict = dataclasses.field(default_factory=dict)
+    _lock: object = dataclasses.field(default_factory=threading.RLock)  # one tally, one worker per device
 
     def start_bar(self, progress: bool) -> None:
         if progress and self.plan.pending:
@@ -355,6 +359,10 @@ class Tally:
 
     def encoded(self, ep, n: int) -> None:
         """``n`` more frames of ``ep`` are in the cache."""
+        with self._lock:
+            self._advance(ep, n)
+
+    def _advance(self, ep, n: int) -> None:
         if self.bar is not None:
             step = min(n, self.plan.rows.get(ep.name, 0) - self._advanced.get(ep.name, 0))
             self._advanced[ep.name] = self._advanced.get(ep.name, 0) + max(step, 0)
@@ -367,6 +375,10 @@ class Tally:
             self.bar.set_postfix_str(f"{self.done}/{len(self.plan.pending)} episodes, {self.frames} frames")
 
     def finished(self, ep, length: int, nulls: int, committed: bool) -> None:
+        with self._lock:
+            self._finished(ep, length, nulls, committed)
+
+    def _finished(self, ep, length: int, nulls: int, committed: bool) -> None:
         if committed:
             self.done += 1
             self.frames += length
@@ -376,6 +388,10 @@ class Tally:
         self._close_episode(ep)
 
     def fail(self, ep, msg: str) -> None:
+        with self._lock:
+            self._fail(ep, msg)
+
+    def _fail(self, ep, msg: str) -> None:
         self.failed += 1
         self.failures.append(msg)
         self.plan.cache.record_failure(ep.name, msg)
@@ -390,9 +406,15 @@ class Tally:
 # --------------------------------------------------------------------------------- one episode
 
 
-def _messages(producer: _Producer):
+class _Stopped(Exception):
+    """A device worker told to stop because another one failed or the user interrupted."""
+
+
+def _messages(producer: _Producer, stop: threading.Event | None = None):
     """The producer's items until it is done; a crash in its thread is raised here."""
     while True:
+        if stop is not None and stop.is_set():
+            raise _Stopped
         kind, ep, payload = producer.q.get()
         if kind == "done":
             return
@@ -439,14 +461,31 @@ def encode_episode(cache: F.CacheWriter, bb, ep, loaded: dict, messages, dtype: 
         tally.fail(ep, error)
 
 
-def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: int, tally: Tally) -> None:
-    """Decode (in a background thread) and encode every pending episode in turn, refreshing the manifest
-    at most every 30 s and once at the end (also when interrupted)."""
-    producer = _Producer(contractor, plan_.pending, options, tuple(bb.input_size), chunk, prefetch)
+def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: int, tally: Tally,
+                   devices=None) -> None:
+    """Encode every pending episode, side by side on this process's devices (one episode per device at a
+    time: VPT is sequential within an episode, and SigLIP's per-frame batches gain nothing from being split
+    when whole episodes already keep every device busy); the manifest is rebuilt at the end, also when
+    interrupted. Episode ``k`` of the pending list goes to device ``k % len(devices)``."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    try:
+        if len(devices) <= 1 or len(plan_.pending) <= 1:
+            _encode_in_turn(plan_, plan_.pending, bb, options, dtype, chunk, prefetch, tally)
+        else:
+            _encode_side_by_side(plan_, bb, devices, options, dtype, chunk, prefetch, tally)
+    finally:
+        tally.close()
+        plan_.cache.rebuild_manifest()
+
+
+def _encode_in_turn(plan_: Plan, episodes, bb, options, dtype, chunk, prefetch, tally, stop=None) -> None:
+    """Decode ``episodes`` in a background thread and encode them one after the other on ``bb``'s device,
+    refreshing the manifest at most every 30 s."""
+    producer = _Producer(contractor, episodes, options, tuple(bb.input_size), chunk, prefetch)
     producer.start()
     last_manifest = time.monotonic()
     try:
-        messages = _messages(producer)
+        messages = _messages(producer, stop)
         for kind, ep, payload in messages:
             if kind == "error":  # the actions could not be read: no frames follow
                 tally.fail(ep, str(payload))
@@ -457,8 +496,49 @@ def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: i
                 last_manifest = time.monotonic()
     finally:
         producer.close()
-        tally.close()
-        plan_.cache.rebuild_manifest()
+
+
+def on_device(bb, device):
+    """A shallow copy of backbone ``bb`` whose arrays (its parameters, in whatever attribute it keeps them)
+    live on ``device``: each device worker then runs the same jitted functions on its own copy."""
+    out = copy.copy(bb)
+    for name, value in vars(bb).items():
+        if any(isinstance(leaf, jax.Array) for leaf in jax.tree_util.tree_leaves(value)):
+            setattr(out, name, jax.device_put(value, device))
+    return out
+
+
+def _encode_side_by_side(plan_: Plan, bb, devices, options, dtype, chunk, prefetch, tally) -> None:
+    """One worker thread per device, each with its own decoder thread and its share of the episodes; the
+    first failure (or Ctrl-C here) stops the others, whose half-written episodes are removed."""
+    stop, errors = threading.Event(), []
+
+    def work(k: int, device) -> None:
+        try:
+            with jax.default_device(device):
+                episodes = plan_.pending[k :: len(devices)]
+                _encode_in_turn(plan_, episodes, on_device(bb, device), options, dtype, chunk, prefetch, tally, stop)
+        except _Stopped:
+            pass
+        except BaseException as e:  # handed to the main thread
+            errors.append(e)
+            stop.set()
+
+    workers = [threading.Thread(target=work, args=(k, d), name=f"extract-{d}", daemon=True)
+               for k, d in enumerate(devices[: len(plan_.pending)])]
+    for w in workers:
+        w.start()
+    try:
+        for w in workers:
+            while w.is_alive():
+                w.join(timeout=0.2)  # a timed join lets Ctrl-C reach this thread
+    except BaseException:
+        stop.set()
+        for w in workers:
+            w.join()
+        raise
+    if errors:
+        raise errors[0]
 
 
 # -------------------------------------------------------------------------------------- summary
@@ -500,12 +580,15 @@ def extract(
     log=print,
     chunk: int | None = None,
     prefetch: int = PREFETCH,
+    devices=None,
 ) -> dict:
     """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
 
     ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
     ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
-    bytes do not depend on it beyond float rounding.
+    bytes do not depend on it beyond float rounding. ``devices``: where episodes are encoded side by side
+    (default: this process's local devices); with several processes (:mod:`jaxadapter.distributed`) each
+    takes its share of the episodes, by the ``shard`` rule, and waits for the others before returning.
     Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
     ``failed``, ``failures`` (messages), ``no_pair`` (files without their .mp4/.jsonl pair, in the whole
     folder), ``frames`` (encoded now), ``null_dropped``, ``seconds``, ``ok`` (nothing failed, nothing
@@ -517,6 +600,7 @@ def extract(
     options = options if options is not None else contractor.ReaderOptions()
     bb = _load_backbone(backbone)
     chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
+    devices = list(jax.local_devices() if devices is None else devices)
     procs = distributed.processes()
     shard = distributed.process_shard(shard, procs)  # unchanged with one process
     p = plan(bb, data_dir, cache_dir, options, dtype, shard, log)
@@ -524,9 +608,10 @@ def extract(
     log(
         f"extract: {len(p.mine)} episodes{shard_txt}, {len(p.mine) - len(p.pending)} already cached, "
         f"{len(p.pending)} to do -> {p.cache_dir} [{bb.kind} {bb.identity[:8]}, {bb.feature_dim}-d {dtype}]"
+        f"{f' on {len(devices)} devices' if len(devices) > 1 else ''}"
     )
     tally = Tally(p, log)
     tally.start_bar(progress)
-    encode_pending(p, bb, options, dtype, chunk, prefetch, tally)
+    encode_pending(p, bb, options, dtype, chunk, prefetch, tally, devices)
     distributed.barrier("jaxadapter.extract")  # the cache is whole once every process is here
     return summarise(tally, time.perf_counter() - t0, log)
