@@ -11,8 +11,12 @@
 
 The step (forward, hierarchical CE, gradients, ``optax.chain(clip_by_global_norm, adamw)`` with a
 linear warm-up and a cosine decay) is one jitted function whose parameter and optimiser buffers are
-donated. Batches are gathered from the memory-mapped cache by a background thread into a bounded
-queue, so the step does not wait on the disk. At the end of every epoch the validation windows (whole
+donated, compiled for a 1-D ``"data"`` mesh over every device of every process
+(:mod:`jaxadapter.distributed`): the batch split along it, parameters and optimiser state replicated,
+the gradients averaged by XLA's collectives; ``batch`` is the global batch. Batches are gathered from
+the memory-mapped cache by a background thread into a bounded queue, so the step does not wait on the
+disk; each process gathers only its rows of every batch, and only process 0 writes the run folder.
+At the end of every epoch the validation windows (whole
 validation episodes, never resampled) are scored by a jitted evaluation step: ``val_ce`` (and per head),
 ``val_mae``, ``val_acc_buttons``, ``val_acc_camera`` (:mod:`jaxadapter.losses`), with the logits corrected
 from the sampler's prior to the natural one (:mod:`jaxadapter.sampling`). A NaN or infinite training loss
@@ -590,23 +594,24 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             _write_metrics(metrics_path, [])
 
     params, opt_state = distributed.replicate((params, opt_state), mesh)
-    write and atomic_write_json(run_dir / RUN_JSON, {
-        "format": RUN_FORMAT,
-        "name": name,
-        "train_config": cfg.to_dict(),
-        "adapter_config": adapters.config_to_dict(acfg),
-        "backbone": bb,
-        "feature_dim": int(cache.feature_dim),
-        "reader_options": (getattr(cache, "manifest", None) or {}).get("reader_options"),
-        "params": n_params,
-        "split": {"seed": cfg.seed, "val_fraction": cfg.val_fraction, "train": data.train_names, "val": data.val_names},
-        "windows": {"train": len(data.train), "val": len(data.val), "skipped_train": list(data.train.skipped),
-                    "skipped_val": list(data.val.skipped)},
-        "sampler": sampler.histograms(),
-        "prior_baseline": prior_base,
-        "batch": batch,
-        "steps_per_epoch": steps_per_epoch,
-    })
+    if write:
+        atomic_write_json(run_dir / RUN_JSON, {
+            "format": RUN_FORMAT,
+            "name": name,
+            "train_config": cfg.to_dict(),
+            "adapter_config": adapters.config_to_dict(acfg),
+            "backbone": bb,
+            "feature_dim": int(cache.feature_dim),
+            "reader_options": (getattr(cache, "manifest", None) or {}).get("reader_options"),
+            "params": n_params,
+            "split": {"seed": cfg.seed, "val_fraction": cfg.val_fraction, "train": data.train_names, "val": data.val_names},
+            "windows": {"train": len(data.train), "val": len(data.val), "skipped_train": list(data.train.skipped),
+                        "skipped_val": list(data.val.skipped)},
+            "sampler": sampler.histograms(),
+            "prior_baseline": prior_base,
+            "batch": batch,
+            "steps_per_epoch": steps_per_epoch,
+        })
 
     last_good = start_epoch if start_epoch > 0 else None
 
@@ -627,8 +632,9 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             bad = np.flatnonzero(~np.isfinite(vals))
             if bad.size:
                 s_bad, v_bad = pending[int(bad[0])][0], vals[int(bad[0])]
-                write and _append_metrics(metrics_path, [{"kind": "error", "epoch": epoch, "step": s_bad, "loss": None,
-                                                "message": f"non-finite loss {v_bad}"}])
+                if write:
+                    _append_metrics(metrics_path, [{"kind": "error", "epoch": epoch, "step": s_bad, "loss": None,
+                                                    "message": f"non-finite loss {v_bad}"}])
                 where = (f"the last good checkpoint, {ckpt_path} (epoch {last_good}), is kept" if last_good
                          else "no epoch had finished, so there is no checkpoint")
                 raise TrainError(f"{run_dir}: training loss became {v_bad} at step {s_bad} (epoch {epoch}); "
@@ -636,7 +642,8 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             epoch_losses.extend(vals.tolist())
             rec = {"kind": "train", "epoch": epoch, "step": pending[-1][0], "epoch_frac": pending[-1][0] / steps_per_epoch,
                    "loss": float(vals.mean()), "samples_per_s": n_done * batch / max(time.perf_counter() - t0, 1e-9)}
-            write and _append_metrics(metrics_path, [rec])
+            if write:
+                _append_metrics(metrics_path, [rec])
             train_points.append((rec["epoch_frac"], rec["loss"]))
             bar.set_postfix_str(f"loss {rec['loss']:.4f}")
             pending = []
@@ -671,7 +678,8 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
             _append_metrics(metrics_path, [rec])
         last_good = epoch
         epochs.append(_public_epoch(rec))
-        write and training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
+        if write:
+            training_curves(run_dir / CURVES, epochs, train_points, prior_base, title=f"{name}: {cfg.adapter} adapter on {bb['kind']}")
         log(f"[{name}] epoch {epoch}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
             f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
             f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "
