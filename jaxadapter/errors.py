@@ -56,3 +56,7 @@ class PredictError(JaxAdapterError):
 class EnvError(JaxAdapterError, ValueError):
     """An environment action or call cannot be used (unknown key, wrong shape, NaN camera, a step after the
     episode's end); the message names the step and the key. Rollouts that cannot run as asked raise it too."""
+
+
+class DistributedError(JaxAdapterError):
+    """The process group cannot be formed as asked (incomplete flags, a coordinator that never answers)."""

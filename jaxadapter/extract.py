@@ -2,18 +2,34 @@
 
     python -m jaxadapter.extract --backbone weights/NAME --data DIR [--out CACHE] [--dtype float16|float32]
         [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
+        [--coordinator HOST:PORT --num-processes N --process-id I]
+
+Several processes (hosts) share the work through ``jax.distributed`` (:mod:`jaxadapter.distributed`): with
+the three flags, or with none under SLURM / Open MPI; episodes are dealt to processes by the rule of
+``--shard`` (process p of P takes shard p/P, of the given shard when both are used) and every process
+waits for the others before it exits. Within a process the episodes go side by side to its devices.
 
 The job itself is :mod:`jaxadapter.data.extract`; the cache :mod:`jaxadapter.data.features`.
+
+Exit status: 0 when every episode asked for is in the cache (encoded now or before); 1 when the run went
+through but some episode failed (unreadable, frames and actions that do not match) or a file had no pair
+(an .mp4 without its .jsonl or the reverse) — the summary line is printed and the good episodes are kept;
+2 when nothing could be done (an ``error:`` line: no data, a cache made otherwise, a bad option); 130 when
+interrupted (run the same command again to resume).
 """
 
 from __future__ import annotations
 
 import argparse
 
+import jaxadapter.distributed as distributed
+
 from .cli import run
 from .data import features as F
 from .data.contractor import ReaderOptions
 from .data.extract import extract, parse_shard
+
+EXIT_INCOMPLETE = 1  # the run went through, but some episode failed or had no pair
 
 
 def main(argv=None) -> int:
@@ -29,22 +45,24 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-slack", type=int, default=0, help="tolerated |frames - lines| per segment (tail dropped)")
     ap.add_argument("--chunk", type=int, default=None, help="frames per encode step (default: the backbone's)")
     ap.add_argument("--no-progress", action="store_true")
+    distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     return run(lambda: _extract(args))
 
 
 def _extract(args) -> int:
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)  # before any device is touched
     options = ReaderOptions(
         drop_null=not args.keep_null,
         truncate_camera=not args.float_camera,
         join_segments=args.join_segments,
         frame_slack=args.frame_slack,
     )
-    extract(
+    summary = extract(
         args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
         progress=not args.no_progress, chunk=args.chunk,
     )
-    return 0
+    return 0 if summary["ok"] else EXIT_INCOMPLETE
 
 
 if __name__ == "__main__":

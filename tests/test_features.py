@@ -206,7 +206,7 @@ def test_mismatched_cache_is_refused(vpt_cache, siglip_bb, vpt_bb, data_dir):
     assert open_cache(out, expect={"identity": vpt_bb.identity, "dtype": "float32"}).kind == "vpt"
 
 
-def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir):
+def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir, capsys):
     import shutil
 
     bad = work / "data-bad"
@@ -227,6 +227,58 @@ def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir):
     # The other episodes are exactly what a clean run stores.
     clean = tree_bytes(work / "cache-siglip16" / "episodes" / episode_dirname(eps[0].name))
     assert tree_bytes(out / "episodes" / episode_dirname(eps[0].name)) == clean
+    # The command line says so with exit 1 (not 0, not 2), after the summary; the good episodes stay.
+    argv = ["--backbone", str(work / "siglip-demo"), "--data", str(bad), "--out", str(out), "--no-progress"]
+    assert main(argv) == 1
+    assert "2 skipped (already cached), 1 failed" in capsys.readouterr().out
+    assert [e.name for e in open_cache(out).episodes] == [eps[0].name, eps[2].name]
+
+
+class _Bar:
+    """Records what the extraction tells its progress bar."""
+
+    made: list = []
+
+    def __init__(self, total, desc, unit="it", **_):
+        self.total, self.n, self.totals = total, 0, [total]
+        _Bar.made.append(self)
+
+    def update(self, n):
+        assert n >= 0
+        self.n += n
+        self.totals.append(self.total)
+
+    def set_postfix_str(self, _):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_missing_pair_is_counted_and_the_bar_total_does_not_move(work, siglip_bb, siglip_cache, data_dir, capsys,
+                                                                 monkeypatch):
+    import shutil
+
+    import jaxadapter.data.extract as job
+
+    data = work / "data-orphan"
+    shutil.copytree(data_dir, data)
+    eps, _ = reader_episodes(data_dir)
+    shutil.copy(next(s for s in job._sources(eps[0]) if s.endswith(".mp4")), data / "orphan.mp4")
+    rows = sum(len(Path(s).read_text().splitlines()) for e in eps for s in job._sources(e) if s.endswith(".jsonl"))
+    monkeypatch.setattr(job, "progress_bar", _Bar)
+    _Bar.made.clear()
+    out = work / "cache-orphan"
+    summary = extract(siglip_bb, data, out, progress=True, log=quiet, chunk=CHUNK)
+    assert summary["no_pair"] == 1 and summary["done"] == 3 and summary["failed"] == 0 and not summary["ok"]
+    assert summary["null_dropped"] > 0  # so that frames encoded < rows read: the case where the total used to shrink
+    (bar,) = _Bar.made
+    assert set(bar.totals) == {rows} and bar.n == rows == summary["frames"] + summary["null_dropped"]
+    assert tree_bytes(out / "episodes") == tree_bytes(siglip_cache[0] / "episodes")
+    argv = ["--backbone", str(work / "siglip-demo"), "--out", str(out), "--no-progress", "--data"]
+    assert main(argv + [str(data)]) == 1
+    assert "1 skipped: no pair" in capsys.readouterr().out
+    assert main(argv + [str(data_dir)]) == 0  # everything there, nothing unpaired
 
 
 def test_damaged_cache_file_names_the_file(work, siglip_cache):
@@ -428,3 +480,50 @@ def test_default_cache_dir_rule(work, siglip_bb, data_dir):
     assert default_cache_dir(data_dir, work / "siglip-demo") == d
     opts = contractor.ReaderOptions(drop_null=False, join_segments=True)
     assert default_cache_dir(data_dir, siglip_bb, options=opts, dtype="float32").name.endswith("-f32-keepnull-joined")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_fill_the_cache_of_one(work, siglip_cache, data_dir):
+    """jax.distributed on localhost (CPU collectives over gloo): the processes share the episodes and the
+    cache is byte for byte the one-process one, whichever process finishes last."""
+    out = work / "cache-2proc"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    port = _free_port()
+    argv = [sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
+            str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress", "--coordinator",
+            f"127.0.0.1:{port}", "--num-processes", "2"]
+    procs = [subprocess.Popen(argv + ["--process-id", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=240) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    done = [int(o[0].split("extract: ")[-1].split(" episodes done")[0]) for o in outs]
+    assert sorted(done) == [1, 2]  # 3 episodes dealt as shards 0/2 and 1/2
+    assert tree_bytes(out) == tree_bytes(siglip_cache[0])
+
+
+def test_four_devices_side_by_side_fill_the_cache_of_one(work, siglip_cache, data_dir):
+    """Four fake CPU devices in one process: the episodes are encoded side by side, one per device, into
+    the same bytes as on one device."""
+    out = work / "cache-4dev"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=4"])
+    p = subprocess.run([sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
+                        str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress"],
+                       env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "on 4 devices" in p.stdout and "3 episodes done" in p.stdout
+    assert tree_bytes(out) == tree_bytes(siglip_cache[0])

@@ -49,6 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+import jaxadapter.distributed as distributed
+
 from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
 from ..data import sampling
 from ..errors import TrainError
@@ -103,31 +105,34 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
     return Data(train_names, val_names, train, val)
 
 
-def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None) -> tuple[dict, int]:
-    """The batch of windows ``idx`` on the default device, and how many of its rows are real.
+def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=jax.device_put) -> tuple[dict, int]:
+    """The batch of windows ``idx`` on the device(s), and how many of its rows are real.
 
     ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B]}`` (:func:`sampling.gather`);
-    with ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window.
+    with ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window. ``put`` places
+    it (default ``jax.device_put``; training puts this process's rows split over the data mesh,
+    :func:`jaxadapter.distributed.put_batch`).
     """
     idx = np.asarray(idx)
     n = idx.size
     if pad_to is not None and n < pad_to:
         idx = np.concatenate([idx, np.full(pad_to - n, idx[0])])
-    return jax.device_put(sampling.gather(windows, idx)), n
+    return put(sampling.gather(windows, idx)), n
 
 
 class Prefetcher:
     """Makes batches (:func:`make_batch`) in a background thread into a bounded queue.
 
-    ``Prefetcher(windows, index_batches, depth, pad_to)`` iterates over ``(batch_dict, n_valid)``, the batch
+    ``Prefetcher(windows, index_batches, depth, pad_to, put)`` iterates over ``(batch_dict, n_valid)``, the batch
     already on the device, so that the consumer's step does not wait on the copy. Errors in the thread are
     raised in the consumer; ``close`` (or leaving the ``with``) stops the thread.
     """
 
     _END = object()
 
-    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None):
+    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None, put=None):
         self.windows, self.batches, self.pad_to = windows, list(index_batches), pad_to
+        self.put = put or jax.device_put
         self.q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="jaxadapter-prefetch", daemon=True)
@@ -139,7 +144,7 @@ class Prefetcher:
     def _run(self):
         try:
             for idx in self.batches:
-                if not self._put(make_batch(self.windows, idx, self.pad_to)):
+                if not self._put(make_batch(self.windows, idx, self.pad_to, self.put)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
@@ -199,14 +204,27 @@ def _cpu_compiler_options() -> dict | None:
     return {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
-def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformation):
-    """``step(params, opt_state, batch) -> (params, opt_state, loss)``, jitted, params/opt_state donated."""
+def _shardings(mesh, in_kinds: str, out_kinds: str) -> dict:
+    """``jax.jit`` shardings for ``mesh``: ``r`` replicated, ``b`` split over ``"data"`` (rows of a batch)."""
+    if mesh is None:
+        return {}
+    kind = {"r": distributed.replicated(mesh), "b": distributed.batch_sharding(mesh)}
+    out = tuple(kind[k] for k in out_kinds)
+    return {"in_shardings": tuple(kind[k] for k in in_kinds), "out_shardings": out if len(out) > 1 else out[0]}
+
+
+def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformation, mesh=None):
+    """``step(params, opt_state, batch) -> (params, opt_state, loss)``, jitted, params/opt_state donated.
+
+    With ``mesh`` (:func:`jaxadapter.distributed.data_mesh`) the step is compiled for the batch split over
+    its ``"data"`` axis and everything else replicated: XLA averages the gradients across devices itself.
+    """
 
     def loss_fn(params, batch):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.training_loss(bl, cl, batch["button"], batch["camera"])
 
-    @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options())
+    @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options(), **_shardings(mesh, "rrb", "rrr"))
     def step(params, opt_state, batch):
         loss, grads = jax.value_and_grad(loss_fn)(params, batch)
         updates, opt_state = tx.update(grads, opt_state, params)
@@ -215,10 +233,11 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
     return step
 
 
-def make_eval_step(acfg: adapters.AdapterConfig):
-    """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted)."""
+def make_eval_step(acfg: adapters.AdapterConfig, mesh=None):
+    """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted; with ``mesh``,
+    batch and weights split over ``"data"``, the sums replicated)."""
 
-    @jax.jit
+    @partial(jax.jit, **_shardings(mesh, "rbbrr", "r"))
     def evaluate(params, batch, weight, ratio_b, ratio_c):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight)
@@ -227,24 +246,37 @@ def make_eval_step(acfg: adapters.AdapterConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int):
-    """(optimizer, train step, eval step) for one adapter and schedule; cached so that runs with the same
-    configuration in one process (a resume, a test suite) compile once."""
+def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int, mesh=None):
+    """(optimizer, train step, eval step) for one adapter, schedule and mesh; cached so that runs with the
+    same configuration in one process (a resume, a test suite) compile once."""
     tx = make_optimizer(ocfg, total_steps)
-    return tx, make_train_step(acfg, tx), make_eval_step(acfg)
+    return tx, make_train_step(acfg, tx, mesh), make_eval_step(acfg, mesh)
 
 
-def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None) -> dict:
-    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`)."""
-    eval_step = eval_step or make_eval_step(acfg)
+def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None,
+             mesh=None) -> dict:
+    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`).
+
+    Batches are split over ``mesh`` (default: every device) as in training, each process gathering only
+    its rows; the batch is rounded up to a multiple of the devices, padding rows weigh 0.
+    """
+    mesh = mesh if mesh is not None else distributed.data_mesh()
+    eval_step = eval_step or make_eval_step(acfg, mesh)
     n = len(windows)
-    bs = min(eval_batch, n)
-    batches = [np.arange(i, min(i + bs, n)) for i in range(0, n, bs)]
+    bs = -(-min(eval_batch, n) // mesh.size) * mesh.size
+    rows = distributed.local_rows(mesh, bs)
+    batches, weights = [], []
+    for i in range(0, n, bs):
+        idx = np.arange(i, min(i + bs, n))
+        w = np.zeros(bs, np.float32)
+        w[: idx.size] = 1.0
+        idx = np.concatenate([idx, np.full(bs - idx.size, idx[0])])
+        batches.append(idx[rows])
+        weights.append(distributed.put_batch({"w": w[rows]}, mesh, bs)["w"])
+    params, ratio = distributed.replicate((params, tuple(ratio)), mesh)
     total = None
-    with Prefetcher(windows, batches, prefetch, pad_to=bs) as pf:
-        for batch, valid in pf:
-            w = np.zeros(bs, np.float32)
-            w[:valid] = 1.0
+    with Prefetcher(windows, batches, prefetch, put=lambda b: distributed.put_batch(b, mesh, bs)) as pf:
+        for (batch, _), w in zip(pf, weights):
             s = eval_step(params, batch, w, ratio[0], ratio[1])
             total = s if total is None else jax.tree_util.tree_map(jnp.add, total, s)
     return losses.metrics_from_sums(jax.device_get(total))
@@ -370,6 +402,9 @@ class RunPlan:
     total_steps: int
     backbone: dict
     prior_baseline: dict
+    mesh: object  # the 1-D "data" mesh over every device of every process
+    rows: slice  # the rows of each batch this process gathers
+    write: bool  # only process 0 writes the run folder
 
 
 @dataclass
@@ -394,14 +429,16 @@ def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
         log(f"[{name}] skipped {len(data.train.skipped)} training and {len(data.val.skipped)} validation episodes "
             f"shorter than the window T={cfg.window}")
     sampler = sampling.BalancedSampler(data.train, cfg.data.balance_power, cfg.data.balance_key)
-    batch = min(cfg.data.batch, len(data.train))
+    mesh = distributed.data_mesh()  # data-parallel over every device of every process
+    distributed.check_batch(cfg.data.batch, mesh)
+    batch = max(min(cfg.data.batch, len(data.train)) // mesh.size, 1) * mesh.size
     steps = max(len(data.train) // batch, 1)
     log(f"[{name}] {len(data.train_names)} training episodes ({len(data.train)} windows), "
         f"{len(data.val_names)} validation episodes ({len(data.val)} windows); T={cfg.window}, "
         f"stride {cfg.data.stride}, batch {batch}, {steps} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
     return RunPlan(data, sampler, sampler.log_prior_ratio(), batch, steps, steps * cfg.epochs, _backbone_info(cache),
-                   _prior_baseline(data))
+                   _prior_baseline(data), mesh, distributed.local_rows(mesh, batch), distributed.is_main())
 
 
 def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: bool, log) -> RunState:
@@ -411,22 +448,26 @@ def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: 
         like = jax.eval_shape(tx.init, adapters.abstract(cfg.adapter))
         ck = checkpoint.load(run.checkpoint, expect=cfg, opt_like=like)
         kept = [r for r in _read_metrics(run.metrics) if int(r.get("epoch", 0)) <= ck.epoch]
-        _write_metrics(run.metrics, kept)
+        if plan.write:
+            _write_metrics(run.metrics, kept)
         log(f"[{run.name}] resuming after epoch {ck.epoch} (step {ck.step}) from {run.checkpoint}")
         return RunState(ck.params, ck.opt_state, ck.step, ck.epoch,
                         [_public_epoch(r) for r in kept if r.get("kind") == "epoch"],
                         [(r["epoch_frac"], r["loss"]) for r in kept if r.get("kind") == "train" and r.get("loss") is not None])
     if resume:
         log(f"[{run.name}] nothing to resume in {run.dir}; starting a new run")
-    for p in (run.checkpoint, run.metrics):
-        p.unlink(missing_ok=True)
-    _write_metrics(run.metrics, [])
+    if plan.write:
+        for p in (run.checkpoint, run.metrics):
+            p.unlink(missing_ok=True)
+        _write_metrics(run.metrics, [])
     params = adapters.init(jax.random.PRNGKey(cfg.seed), cfg.adapter)
     params = adapters.set_output_prior(params, *plan.sampler.sampled_log_prior())
     return RunState(params, tx.init(params))
 
 
 def _write_run_json(run: RunFiles, plan: RunPlan, cfg: TrainConfig, n_params: int, cache) -> None:
+    if not plan.write:
+        return
     d = plan.data
     atomic_write_json(run.run_json, {
         "format": RUN_FORMAT,
@@ -476,14 +517,16 @@ class _LossLog:
         done = len(self.losses) * self.plan.batch
         rec = {"kind": "train", "epoch": self.epoch, "step": step, "epoch_frac": step / self.plan.steps_per_epoch,
                "loss": float(vals.mean()), "samples_per_s": done / max(time.perf_counter() - self.t0, 1e-9)}
-        _append_metrics(self.run.metrics, [rec])
+        if self.plan.write:
+            _append_metrics(self.run.metrics, [rec])
         self.state.train_points.append((rec["epoch_frac"], rec["loss"]))
         self.bar.set_postfix_str(f"loss {rec['loss']:.4f}")
         self.pending = []
 
     def _stop(self, step: int, value: float):
-        _append_metrics(self.run.metrics, [{"kind": "error", "epoch": self.epoch, "step": step, "loss": None,
-                                            "message": f"non-finite loss {value}"}])
+        if self.plan.write:
+            _append_metrics(self.run.metrics, [{"kind": "error", "epoch": self.epoch, "step": step, "loss": None,
+                                                "message": f"non-finite loss {value}"}])
         last = self.state.epoch
         where = (f"the last good checkpoint, {self.run.checkpoint} (epoch {last}), is kept" if last
                  else "no epoch had finished, so there is no checkpoint")
@@ -498,7 +541,8 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
     order = order[: plan.steps_per_epoch * plan.batch].reshape(plan.steps_per_epoch, plan.batch)
     wait = 0.0  # time the step loop spent waiting for the loader
     with progress_bar(plan.steps_per_epoch * plan.batch, f"[{run.name}] epoch {epoch}/{cfg.epochs}",
-                      unit="samples") as bar, Prefetcher(plan.data.train, order, cfg.data.prefetch) as batches:
+                      unit="samples") as bar, Prefetcher(plan.data.train, order[:, plan.rows], cfg.data.prefetch,
+                                           put=lambda b: distributed.put_batch(b, plan.mesh, plan.batch)) as batches:
         log = _LossLog(run, state, plan, cfg, epoch, bar)
         it = iter(batches)
         while True:
@@ -518,14 +562,15 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
 
 
 def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, rec: dict, log) -> None:
-    """Checkpoint, metrics line, curves and a log line for the epoch just finished (``rec``)."""
-    checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
-                    epoch=rec["epoch"], ratio=plan.ratio)
+    """Checkpoint, metrics line, curves (process 0) and a log line for the epoch just finished (``rec``)."""
     state.epoch = rec["epoch"]
-    _append_metrics(run.metrics, [rec])
     state.epochs.append(_public_epoch(rec))
-    title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
-    training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
+    if plan.write:
+        checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
+                        epoch=rec["epoch"], ratio=plan.ratio)
+        _append_metrics(run.metrics, [rec])
+        title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
+        training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
     log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
         f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
         f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "
@@ -545,18 +590,21 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     run = RunFiles(Path(run_dir))
     plan = plan_run(cache, cfg, log, run.name)
-    tx, train_step, eval_step = _compiled(cfg.adapter, cfg.optim, plan.total_steps)
+    tx, train_step, eval_step = _compiled(cfg.adapter, cfg.optim, plan.total_steps, plan.mesh)
     n_params = adapters.param_count(cfg.adapter)
     adapters.check_budget(n_params, plan.backbone["num_params"], log=lambda m: log(f"[{run.name}] {m}"))
-    run.dir.mkdir(parents=True, exist_ok=True)
+    if plan.write:
+        run.dir.mkdir(parents=True, exist_ok=True)
     state = _init_or_resume(run, plan, cfg, tx, resume, log)
+    state.params, state.opt_state = distributed.replicate((state.params, state.opt_state), plan.mesh)
     _write_run_json(run, plan, cfg, n_params, cache)
     ratio = tuple(jnp.asarray(r) for r in plan.ratio)
     for epoch in range(state.epoch + 1, cfg.epochs + 1):
         t0 = time.perf_counter()
         stats = _train_epoch(run, state, plan, cfg, epoch, train_step)
         te = time.perf_counter()
-        m = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch, eval_step)
+        m = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch, eval_step,
+                     plan.mesh)
         rec = {"kind": "epoch", "epoch": epoch, "step": state.step, **stats,
                **{k: _json_float(v) for k, v in _val_record(m).items()},
                "seconds": time.perf_counter() - t0, "eval_seconds": time.perf_counter() - te}
