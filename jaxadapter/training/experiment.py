@@ -13,6 +13,8 @@ import math
 import shutil
 from pathlib import Path
 
+import jaxadapter.distributed as distributed
+
 from ..backbones import load_backbone
 from ..data import features
 from ..data.extract import extract
@@ -80,7 +82,9 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     for _, backbone in loaded:  # a configuration that cannot be made fails before an old run is replaced
         for adapter in spec.adapters:
             train_cfg_for(adapter, int(backbone.feature_dim), None)
-    claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
+    write = distributed.is_main()  # with several processes, process 0 alone writes the run folder
+    if write:
+        claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
     names_seen: dict[str, int] = {}
     while loaded:
@@ -110,8 +114,9 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             summary["runs"].append(record)
         for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
-        atomic_write_json(spec.run_dir / "summary.json", summary)
-        plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
+        if write:
+            atomic_write_json(spec.run_dir / "summary.json", summary)
+            plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
     return summary
 
 
