@@ -7,7 +7,9 @@
     python train.py --data DIR --backbone weights/vpt-1x --backbone weights/siglip2-b16 --compare
 
 Features are extracted into the cache first when missing (resuming a partial cache); every run writes
-``runs/NAME/summary.json`` and per-run ``metrics.jsonl``, ``curves.png`` and checkpoints.
+``runs/NAME/summary.json`` and per-run ``metrics.jsonl``, ``curves.png`` and checkpoints. An existing
+``runs/NAME`` is refused unless ``--resume`` (continue it, with its recorded configuration) or
+``--overwrite`` (replace it). Nothing is written before the data and backbone folders are checked.
 """
 
 from __future__ import annotations

@@ -103,31 +103,32 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
     return Data(train_names, val_names, train, val)
 
 
-def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None) -> tuple[dict, int]:
-    """The batch of windows ``idx`` on the default device, and how many of its rows are real.
+def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=None) -> tuple[dict, int]:
+    """The batch of windows ``idx`` on the device(s), and how many of its rows are real.
 
-    ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B]}`` (:func:`sampling.gather`);
-    with ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window.
+    ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B]}`` (:func:`sampling.gather`),
+    placed by ``put`` (default ``jax.device_put``, the default device); with ``pad_to``, a shorter ``idx``
+    is padded to that size by repeating its first window.
     """
     idx = np.asarray(idx)
     n = idx.size
     if pad_to is not None and n < pad_to:
         idx = np.concatenate([idx, np.full(pad_to - n, idx[0])])
-    return jax.device_put(sampling.gather(windows, idx)), n
+    return (put or jax.device_put)(sampling.gather(windows, idx)), n
 
 
 class Prefetcher:
     """Makes batches (:func:`make_batch`) in a background thread into a bounded queue.
 
-    ``Prefetcher(windows, index_batches, depth, pad_to)`` iterates over ``(batch_dict, n_valid)``, the batch
-    already on the device, so that the consumer's step does not wait on the copy. Errors in the thread are
+    ``Prefetcher(windows, index_batches, depth, pad_to, put)`` iterates over ``(batch_dict, n_valid)``, the
+    batch already on the device, so that the consumer's step does not wait on the copy. Errors in the thread are
     raised in the consumer; ``close`` (or leaving the ``with``) stops the thread.
     """
 
     _END = object()
 
-    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None):
-        self.windows, self.batches, self.pad_to = windows, list(index_batches), pad_to
+    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None, put=None):
+        self.windows, self.batches, self.pad_to, self.put = windows, list(index_batches), pad_to, put
         self.q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="jaxadapter-prefetch", daemon=True)
@@ -139,7 +140,7 @@ class Prefetcher:
     def _run(self):
         try:
             for idx in self.batches:
-                if not self._put(make_batch(self.windows, idx, self.pad_to)):
+                if not self._put(make_batch(self.windows, idx, self.pad_to, self.put)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
