@@ -32,7 +32,7 @@ from jaxadapter.training.loop import TrainConfig
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
-DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 2, 300, 1.0
+DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 1.0  # 1 x 300 keeps the demo's time
 
 
 def parse_args(argv):

@@ -389,11 +389,11 @@ def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int
         last = r["epochs"][-1] if r.get("epochs") else {}
         ce, mae = last.get("val_ce"), last.get("val_mae")
         cells = f"{_num(ce, 4):>8} {_num(mae, 4):>8}"
-        lines.append(f"{r['name']:<24} {cells} " + score_line("", r["rollouts"]["agent"], 0).lstrip())
+        lines.append(f"{r['name']:<24} {cells}" + score_line("", r["rollouts"]["agent"], 0))
     if summary["runs"]:
         base = summary["runs"][0]["rollouts"]["baselines"]  # the same worlds for every run
         for b in BASELINES:
-            lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8} " + score_line("", base[b], 0).lstrip())
+            lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8}" + score_line("", base[b], 0))
     return "\n".join(lines)
 
 
