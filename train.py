@@ -20,7 +20,7 @@ from pathlib import Path
 
 import jax
 
-from jaxadapter.backbones import siglip, vpt
+from jaxadapter.backbones import DEFAULT_PRECISION, PRECISIONS, siglip, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.cli import run
 from jaxadapter.data import contractor, synthetic
@@ -51,6 +51,9 @@ def parse_args(argv):
     p.add_argument("--seed", type=int)
     p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    p.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                   help=f"compute precision of extraction and of the adapter step (default {DEFAULT_PRECISION}; "
+                        "bf16: bfloat16 products with float32 accumulation, norms and softmax)")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -64,7 +67,7 @@ def train_config_factory(args):
         k: v
         for k, v in {
             "epochs": args.epochs, "batch": args.batch, "window": args.window, "stride": args.stride,
-            "lr": args.lr, "seed": args.seed, "balance_power": args.balance_power,
+            "lr": args.lr, "seed": args.seed, "balance_power": args.balance_power, "precision": args.precision,
         }.items()
         if v is not None
     }
@@ -125,7 +128,8 @@ def _train(args) -> int:
         print(f"warning: {p}", file=sys.stderr)
     if not episodes:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
-    spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options)
+    spec = experiment.GridSpec(data, backbones, adapters, args.runs / name, args.cache, args.dtype, args.resume, options,
+                               args.precision)
     summary = experiment.run_grid(spec, train_config_factory(args))
     print()
     print(experiment.format_table(summary))

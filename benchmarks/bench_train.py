@@ -5,14 +5,16 @@ For each adapter (transformer, FiLM) at the training defaults (``TrainConfig()``
 4 heads, T = 16, batch 64) over ``--feature-dim``-d features (1024 = VPT 1x; 768 = SigLIP2 B/16):
 
 * ``jax``            : :func:`jaxadapter.training.make_train_step` (forward, hierarchical CE, gradients,
-  clip + AdamW, buffers donated), samples/s after compilation;
+  clip + AdamW, buffers donated), samples/s after compilation; ``jax bf16`` the same step with
+  ``precision="bf16"`` (bf16 products, float32 master weights, optimiser state, loss and log-softmax);
 * ``torch eager``    : ``tests/reference/adapters_torch.py`` with the same weights, the same loss,
   ``clip_grad_norm_`` + ``torch.optim.AdamW``; for the transformer also ``torch eager qo``, the peer with
   the JAX adapter's shortcut (its last block updates only the query token: same outputs, less work), so
   that one ratio compares the frameworks on equal work;
+* ``torch autocast`` : torch eager with forward and loss under ``torch.autocast("cpu", torch.bfloat16)``;
 * ``torch.compile``  : the same module through ``torch.compile`` (reported as unavailable if it fails);
-* ``MFU``            : the JAX step's FLOPs (XLA's cost analysis of the compiled step) per second over a
-  measured fp32 matmul peak (a jitted 2048 x 2048 matmul, best of several);
+* ``MFU``            : the JAX step's FLOPs (XLA's cost analysis of the compiled step) per second over the
+  measured matmul peak at the same precision (a 2048 x 2048 matmul, fp32 or bf16, best seen between rounds);
 * ``loader``         : windows/s that :class:`jaxadapter.training.Prefetcher` gathers from a memory-mapped
   float16 cache on disk, against the windows/s the step consumes (it must keep the step fed).
 
@@ -25,6 +27,7 @@ change absolute numbers; the contenders take turns (:func:`interleaved`), so the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -35,6 +38,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import DotPeak  # noqa: E402
 
 
 def _batch(rng, b, t, d):
@@ -86,7 +92,7 @@ def bench_jax(cfg, acfg, batches):
     return info, start, run
 
 
-def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last: bool = False):
+def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last: bool = False, autocast: bool = False):
     """Builds and warms up the PyTorch peer; returns ``(info, run)``, ``run(i)`` one timed step."""
     import torch
 
@@ -109,8 +115,9 @@ def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last:
 
     def step(b):
         opt.zero_grad(set_to_none=True)
-        bl, cl = fwd(b["feats"], b["prev"])
-        loss = loss_torch(bl, cl, b["button"], b["camera"], on)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            bl, cl = fwd(b["feats"], b["prev"])
+            loss = loss_torch(bl.float(), cl.float(), b["button"], b["camera"], on)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
         opt.step()
@@ -131,7 +138,7 @@ def bench_torch(cfg, acfg, params, batches, compile_mode: bool, query_only_last:
     return {"first_step_s": first_s, "loss": lambda: float(state["loss"].detach())}, run
 
 
-def interleaved(runs: dict, steps: int, rounds: int = 5) -> dict:
+def interleaved(runs: dict, steps: int, rounds: int = 5, peak: DotPeak | None = None) -> dict:
     """Median seconds per step of each ``run`` in ``runs``, timed in ``rounds`` alternating turns.
 
     Other processes on the machine come and go; taking turns spreads their load over every contender
@@ -142,25 +149,9 @@ def interleaved(runs: dict, steps: int, rounds: int = 5) -> dict:
     for _ in range(rounds):
         for k, run in runs.items():
             times[k].extend(run(i) for i in range(per_round))
+        if peak is not None:
+            peak.sample(1)
     return {k: _best(v) for k, v in times.items()}
-
-
-def matmul_peak(n: int = 2048, reps: int = 8) -> float:
-    """fp32 GFLOP/s of a jitted n x n matmul on this machine (best of ``reps``)."""
-    import jax
-    import jax.numpy as jnp
-
-    rng = np.random.default_rng(0)
-    a = jnp.asarray(rng.normal(size=(n, n)).astype(np.float32))
-    b = jnp.asarray(rng.normal(size=(n, n)).astype(np.float32))
-    f = jax.jit(lambda x, y: x @ y)
-    jax.block_until_ready(f(a, b))
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(f(a, b))
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
 
 
 class _Ep:
@@ -199,6 +190,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--adapters", nargs="+", default=["transformer", "film"], choices=["transformer", "film"])
     ap.add_argument("--no-compile", action="store_true", help="skip torch.compile")
+    ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"],
+                    help="JAX step precisions, and torch eager fp32 / under bf16 autocast (default both)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     args = ap.parse_args(argv)
 
@@ -210,9 +203,9 @@ def main(argv=None) -> int:
 
     print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
           f"({torch.get_num_threads()} threads), {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    peak = matmul_peak()
-    print(f"matmul peak (fp32, jitted 2048^3): {peak:.1f} GFLOP/s")
-    results = {"peak_gflops": peak, "feature_dim": args.feature_dim, "adapters": {}}
+    peaks = DotPeak()
+    peaks.sample(3)
+    results = {"feature_dim": args.feature_dim, "adapters": {}}
     rng = np.random.default_rng(0)
     for kind in args.adapters:
         cfg = training.TrainConfig(adapter=kind)
@@ -220,29 +213,41 @@ def main(argv=None) -> int:
         batches = [_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
         n_params = adapters.param_count(acfg)
         print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.batch}, T={cfg.window}, D={args.feature_dim}")
-        j, params, run_jax = bench_jax(cfg, acfg, batches)
-        peers = {"torch_eager": (False, False, "torch eager   ", "")}
-        if kind == "transformer":  # the same shortcut as the JAX adapter: the last block updates the query only
-            peers["torch_eager_query_only"] = (False, True, "torch eager qo", "  (last block: query only, as in JAX)")
-        if not args.no_compile:
-            peers["torch_compile"] = (True, False, "torch.compile ", "")
         r = {"params": n_params}
-        runs, infos = {"jax": run_jax}, {"jax": j}
-        for name, (compiled, query_only, _, _) in peers.items():
+        runs, infos, jax_names = {}, {}, []
+        for precision in args.precisions:
+            name = "jax" if precision == "fp32" else "jax_bf16"
+            pcfg = dataclasses.replace(cfg, precision=precision)
+            infos[name], params, runs[name] = bench_jax(pcfg, training.adapter_config(pcfg, args.feature_dim), batches)
+            jax_names.append((name, precision))
+        peers = {}
+        if "fp32" in args.precisions:
+            peers["torch_eager"] = (False, False, False, "torch eager   ", "")
+            if kind == "transformer":  # the same shortcut as the JAX adapter: the last block updates the query only
+                peers["torch_eager_query_only"] = (False, True, False, "torch eager qo", "  (last block: query only, as in JAX)")
+        if "bf16" in args.precisions:
+            peers["torch_autocast"] = (False, False, True, "torch autocast", "  (bf16 autocast)")
+        if not args.no_compile:
+            peers["torch_compile"] = (True, False, False, "torch.compile ", "")
+        for name, (compiled, query_only, autocast, _, _) in peers.items():
             try:
-                infos[name], runs[name] = bench_torch(cfg, acfg, params, batches, compiled, query_only)
+                infos[name], runs[name] = bench_torch(cfg, acfg, params, batches, compiled, query_only, autocast)
             except Exception as e:  # torch.compile needs a C++ toolchain; report, do not fail
                 msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
                 r[name] = {"error": f"{type(e).__name__}: {msg}"}
-        step_s = interleaved(runs, args.steps)
-        js = step_s["jax"]
-        sps = cfg.batch / js
-        mfu = j["flops"] / js / 1e9 / peak
-        r["jax"] = {"step_s": js, "compile_s": j["compile_s"], "flops": j["flops"], "loss": j["loss"](),
-                    "samples_per_s": sps, "mfu": mfu}
-        print(f"  jax           : {js * 1e3:7.1f} ms/step  {sps:8.0f} samples/s  (compile {j['compile_s']:.1f} s; "
-              f"{j['flops'] / 1e9:.2f} GFLOP/step = {j['flops'] / js / 1e9:.1f} GFLOP/s, MFU {100 * mfu:.0f}% of the matmul peak)")
-        for name, (_, _, label, note) in peers.items():
+        step_s = interleaved(runs, args.steps, peak=peaks)
+        for name, precision in jax_names:
+            j, js = infos[name], step_s[name]
+            sps = cfg.batch / js
+            peak = peaks.peak(precision)
+            mfu = j["flops"] / js / 1e9 / peak
+            r[name] = {"step_s": js, "compile_s": j["compile_s"], "flops": j["flops"], "loss": j["loss"](),
+                       "samples_per_s": sps, "mfu": mfu, "precision": precision}
+            print(f"  {name:14s}: {js * 1e3:7.1f} ms/step  {sps:8.0f} samples/s  (compile {j['compile_s']:.1f} s; "
+                  f"{j['flops'] / 1e9:.2f} GFLOP/step = {j['flops'] / js / 1e9:.1f} GFLOP/s, {100 * mfu:.0f}% of the "
+                  f"{precision} dot peak {peak:.0f})")
+        js = step_s[jax_names[0][0]]
+        for name, (_, _, _, label, note) in peers.items():
             if name not in step_s:
                 print(f"  {label}: unavailable ({r[name]['error']})")
                 continue
@@ -250,11 +255,18 @@ def main(argv=None) -> int:
             r[name] = {"step_s": ts, "first_step_s": info["first_step_s"], "loss": info["loss"](), "samples_per_s": cfg.batch / ts}
             r["jax_over_" + name] = ts / js
             first = f"  (first step {info['first_step_s']:.1f} s)" if name == "torch_compile" else ""
-            print(f"  {label}: {ts * 1e3:7.1f} ms/step  {cfg.batch / ts:8.0f} samples/s   -> jax is {ts / js:.2f}x{note}{first}")
+            print(f"  {label}: {ts * 1e3:7.1f} ms/step  {cfg.batch / ts:8.0f} samples/s   -> {jax_names[0][0]} is "
+                  f"{ts / js:.2f}x{note}{first}")
+        if "jax_bf16" in step_s and "torch_eager" in step_s:
+            r["jax_bf16_over_torch_eager"] = step_s["torch_eager"] / step_s["jax_bf16"]
+            print(f"  jax bf16 vs torch eager fp32: {r['jax_bf16_over_torch_eager']:.2f}x (target >= 2)")
         results["adapters"][kind] = r
+    results["dot_peaks_gflops"] = {f"{lib}_{p}": v for (lib, p), v in peaks.best.items()}
+    print(f"\ndot peaks (2048^2, GFLOP/s): {peaks.describe()}; load average {os.getloadavg()[0]:.1f}")
     cfg = training.TrainConfig()
     lw = bench_loader(cfg, args.feature_dim)
-    need = max(r["jax"]["samples_per_s"] for r in results["adapters"].values())
+    need = max(v["samples_per_s"] for r in results["adapters"].values() for k, v in r.items() if k.startswith("jax")
+               and isinstance(v, dict) and "samples_per_s" in v)
     results["loader_windows_per_s"] = lw
     print(f"\nloader: {lw:,.0f} windows/s from a memory-mapped float16 cache (T={cfg.window}, D={args.feature_dim}); "
           f"the fastest step consumes {need:,.0f}/s -> {lw / need:.1f}x headroom")

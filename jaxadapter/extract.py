@@ -1,7 +1,7 @@
 """Command line of the extraction job: encode every episode of a recordings folder once into a feature cache.
 
     python -m jaxadapter.extract --backbone weights/NAME --data DIR [--out CACHE] [--dtype float16|float32]
-        [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
+        [--precision fp32|bf16] [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
 
 The job itself is :mod:`jaxadapter.data.extract`; the cache :mod:`jaxadapter.data.features`.
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 
+from .backbones import DEFAULT_PRECISION, PRECISIONS
 from .cli import run
 from .data import features as F
 from .data.contractor import ReaderOptions
@@ -22,6 +23,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True, help="recordings folder (contractor NAME.mp4 + NAME.jsonl pairs)")
     ap.add_argument("--out", default=None, help="cache folder (default: cache/<data>-<backbone>-<identity>)")
     ap.add_argument("--dtype", default="float16", choices=F.FEATURE_DTYPES, help="stored feature dtype")
+    ap.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
+                    help=f"backbone compute precision (default {DEFAULT_PRECISION}; recorded in the cache manifest)")
     ap.add_argument("--shard", default="0/1", help="i/n: do every n-th episode from the i-th (default 0/1)")
     ap.add_argument("--keep-null", action="store_true", help="keep null-action frames (dropped by default)")
     ap.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (truncated by default)")
@@ -42,7 +45,7 @@ def _extract(args) -> int:
     )
     extract(
         args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
-        progress=not args.no_progress, chunk=args.chunk,
+        progress=not args.no_progress, chunk=args.chunk, precision=args.precision,
     )
     return 0
 

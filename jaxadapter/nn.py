@@ -9,6 +9,12 @@ reads like the checkpoint key it came from, but layouts are JAX's:
 
 Every ``*_init`` returns such a dict, float32, initialised like PyTorch's default so that a randomly
 built model behaves like a randomly built PyTorch one.
+
+Precision. A dense or conv weight stored in bfloat16 (a backbone loaded with ``precision="bf16"``), or a
+``dtype=jnp.bfloat16`` argument (the adapters' mixed-precision step, which keeps float32 master weights),
+makes that product run on bfloat16 operands with float32 accumulation and a float32 result
+(``preferred_element_type``); everything around it (biases, norms, softmax, residuals) stays float32. With
+float32 weights and no ``dtype`` the arithmetic is exactly the plain float32 one, the parity reference.
 """
 
 from __future__ import annotations
@@ -56,24 +62,68 @@ def norm_init(c: int) -> Params:
 # --------------------------------------------------------------------------------------------- apply
 
 
-def dense(p: Params, x_nd: jax.Array) -> jax.Array:
-    """``x @ weight + bias`` over the last axis: ``[..., in] -> [..., out]``."""
-    y = jnp.matmul(x_nd, p["weight"])
+PRECISIONS = {"fp32": jnp.float32, "bf16": jnp.bfloat16}  # the ``precision`` settings and their operand dtypes
+
+
+def compute_dtype(precision: str):
+    """``"fp32"`` -> float32, ``"bf16"`` -> bfloat16 (the operand dtype of the products)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
+    return PRECISIONS[precision]
+
+
+def _low(dtype) -> bool:
+    """Whether ``dtype`` asks for low-precision operands (anything but None / float32)."""
+    return dtype is not None and jnp.dtype(dtype) != jnp.float32
+
+
+def matmul(a: jax.Array, b: jax.Array, dtype=None) -> jax.Array:
+    """``a @ b``; with a low-precision ``dtype`` both operands are cast to it and the product accumulates and
+    returns in float32. ``None`` (or float32): the plain product of the operands as given."""
+    if not _low(dtype):
+        return jnp.matmul(a, b)
+    return jnp.matmul(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def einsum(spec: str, a: jax.Array, b: jax.Array, dtype=None) -> jax.Array:
+    """``jnp.einsum(spec, a, b)`` with :func:`matmul`'s precision rule."""
+    if not _low(dtype):
+        return jnp.einsum(spec, a, b)
+    return jnp.einsum(spec, a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def weight_dtype(w: jax.Array, dtype=None):
+    """The compute dtype of a product with weight ``w``: ``dtype`` when given, else ``w``'s own when it is low."""
+    if dtype is not None:
+        return dtype
+    return w.dtype if _low(w.dtype) else None
+
+
+def dense(p: Params, x_nd: jax.Array, dtype=None) -> jax.Array:
+    """``x @ weight + bias`` over the last axis: ``[..., in] -> [..., out]`` (precision: :func:`weight_dtype`)."""
+    y = matmul(x_nd, p["weight"], weight_dtype(p["weight"], dtype))
     if "bias" in p:
         y = y + p["bias"]
     return y
 
 
-def conv2d(p: Params, x_bhwc: jax.Array, stride: int = 1, padding: int | str = "SAME") -> jax.Array:
-    """2-D convolution, NHWC activations, HWIO weights. ``padding`` is symmetric pixels or a XLA name."""
+def conv2d(p: Params, x_bhwc: jax.Array, stride: int = 1, padding: int | str = "SAME", dtype=None) -> jax.Array:
+    """2-D convolution, NHWC activations, HWIO weights. ``padding`` is symmetric pixels or a XLA name.
+
+    Precision as :func:`dense`: a low-precision weight (or ``dtype``) gives low-precision operands and a
+    float32 accumulation and result."""
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
+    w = p["weight"]
+    dtype = weight_dtype(w, dtype)
+    low = _low(dtype)
     y = jax.lax.conv_general_dilated(
-        x_bhwc,
-        p["weight"],
+        x_bhwc.astype(dtype) if low else x_bhwc,
+        w.astype(dtype) if low else w,
         window_strides=(stride, stride),
         padding=padding,
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        preferred_element_type=jnp.float32 if low else None,
     )
     if "bias" in p:
         y = y + p["bias"]
@@ -124,20 +174,22 @@ def attention(
     scale: float,
     mask_bhts: jax.Array | None = None,
     bias_bhts: jax.Array | None = None,
+    dtype=None,
 ) -> jax.Array:
     """Softmax attention: ``softmax(q k^T * scale + bias, where mask) v``.
 
     ``mask_bhts`` is boolean (True = may attend) and broadcasts over batch and heads; masked logits get
     a large negative value rather than -inf so a fully masked row yields a uniform average, not NaN.
-    Returns ``[B, H, T, D]``.
+    ``dtype`` (e.g. bfloat16) is the operand precision of the two products (:func:`matmul`'s rule); the
+    logits, the softmax and the output stay float32. Returns ``[B, H, T, D]``.
     """
-    logits_bhts = jnp.einsum("bhtd,bhsd->bhts", q_bhtd, k_bhsd) * scale
+    logits_bhts = einsum("bhtd,bhsd->bhts", q_bhtd, k_bhsd, dtype) * scale
     if bias_bhts is not None:
         logits_bhts = logits_bhts + bias_bhts
     if mask_bhts is not None:
         logits_bhts = jnp.where(mask_bhts, logits_bhts, jnp.finfo(logits_bhts.dtype).min)
     weights_bhts = jax.nn.softmax(logits_bhts, axis=-1)
-    return jnp.einsum("bhts,bhsd->bhtd", weights_bhts, v_bhsd)
+    return einsum("bhts,bhsd->bhtd", weights_bhts, v_bhsd, dtype)
 
 
 def split_heads(x_btd: jax.Array, heads: int) -> jax.Array:

@@ -389,7 +389,7 @@ def _self_attention(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Ar
     qkv = p["qkv"] if "qkv" in p else _fuse_qkv(p)
     qkv_bt3hk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h)
     q_bthk, k_bthk, v_bthk = qkv_bt3hk[:, :, 0], qkv_bt3hk[:, :, 1], qkv_bt3hk[:, :, 2]
-    out_bthk = _attend(q_bthk, k_bthk, v_bthk, mask_bn)
+    out_bthk = _attend(q_bthk, k_bthk, v_bthk, mask_bn, nn.weight_dtype(qkv["weight"]))
     return nn.dense(p["out_proj"], out_bthk.reshape(b, t, d))
 
 
@@ -401,21 +401,22 @@ def _fuse_qkv(p: Params, xp=jnp) -> Params:
     }
 
 
-def _attend(q_bthk, k_bshk, v_bshk, mask_bn):
+def _attend(q_bthk, k_bshk, v_bshk, mask_bn, dtype=None):
     """``softmax(q k^T / sqrt(K), masked over keys) v``; takes and returns ``[B, T, H, K]``.
 
     The products run in ``[B, H, T, K]`` layout: XLA:CPU's batched matmul is several times faster with the
-    batch dimensions leading than with an einsum over the ``bthk`` layout.
+    batch dimensions leading than with an einsum over the ``bthk`` layout. ``dtype`` (bfloat16 for a bf16
+    backbone) is the operand precision of both products; logits and softmax are float32.
     """
     scale = q_bthk.shape[-1] ** -0.5
     q_bhtk = (q_bthk * scale).transpose(0, 2, 1, 3)
     k_bhks = k_bshk.transpose(0, 2, 3, 1)
     v_bhsk = v_bshk.transpose(0, 2, 1, 3)
-    logits_bhts = jnp.matmul(q_bhtk, k_bhks)
+    logits_bhts = nn.matmul(q_bhtk, k_bhks, dtype)
     if mask_bn is not None:
         logits_bhts = jnp.where(_key_mask(mask_bn), logits_bhts, jnp.finfo(logits_bhts.dtype).min)
     weights_bhts = jax.nn.softmax(logits_bhts, axis=-1)
-    return jnp.matmul(weights_bhts, v_bhsk).transpose(0, 2, 1, 3)
+    return nn.matmul(weights_bhts, v_bhsk, dtype).transpose(0, 2, 1, 3)
 
 
 def encoder_layer(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | None = None) -> jax.Array:
@@ -441,6 +442,26 @@ def prepare(params: Params) -> Params:
              for lp in layers]
     stacked = jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *fused) if fused else None
     return dict(params, encoder={"stacked": stacked})
+
+
+def with_precision(prepared: Params, precision: str) -> Params:
+    """A (prepared or checkpoint-shaped) tree to compute in ``precision``: for ``"bf16"`` every matmul weight
+    (patch embedding, q/k/v/out, MLPs, the MAP head's projections) becomes bfloat16, so those products run on
+    bfloat16 operands with float32 accumulation (:mod:`jaxadapter.nn`); LayerNorms, biases, positions and
+    the probe stay float32, and so do the residual stream, the attention logits and the softmax.
+    ``"fp32"``: unchanged. Works on numpy leaves (cast on the host) and on JAX arrays."""
+    dtype = nn.compute_dtype(precision)
+    if dtype == jnp.float32:
+        return prepared
+
+    def cast(path, a):
+        name = "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+        matrix = name.endswith("weight") and "norm" not in name and "position_embedding" not in name
+        if not matrix:
+            return a
+        return a.astype(dtype) if isinstance(a, np.ndarray) else jnp.asarray(a, dtype)
+
+    return jax.tree_util.tree_map_with_path(cast, prepared)
 
 
 def unprepare(prepared: Params) -> Params:
@@ -489,10 +510,11 @@ def map_head(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | N
     att = p["attention"]
     w_q, w_kv = att["in_proj_weight"][:, :d], att["in_proj_weight"][:, d:]
     b_q, b_kv = att["in_proj_bias"][:d], att["in_proj_bias"][d:]
-    q_1d = jnp.matmul(p["probe"][0], w_q) + b_q
-    kv_bn2hk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h)
+    dtype = nn.weight_dtype(w_q)
+    q_1d = nn.matmul(p["probe"][0], w_q, dtype) + b_q
+    kv_bn2hk = (nn.matmul(x_btd, w_kv, dtype) + b_kv).reshape(b, n, 2, h, d // h)
     q_b1hk = jnp.broadcast_to(q_1d.reshape(1, 1, h, d // h), (b, 1, h, d // h))
-    out_b1hk = _attend(q_b1hk, kv_bn2hk[:, :, 0], kv_bn2hk[:, :, 1], mask_bn)
+    out_b1hk = _attend(q_b1hk, kv_bn2hk[:, :, 0], kv_bn2hk[:, :, 1], mask_bn, dtype)
     y_bd = nn.dense(att["out_proj"], out_b1hk.reshape(b, d))
     return y_bd + _mlp(p["mlp"], cfg, nn.layer_norm(p["layernorm"], y_bd, cfg.layer_norm_eps))
 
@@ -510,7 +532,7 @@ def embed_fixres(params: Params, cfg: SiglipVisionConfig, pixels_bhwc: jax.Array
     p = cfg.patch_size
     emb = params["embeddings"]
     w_kd = emb["patch_embedding"]["weight"].reshape(p * p * cfg.num_channels, cfg.hidden_size)
-    x_bnd = jnp.matmul(_patchify(pixels_bhwc, p), w_kd) + emb["patch_embedding"]["bias"]
+    x_bnd = nn.matmul(_patchify(pixels_bhwc, p), w_kd, nn.weight_dtype(w_kd)) + emb["patch_embedding"]["bias"]
     return x_bnd + emb["position_embedding"]["weight"][None]
 
 
@@ -844,7 +866,7 @@ class SiglipBackbone:
     compiler_options: dict = {}
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int | None = None):
+                 batch_size: int | None = None, precision: str = "fp32"):
         where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
             raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
@@ -863,8 +885,11 @@ class SiglipBackbone:
         extra = sorted(set(got) - set(want))
         if extra:
             raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {got[extra[0]]}")
+        self.precision = precision
         host = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
-        self.prepared = jax.tree_util.tree_map(jnp.asarray, prepare(host))
+        if nn.compute_dtype(precision) != jnp.float32:  # the float32 weights are gone after the cast
+            self.__dict__["identity"] = self._digest(host)
+        self.prepared = jax.tree_util.tree_map(jnp.asarray, with_precision(prepare(host), precision))
         del host
         self.feature_dim = config.hidden_size
         self.num_params = int(sum(math.prod(s) for s in want.values()))
@@ -874,27 +899,33 @@ class SiglipBackbone:
             self.input_size = naflex_size(360, 640, config.patch_size, config.max_num_patches)
 
     @classmethod
-    def from_converted(cls, kind: str, config: dict, params: Params, source: dict | None = None, path: str | None = None):
+    def from_converted(cls, kind: str, config: dict, params: Params, source: dict | None = None, path: str | None = None,
+                       precision: str = "fp32"):
         """Build from what :func:`jaxadapter.convert.load_converted` returns."""
         where = f"{path}/config.json" if path else "config"
-        return cls(kind, config_from_dict(kind, config, where), params, source=source, path=path)
+        return cls(kind, config_from_dict(kind, config, where), params, source=source, path=path, precision=precision)
 
     @classmethod
-    def random(cls, cfg: AnyConfig | None = None, seed: int = 0):
+    def random(cls, cfg: AnyConfig | None = None, seed: int = 0, precision: str = "fp32"):
         """A randomly initialised backbone (``demo_config()`` by default), for demos and tests."""
         cfg = demo_config() if cfg is None else cfg
-        return cls(KIND_OF[type(cfg)], cfg, init(jax.random.PRNGKey(seed), cfg), source={"random_seed": seed})
+        return cls(KIND_OF[type(cfg)], cfg, init(jax.random.PRNGKey(seed), cfg), source={"random_seed": seed},
+                   precision=precision)
 
     @property
     def params(self) -> Params:
-        """The checkpoint-mirroring parameter tree (rebuilt from the prepared weights on each access)."""
+        """The checkpoint-mirroring parameter tree (rebuilt from the prepared weights on each access; its
+        matrices are bfloat16 for a ``precision="bf16"`` backbone)."""
         return unprepare(self.prepared)
+
+    def _digest(self, params: Params) -> str:
+        flat = {k: np.asarray(v) for k, v in flatten(params).items()}
+        return params_digest(flat, {"kind": self.kind, **config_to_dict(self.config)})
 
     @functools.cached_property
     def identity(self) -> str:
-        """Hash of config and parameters (for feature-cache manifests)."""
-        flat = {k: np.asarray(v) for k, v in flatten(self.params).items()}
-        return params_digest(flat, {"kind": self.kind, **config_to_dict(self.config)})
+        """Hash of config and float32 parameters (for feature-cache manifests; the same at every precision)."""
+        return self._digest(self.params)
 
     # -- encoding
 
@@ -979,6 +1010,7 @@ __all__ = [
     "encoder_layer",
     "encoder",
     "prepare",
+    "with_precision",
     "unprepare",
     "map_head",
     "position_resize_weights",

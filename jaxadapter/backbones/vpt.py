@@ -446,6 +446,20 @@ def initial_state(cfg: VPTConfig, batch: int) -> dict:
 # ------------------------------------------------------------------------------------------ forward
 
 
+def with_precision(params: dict, precision: str) -> dict:
+    """The parameter tree to compute in ``precision``: for ``"bf16"`` the dense and conv weights of the policy
+    network (``net/.../weight`` matrices and kernels) become bfloat16, so every product of the CNN and the
+    transformer runs on bfloat16 operands with float32 accumulation (:mod:`jaxadapter.nn`). Norms, biases,
+    the image statistics, the relative-position basis ``b_nd`` and the action and value heads stay float32.
+    ``"fp32"``: unchanged."""
+    dtype = nn.compute_dtype(precision)
+    if dtype == jnp.float32:
+        return params
+    flat = flatten(params)
+    low = {k for k, v in flat.items() if k.startswith("net/") and k.endswith("layer/weight") and np.ndim(v) >= 2}
+    return unflatten({k: (jnp.asarray(v, dtype) if k in low else v) for k, v in flat.items()})
+
+
 def _width_fold(c_in: int, c_out: int, width: int) -> int:
     # XLA:CPU's convolution is slow when the input has very few channels (the RGB input): folding pairs of
     # pixels into channels makes a 3->16 conv ~4x faster; from 64 output channels on it no longer pays.
@@ -590,6 +604,7 @@ def _attention_block(p: dict, cfg: VPTConfig, x_btd, allowed_btj, k_cache, v_cac
         scale=1.0 / cfg.head_dim,  # muP factor (use_muP_factor=True)
         mask_bhts=allowed_btj[:, None],
         bias_bhts=bias_bhtj,
+        dtype=nn.weight_dtype(o["q_layer"]["weight"]),  # bf16 q k^T and a v when the weights are bf16
     )
     out_btd = x_btd + nn.dense(o["proj_layer"], nn.merge_heads(a_bhtd))
     new_k = jax.lax.dynamic_slice_in_dim(k_bjd, n_valid, m, axis=1)
@@ -891,20 +906,24 @@ class VPTBackbone:
 
     kind = "vpt"
 
-    def __init__(self, config: VPTConfig, params: dict, source: dict | None = None, path: str | None = None, chunk: int = DEFAULT_CHUNK):
+    def __init__(self, config: VPTConfig, params: dict, source: dict | None = None, path: str | None = None,
+                 chunk: int = DEFAULT_CHUNK, precision: str = "fp32"):
         self.config = config
-        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
+        self.precision = precision
+        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
         self.source = dict(source or {})
         self.path = path
         self.chunk = int(chunk)
         self.feature_dim = config.hidsize
         self.input_size = (config.img_shape[0], config.img_shape[1])
-        flat = {k: np.asarray(v) for k, v in flatten(self.params).items()}
-        self.identity = params_digest(flat, config.to_json())
-        self.num_params = nn.count_params(self.params)
+        flat = {k: np.asarray(v) for k, v in flatten(params).items()}
+        self.identity = params_digest(flat, config.to_json())  # of the float32 weights, whatever the precision
+        self.num_params = nn.count_params(params)
+        self.params = with_precision(params, precision)  # bf16: the weights are cast once, here
 
     @classmethod
-    def from_converted(cls, config: dict, params: dict, source: dict | None = None, path: str = "<memory>") -> VPTBackbone:
+    def from_converted(cls, config: dict, params: dict, source: dict | None = None, path: str = "<memory>",
+                       precision: str = "fp32") -> VPTBackbone:
         """Build from a converted folder's ``config.json`` ``config`` entry and its parameter tree."""
         cfg = VPTConfig.from_json(config, f"{path}/config.json")
         want = param_shapes(cfg)
@@ -918,13 +937,13 @@ class VPTBackbone:
         extra = sorted(set(have) - set(want))
         if extra:
             raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {have[extra[0]]} (not in this VPT configuration)")
-        return cls(cfg, params, source=source, path=path)
+        return cls(cfg, params, source=source, path=path, precision=precision)
 
     @classmethod
-    def random(cls, cfg: VPTConfig | None = None, seed: int = 0) -> VPTBackbone:
+    def random(cls, cfg: VPTConfig | None = None, seed: int = 0, precision: str = "fp32") -> VPTBackbone:
         """Random weights (for demos): ``demo_config()`` unless told otherwise."""
         cfg = cfg or demo_config()
-        return cls(cfg, _init_jit(jax.random.key(seed), cfg), source={"random": seed})
+        return cls(cfg, _init_jit(jax.random.key(seed), cfg), source={"random": seed}, precision=precision)
 
     def _prepare(self, frames) -> np.ndarray:
         frames = np.asarray(frames)
@@ -966,6 +985,7 @@ __all__ = [
     "initial_state",
     "forward",
     "forward_chunk",
+    "with_precision",
     "encode_images",
     "attention_masks",
     "recurrent_block",

@@ -179,9 +179,11 @@ def load_actions(contractor, ep, options) -> dict:
     return {"rows": {k: v[keep] for k, v in rows.items()}, "null_dropped": int((~keep).sum())}
 
 
-def _load_backbone(backbone):
+def _load_backbone(backbone, precision: str | None):
     if isinstance(backbone, (str, os.PathLike)):
-        return load_backbone(backbone)
+        return load_backbone(backbone, precision=precision or "fp32")
+    if precision is not None and getattr(backbone, "precision", "fp32") != precision:
+        raise ExtractError(f"the backbone was loaded at precision {getattr(backbone, 'precision', 'fp32')}, not {precision}")
     return backbone
 
 
@@ -290,12 +292,14 @@ def extract(
     log=print,
     chunk: int | None = None,
     prefetch: int = PREFETCH,
+    precision: str | None = None,
 ) -> dict:
     """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
 
     ``backbone``: a converted folder or a loaded backbone. ``cache_dir`` None -> :func:`default_cache_dir`.
     ``chunk``: frames per decode/encode step (default: the backbone's own ``chunk``, else 64); the stored
-    bytes do not depend on it beyond float rounding.
+    bytes do not depend on it beyond float rounding. ``precision``: ``"fp32"`` / ``"bf16"`` for a folder
+    (default fp32); for a loaded backbone None takes its own (given, it must match). The manifest records it.
     Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
     ``failed``, ``failures`` (messages), ``frames`` (encoded now), ``null_dropped``, ``seconds``.
     Raises :class:`ExtractError` (no episodes), :class:`~jaxadapter.features.CacheError` (a cache made
@@ -303,7 +307,7 @@ def extract(
     """
     t0 = time.perf_counter()
     options = options if options is not None else contractor.ReaderOptions()
-    bb = _load_backbone(backbone)
+    bb = _load_backbone(backbone, precision)
     chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
     data_dir = Path(data_dir)
     if not data_dir.is_dir():

@@ -58,7 +58,8 @@ MANIFEST = "manifest.json"
 FEATURE_DTYPES = ("float16", "float32")
 ZS_ARRAYS = ("zs_button_logp", "zs_camera_logp", "zs_marginals")
 # Header fields a cache must agree on with whoever writes to or reads from it (paths are informational).
-_COMPARED = ("format", "identity", "kind", "feature_dim", "input_size", "preprocessing", "dtype", "reader_options")
+_COMPARED = ("format", "identity", "kind", "feature_dim", "input_size", "precision", "preprocessing", "dtype",
+             "reader_options")
 
 
 def make_header(backbone, options, dtype: str, preprocessing: dict) -> dict:
@@ -71,6 +72,7 @@ def make_header(backbone, options, dtype: str, preprocessing: dict) -> dict:
         "kind": str(backbone.kind),
         "feature_dim": int(backbone.feature_dim),
         "input_size": [int(s) for s in backbone.input_size],
+        "precision": str(getattr(backbone, "precision", "fp32")),  # the backbone's compute precision
         "backbone_path": str(getattr(backbone, "path", "") or ""),
         "data_dir": "",
         "preprocessing": preprocessing,
@@ -109,6 +111,8 @@ def header_differences(cache_dir, found: dict, wanted: dict) -> list[str]:
         diffs.append(f"{where} holds {found.get('feature_dim')}-d features, not {wanted['feature_dim']}-d")
     if "input_size" in wanted and list(found.get("input_size") or []) != list(wanted["input_size"]):
         diffs.append(f"{where} resized frames to {_size(found.get('input_size'))}, not {_size(wanted['input_size'])}")
+    if "precision" in wanted and found.get("precision", "fp32") != wanted["precision"]:  # older caches: fp32
+        diffs.append(f"{where} was computed by the backbone in {found.get('precision', 'fp32')}, not {wanted['precision']}")
     if "preprocessing" in wanted and found.get("preprocessing") != wanted["preprocessing"]:
         diffs.append(
             f"{where} was made with preprocessing {_dict_diff(found.get('preprocessing'), wanted['preprocessing'])}"

@@ -42,6 +42,10 @@ every gradient into the trunk for the first step) and their biases at zero, or a
 log prior (:func:`set_output_prior`), so that a fresh adapter predicts nearly the prior.
 
 Parameters are plain dicts; dense weights are ``[in, out]`` as in :mod:`jaxadapter.nn`.
+
+**Precision** is the config's ``precision``: ``"fp32"`` (the reference) or ``"bf16"``, mixed precision:
+every product runs on bfloat16 operands with float32 accumulation while the parameters (the master
+copy the optimiser updates), LayerNorms, softmax, residual stream and the logits stay float32.
 """
 
 from __future__ import annotations
@@ -78,6 +82,7 @@ class TransformerAdapterConfig:
     n_button_classes: int = N_BUTTON_CLASSES
     n_camera_classes: int = N_CAMERA_CLASSES
     action_dim: int = BINARY_DIM
+    precision: str = "fp32"
 
     kind = "transformer"
 
@@ -101,6 +106,7 @@ class FilmAdapterConfig:
     n_button_classes: int = N_BUTTON_CLASSES
     n_camera_classes: int = N_CAMERA_CLASSES
     action_dim: int = BINARY_DIM
+    precision: str = "fp32"
 
     kind = "film"
 
@@ -119,6 +125,8 @@ def _check_common(cfg) -> None:
             raise AdapterError(f"{name}: {field.name} must be >= 1, got {v}")
     if cfg.window < 2:
         raise AdapterError(f"{name}: window must be >= 2 (T frames and T-1 previous actions), got {cfg.window}")
+    if cfg.precision not in nn.PRECISIONS:
+        raise AdapterError(f"{name}: precision must be one of {', '.join(nn.PRECISIONS)}, got {cfg.precision!r}")
 
 
 def make_config(kind: str, feature_dim: int, window: int, **widths) -> AdapterConfig:
@@ -299,14 +307,16 @@ def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
 # --------------------------------------------------------------------------------------------- apply
 
 
-def _dense(p: dict, x) -> jax.Array:
+def _dense(p: dict, x, dtype=None) -> jax.Array:
     """``x @ weight + bias`` as one 2-D matmul: ``[..., in] -> [..., out]``.
 
     XLA:CPU emits the weight gradient of a 3-D ``[B, T, in] @ [in, out]`` as a slower batched
     contraction; folding the leading axes first makes forward and backward plain GEMMs (~1.4x faster).
+    ``dtype`` bfloat16 (mixed precision): operands cast to it, float32 accumulation and result; the float32
+    master weight gets a float32 gradient through the cast.
     """
     lead = x.shape[:-1]
-    y = x.reshape(-1, x.shape[-1]) @ p["weight"] + p["bias"]
+    y = nn.matmul(x.reshape(-1, x.shape[-1]), p["weight"], dtype) + p["bias"]
     return y.reshape(*lead, y.shape[-1])
 
 
@@ -315,18 +325,24 @@ def _gelu(x) -> jax.Array:
     return jax.nn.gelu(x, approximate=False)
 
 
-def _mha(p: dict, x_btd, kv_bsd, heads: int, mask_ts, slopes_h, dist_ts) -> jax.Array:
-    q = nn.split_heads(_dense(p["q"], x_btd), heads)
-    k = nn.split_heads(_dense(p["k"], kv_bsd), heads)
-    v = nn.split_heads(_dense(p["v"], kv_bsd), heads)
+def _mha(p: dict, x_btd, kv_bsd, heads: int, mask_ts, slopes_h, dist_ts, dtype=None) -> jax.Array:
+    q = nn.split_heads(_dense(p["q"], x_btd, dtype), heads)
+    k = nn.split_heads(_dense(p["k"], kv_bsd, dtype), heads)
+    v = nn.split_heads(_dense(p["v"], kv_bsd, dtype), heads)
     scale = 1.0 / math.sqrt(q.shape[-1])
     bias_hts = -slopes_h[:, None, None] * dist_ts
-    out_bhtd = nn.attention(q, k, v, scale, mask_bhts=mask_ts[None, None], bias_bhts=bias_hts[None])
-    return _dense(p["o"], nn.merge_heads(out_bhtd))
+    out_bhtd = nn.attention(q, k, v, scale, mask_bhts=mask_ts[None, None], bias_bhts=bias_hts[None], dtype=dtype)
+    return _dense(p["o"], nn.merge_heads(out_bhtd), dtype)
 
 
-def _mlp(p: dict, x):
-    return _dense(p["fc2"], _gelu(_dense(p["fc1"], x)))
+def _mlp(p: dict, x, dtype=None):
+    return _dense(p["fc2"], _gelu(_dense(p["fc1"], x, dtype)), dtype)
+
+
+def _dtype(cfg):
+    """The products' operand dtype for ``cfg.precision``: None (plain float32) or bfloat16."""
+    dtype = nn.compute_dtype(cfg.precision)
+    return None if dtype == jnp.float32 else dtype
 
 
 def _check_inputs(cfg, feats_btd, prev_bsa):
@@ -350,14 +366,14 @@ def _visual_tokens(p: dict, cfg, feats_btd):
     xhat_btd = nn.layer_norm(None, feats_btd.astype(jnp.float32), cfg.ln_eps)
     w_dk = p["norm"]["weight"][:, None] * p["proj"]["weight"]
     bias_k = p["norm"]["bias"] @ p["proj"]["weight"] + p["proj"]["bias"]
-    return _dense({"weight": w_dk, "bias": bias_k}, xhat_btd)
+    return _dense({"weight": w_dk, "bias": bias_k}, xhat_btd, _dtype(cfg))
 
 
 def _transformer_forward(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa, query_only: bool):
     _check_inputs(cfg, feats_btd, prev_bsa)
-    b, t = feats_btd.shape[0], cfg.window
+    b, t, dtype = feats_btd.shape[0], cfg.window, _dtype(cfg)
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd) + params["pos_visual"]
-    act_bsd = _dense(params["action_embed"], prev_bsa.astype(jnp.float32))
+    act_bsd = _dense(params["action_embed"], prev_bsa.astype(jnp.float32), dtype)
     query_b1d = jnp.broadcast_to(params["query"], (b, 1, cfg.width))
     a_btd = jnp.concatenate([act_bsd, query_b1d], axis=1) + params["pos_action"]
     # One mask and one distance serve both attentions: token t may see tokens and frames s <= t.
@@ -371,13 +387,13 @@ def _transformer_forward(params: dict, cfg: TransformerAdapterConfig, feats_btd,
             # Only the query's output is read: in the last block the other tokens serve as keys and
             # values of the self-attention and need no update (the same numbers, ~1/3 less work).
             a_btd, mask, dist = a_btd[:, -1:], causal_tt[-1:], dist_tt[-1:]
-        a_btd = a_btd + _mha(blk["self_attn"], h[:, -a_btd.shape[1]:], h, cfg.heads, mask, blk["self_recency"], dist)
+        a_btd = a_btd + _mha(blk["self_attn"], h[:, -a_btd.shape[1]:], h, cfg.heads, mask, blk["self_recency"], dist, dtype)
         h = nn.layer_norm(blk["cross_norm"], a_btd, cfg.ln_eps)
         kv = nn.layer_norm(blk["cross_kv_norm"], v_btd, cfg.ln_eps)
         gate = jnp.tanh(cfg.gate_scale * blk["gate"][0])
-        a_btd = a_btd + gate * _mha(blk["cross_attn"], h, kv, cfg.heads, mask, blk["cross_recency"], dist)
+        a_btd = a_btd + gate * _mha(blk["cross_attn"], h, kv, cfg.heads, mask, blk["cross_recency"], dist, dtype)
         h = nn.layer_norm(blk["mlp_norm"], a_btd, cfg.ln_eps)
-        a_btd = a_btd + _mlp(blk["mlp"], h)
+        a_btd = a_btd + _mlp(blk["mlp"], h, dtype)
     return nn.layer_norm(params["final_norm"], a_btd, cfg.ln_eps)
 
 
@@ -386,28 +402,29 @@ def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, p
     return _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=False)
 
 
-def _heads(p: dict, h_bd):
-    return _dense(p["buttons"], h_bd), _dense(p["camera"], h_bd)
+def _heads(p: dict, h_bd, dtype=None):
+    """Float32 logits (the 8641- and 121-way log-softmax of the loss run on them in float32)."""
+    return _dense(p["buttons"], h_bd, dtype), _dense(p["camera"], h_bd, dtype)
 
 
 def transformer_apply(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa):
     """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
     h_b1d = _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=True)
-    return _heads(params["head"], h_b1d[:, -1])
+    return _heads(params["head"], h_b1d[:, -1], _dtype(cfg))
 
 
 def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
     """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
     _check_inputs(cfg, feats_btd, prev_bsa)
-    b = feats_btd.shape[0]
+    b, dtype = feats_btd.shape[0], _dtype(cfg)
     v_btd = _visual_tokens(params["visual"], cfg, feats_btd)
-    ctx_bc = _gelu(_dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1)))
-    gamma_bd, beta_bd = jnp.split(_dense(params["film"], ctx_bc), 2, axis=-1)
+    ctx_bc = _gelu(_dense(params["history"], prev_bsa.astype(jnp.float32).reshape(b, -1), dtype))
+    gamma_bd, beta_bd = jnp.split(_dense(params["film"], ctx_bc, dtype), 2, axis=-1)
     v_btd = v_btd * (1.0 + gamma_bd[:, None, :]) + beta_bd[:, None, :]
     h = v_btd.reshape(b, -1)
     for layer in params["mlp"]:
-        h = _gelu(_dense(layer, h))
-    return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps))
+        h = _gelu(_dense(layer, h, dtype))
+    return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps), dtype)
 
 
 def apply(params: dict, cfg: AdapterConfig, feats_btd, prev_bsa):

@@ -30,6 +30,7 @@ class GridSpec:
     dtype: str = "float16"
     resume: bool = False
     options: object = None  # contractor.ReaderOptions; None: VPT's defaults
+    precision: str = "fp32"  # the backbones' compute precision for extraction ("fp32" or "bf16")
 
 
 def backbone_label(cache) -> str:
@@ -46,7 +47,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     spec.run_dir.mkdir(parents=True, exist_ok=True)
     names_seen: dict[str, int] = {}
     for bb_path in spec.backbones:
-        backbone = load_backbone(bb_path)
+        backbone = load_backbone(bb_path, precision=spec.precision)
         cache_dir = spec.cache_dir or features.default_cache_dir(
             spec.data_dir, backbone, options=spec.options, dtype=spec.dtype
         )

@@ -91,6 +91,7 @@ class TrainConfig:
     eval_batch: int = 256
     log_every: int = 25
     prefetch: int = 4
+    precision: str = "fp32"  # the adapter's products: "fp32" or "bf16" (mixed precision, see adapters.py)
 
     def __post_init__(self):
         if self.adapter not in ("transformer", "film"):
@@ -125,10 +126,11 @@ def adapter_config(cfg: TrainConfig, feature_dim: int) -> adapters.AdapterConfig
     if cfg.adapter == "transformer":
         return adapters.make_config(
             "transformer", feature_dim, cfg.window, width=cfg.width, depth=cfg.depth, heads=cfg.heads,
-            mlp_ratio=cfg.mlp_ratio,
+            mlp_ratio=cfg.mlp_ratio, precision=cfg.precision,
         )
     return adapters.make_config(
-        "film", feature_dim, cfg.window, width=cfg.width, hidden=cfg.hidden, depth=cfg.film_depth, context=cfg.context
+        "film", feature_dim, cfg.window, width=cfg.width, hidden=cfg.hidden, depth=cfg.film_depth, context=cfg.context,
+        precision=cfg.precision,
     )
 
 

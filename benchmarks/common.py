@@ -1,0 +1,81 @@
+"""Shared pieces of the benchmarks: the measured dot peaks per precision, load averages, interleaved timing.
+
+Every benchmark times its contenders interleaved (one round of each, then the next round) on the same
+inputs, so a shared or throttled CPU slows all alike, and reports the best round of each. Rates are put
+against the *measured* peak of a large matmul at the same precision, on the same machine, sampled between
+the rounds: fp32 x fp32 for the fp32 contenders, bf16 x bf16 accumulating in fp32 for the bf16 ones.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+
+def load() -> str:
+    return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+class DotPeak:
+    """Best rate seen of an ``n x n`` matmul, per library and precision (GFLOP/s)."""
+
+    def __init__(self, n: int = 2048, torch_too: bool = True):
+        import jax
+        import jax.numpy as jnp
+
+        self.n = n
+        a = np.random.default_rng(0).standard_normal((n, n), np.float32)
+        mm = jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
+        a32, a16 = jnp.asarray(a), jnp.asarray(a, jnp.bfloat16)
+        self.cases = {
+            ("jax", "fp32"): lambda: mm(a32, a32).block_until_ready(),
+            ("jax", "bf16"): lambda: mm(a16, a16).block_until_ready(),
+        }
+        if torch_too:
+            import torch
+
+            t32, t16 = torch.from_numpy(a), torch.from_numpy(a).to(torch.bfloat16)
+            self.cases[("torch", "fp32")] = lambda: t32 @ t32
+            self.cases[("torch", "bf16")] = lambda: t16 @ t16
+        for f in self.cases.values():
+            f()
+        self.best = {k: 0.0 for k in self.cases}
+
+    def sample(self, repeats: int = 2) -> None:
+        flops = 2 * self.n**3
+        for key, f in self.cases.items():
+            for _ in range(repeats):
+                t = time.perf_counter()
+                f()
+                self.best[key] = max(self.best[key], flops / (time.perf_counter() - t) / 1e9)
+
+    def peak(self, precision: str) -> float:
+        """The best rate of any library at ``precision`` (the hardware's measured dot peak here)."""
+        return max(v for (_, p), v in self.best.items() if p == precision)
+
+    def describe(self) -> str:
+        return ", ".join(f"{lib} {p} {v:.0f}" for (lib, p), v in self.best.items())
+
+
+def interleave(contenders: dict, rounds: int, peak: DotPeak | None = None) -> dict[str, list[float]]:
+    """``{name: fn}`` each called once per round, in turn; returns ``{name: [seconds per round]}``."""
+    times = {name: [] for name in contenders}
+    for _ in range(rounds):
+        for name, fn in contenders.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+        if peak is not None:
+            peak.sample(1)
+    return times
+
+
+def report(rows: list[tuple[str, str, float]], flops_per_item: float, peak: DotPeak, unit: str = "frames") -> None:
+    """Print ``(name, precision, items/s)`` rows with GFLOP/s and the fraction of that precision's dot peak."""
+    print(f"  dot peak, {peak.n}^2 matmul (GFLOP/s, best seen between rounds): {peak.describe()}")
+    print(f"  {'':24s} {unit + '/s':>10s} {'GFLOP/s':>8s} {'of peak':>8s}")
+    for name, precision, rate in rows:
+        gflops = rate * flops_per_item / 1e9
+        print(f"  {name:24s} {rate:10.2f} {gflops:8.0f} {100 * gflops / max(peak.peak(precision), 1e-9):7.0f}%")
