@@ -1,16 +1,18 @@
 #!/usr/bin/env python
 """SigLIP2-B/16-224 (FixRes) frame encoding speed: jaxadapter's JAX tower vs transformers' SiglipVisionModel.
 
-Both run the same random weights (the HF model is saved, converted with ``convert_checkpoint`` and loaded
-with ``load_backbone``) on the same uint8 224x224 frames, fp32; PyTorch uses ``torch.set_num_threads(cores)``
-and ``torch.inference_mode``, HF's default (sdpa) attention, and the same uint8 -> [-1, 1] normalisation.
+Four contenders on the same random weights (the HF model is saved, converted with ``convert_checkpoint``
+and loaded with ``load_backbone``) and the same uint8 224x224 frames: jax fp32, jax bf16
+(``load_backbone(..., precision="bf16")``), transformers fp32 and transformers under
+``torch.autocast("cpu", torch.bfloat16)``. PyTorch uses ``torch.set_num_threads(cores)`` and
+``torch.inference_mode``, HF's default (sdpa) attention, and the same uint8 -> [-1, 1] normalisation.
 Resizing is excluded on both sides (frames are generated at 224x224).
 
-The two are timed chunk by chunk, alternating (a chunk of frames through JAX, then the same frames through
-PyTorch), so a shared or throttled CPU slows both alike; after one warm-up chunk each (JAX compiles there). Prints frames/s
-of each, the ratio, the model's matmul FLOPs per frame and a measured fp32 matmul rate for scale.
+The contenders are timed chunk by chunk, in turn (a chunk of frames through each, then the next chunk),
+so a shared or throttled CPU slows all alike; after one warm-up chunk each (JAX compiles there). Prints
+frames/s, GFLOP/s and the fraction of the measured dot peak at each one's precision, and the ratios.
 
-    python benchmarks/bench_siglip.py [--frames 96] [--batch 8] [--torch-batch 16] [--layers 12] [--xnn] [--demo]
+    python benchmarks/bench_siglip.py [--frames 48] [--batch 8] [--torch-batch 16] [--layers 12] [--xnn] [--demo]
 
 Each side runs at its own best batch size on 2 cores (JAX 8, PyTorch 16; both bounded-memory).
 
@@ -30,6 +32,9 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import DotPeak, load, report  # noqa: E402
 
 XNN = {"xla_cpu_experimental_xnn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
@@ -41,26 +46,6 @@ def flops_per_frame(cfg) -> float:
     layer = 2 * n * (4 * d * d + 2 * d * f) + 2 * 2 * n * n * d  # q/k/v/out, MLP; q k^T and weights @ v
     head = 2 * (n * 2 * d * d + 2 * d * d + 2 * d * f + 2 * n * d)
     return 2 * n * k * d + cfg.num_hidden_layers * layer + head
-
-
-def matmul_gflops(size: int = 2048, reps: int = 5) -> tuple[float, float]:
-    """fp32 ``size^3`` matmul rate of jitted JAX and of torch (GFLOP/s, best of ``reps``)."""
-    import jax
-    import torch
-
-    a = np.random.default_rng(0).standard_normal((size, size), np.float32)
-    aj, at = jax.numpy.asarray(a), torch.from_numpy(a)
-    f = jax.jit(lambda x, y: x @ y)
-    f(aj, aj).block_until_ready()
-    best_j = best_t = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        f(aj, aj).block_until_ready()
-        best_j = min(best_j, time.perf_counter() - t)
-        t = time.perf_counter()
-        at @ at
-        best_t = min(best_t, time.perf_counter() - t)
-    return 2 * size**3 / best_j / 1e9, 2 * size**3 / best_t / 1e9
 
 
 def bench_demo(frames_n: int) -> int:
@@ -78,7 +63,7 @@ def bench_demo(frames_n: int) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=96, help="frames per timed run (default 96)")
+    ap.add_argument("--frames", type=int, default=48, help="frames per timed run (default 48)")
     ap.add_argument("--batch", type=int, default=8, help="frames per JAX forward call (default 8)")
     ap.add_argument("--torch-batch", type=int, default=16, help="frames per PyTorch forward call (default 16)")
     ap.add_argument("--layers", type=int, default=12, help="encoder depth (12 = real B/16)")
@@ -100,58 +85,75 @@ def main(argv=None) -> int:
 
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
+    print(f"load average before: {load()}")
     hf = SiglipVisionModel(HFConfig(num_hidden_layers=args.layers)).eval()
     with tempfile.TemporaryDirectory() as tmp:
         hf.save_pretrained(os.path.join(tmp, "hf"))
         kind, config, params, _ = siglip.convert_checkpoint(os.path.join(tmp, "hf"))
         save_converted(os.path.join(tmp, "jax"), kind, config, params)
         del params
-        bb = load_backbone(os.path.join(tmp, "jax"))
-    bb.batch_size = args.batch
-    if args.xnn:
-        bb.compiler_options = XNN
-    cfg = bb.config
+        bbs = {p: load_backbone(os.path.join(tmp, "jax"), precision=p) for p in ("fp32", "bf16")}
+    for bb in bbs.values():
+        bb.batch_size = args.batch
+        if args.xnn:
+            bb.compiler_options = XNN
+    cfg = bbs["fp32"].config
     frames = np.random.default_rng(0).integers(0, 256, (args.frames, 224, 224, 3), dtype=np.uint8)
 
-    def torch_encode(x_u8):
+    def torch_encode(x_u8, autocast):
         outs = []
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             for s in range(0, len(x_u8), args.torch_batch):
                 x = torch.from_numpy(x_u8[s : s + args.torch_batch]).permute(0, 3, 1, 2).float()
-                outs.append(hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.numpy())
+                outs.append(hf(pixel_values=(x / 255.0 - 0.5) / 0.5).pooler_output.float().numpy())
         return np.concatenate(outs)
 
+    contenders = {
+        "jax fp32": ("fp32", bbs["fp32"].encode),
+        "jax bf16": ("bf16", bbs["bf16"].encode),
+        "transformers fp32": ("fp32", lambda x: torch_encode(x, False)),
+        "transformers autocast": ("bf16", lambda x: torch_encode(x, True)),
+    }
     chunk_n = max(args.batch, args.torch_batch)
-    t = time.perf_counter()
-    bb.encode(frames[:chunk_n])
-    compile_s = time.perf_counter() - t
-    torch_encode(frames[:chunk_n])
+    compile_s = {}
+    for name, (_, fn) in contenders.items():
+        t = time.perf_counter()
+        fn(frames[:chunk_n])
+        compile_s[name] = time.perf_counter() - t
+    peak = DotPeak()
 
-    t_jax = t_torch = 0.0
-    feats_jax, feats_torch = [], []
+    seconds = {name: 0.0 for name in contenders}
+    feats = {name: [] for name in contenders}
     for s in range(0, args.frames, chunk_n):
         chunk = frames[s : s + chunk_n]
-        t = time.perf_counter()
-        feats_jax.append(bb.encode(chunk))
-        t_jax += time.perf_counter() - t
-        t = time.perf_counter()
-        feats_torch.append(torch_encode(chunk))
-        t_torch += time.perf_counter() - t
-    jax_fps, torch_fps = args.frames / t_jax, args.frames / t_torch
-    feats_jax, feats_torch = np.concatenate(feats_jax), np.concatenate(feats_torch)
-    err = float(np.abs(feats_jax - feats_torch).max() / np.abs(feats_torch).max())
+        for name, (_, fn) in contenders.items():
+            t = time.perf_counter()
+            feats[name].append(fn(chunk))
+            seconds[name] += time.perf_counter() - t
+        peak.sample(1)
+    fps = {name: args.frames / v for name, v in seconds.items()}
+    feats = {name: np.concatenate(v) for name, v in feats.items()}
+    ref = feats["transformers fp32"]
+    err = float(np.abs(feats["jax fp32"] - ref).max() / np.abs(ref).max())
+
+    def cosine_min(a, b):
+        return float(np.min(np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))))
 
     flops = flops_per_frame(cfg)
-    mm_jax, mm_torch = matmul_gflops()
     opts = " (XNNPACK dots)" if args.xnn else ""
-    print(f"SigLIP2-B/16-224 FixRes, {cfg.num_hidden_layers} layers, {bb.num_params / 1e6:.1f}M params, "
-          f"{args.frames} frames, batches jax {args.batch} / torch {args.torch_batch}, {os.cpu_count()} cores, {args.threads} torch threads; "
-          f"jax {jax.__version__}{opts}, torch {torch.__version__}")
-    print(f"  jax   : {jax_fps:7.2f} frames/s   (first batch incl. compile {compile_s:.1f} s)")
-    print(f"  torch : {torch_fps:7.2f} frames/s")
-    print(f"  ratio jax/torch: {jax_fps / torch_fps:.2f}    pooled rel. error jax vs torch: {err:.1e}")
-    print(f"  {flops / 1e9:.1f} GFLOP/frame -> jax {jax_fps * flops / 1e9:.0f} GFLOP/s, torch "
-          f"{torch_fps * flops / 1e9:.0f} GFLOP/s; 2048^3 fp32 matmul alone: jax {mm_jax:.0f}, torch {mm_torch:.0f} GFLOP/s")
+    print(f"SigLIP2-B/16-224 FixRes, {cfg.num_hidden_layers} layers, {bbs['fp32'].num_params / 1e6:.1f}M params, "
+          f"{args.frames} frames, batches jax {args.batch} / torch {args.torch_batch}, {os.cpu_count()} cores, "
+          f"{args.threads} torch threads; jax {jax.__version__}{opts}, torch {torch.__version__} "
+          f"({torch.backends.cpu.get_cpu_capability()}); {flops / 1e9:.1f} GFLOP/frame")
+    print(f"  first batch incl. compile: jax fp32 {compile_s['jax fp32']:.1f} s, jax bf16 {compile_s['jax bf16']:.1f} s")
+    report([(name, p, fps[name]) for name, (p, _) in contenders.items()], flops, peak)
+    print(f"  pooled rel. error jax fp32 vs transformers fp32: {err:.1e}; cosine min jax bf16 vs jax fp32 "
+          f"{cosine_min(feats['jax bf16'], feats['jax fp32']):.5f}, transformers autocast vs fp32 "
+          f"{cosine_min(feats['transformers autocast'], ref):.5f}")
+    print(f"  ratios: jax fp32 / transformers fp32 {fps['jax fp32'] / fps['transformers fp32']:.2f}x;  jax bf16 / "
+          f"transformers autocast {fps['jax bf16'] / fps['transformers autocast']:.2f}x;  jax bf16 / transformers fp32 "
+          f"{fps['jax bf16'] / fps['transformers fp32']:.2f}x")
+    print(f"load average after: {load()}")
     return 0
 
 

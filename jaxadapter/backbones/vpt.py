@@ -31,6 +31,14 @@ channels (a block-Toeplitz weight), which XLA runs several times faster. All are
 arithmetic. The chunk function is compiled with the convolutions left to XLA's multi-threaded Eigen kernel
 rather than YNNPACK's single-threaded one (see ``_cpu_compiler_options``).
 
+Precision (:func:`with_precision`, ``VPTBackbone(..., precision="bf16")``): the CNN's and the transformer's
+weight matrices and kernels in bfloat16, every product on bfloat16 operands accumulating in float32; the
+GroupNorm / LayerNorm statistics, the attention logits and softmax, the relative bias, the residual stream,
+the key/value cache and the action and value heads stay float32. The convolutions stay
+``lax.conv_general_dilated`` in both precisions: rewritten as dots (9 shifted dots, a 3-tap width im2col,
+a full im2col, ``conv_general_dilated_patches``; ``benchmarks/bench_conv.py``) none was faster on the
+project's CPU, which has no bfloat16 units (see the README's "Speed").
+
 Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with ``.`` -> ``/``
 (``net/img_process/cnn/stacks/0/firstconv/layer/weight``); layouts follow :mod:`jaxadapter.nn` (dense
 ``[in, out]``, conv HWIO). The value normaliser's buffers sit under ``value_head/normalizer/`` with the rest
