@@ -4,8 +4,9 @@ The peer is OpenAI's own ``MinecraftPolicy`` from the Video-Pre-Training reposit
 at run time from ``--vpt-repo`` or the ``VPT_REPO`` environment variable (a checkout, or a bare git mirror
 whose ``HEAD:lib`` is extracted to a temporary folder; nothing is copied into this repository). Without
 one the peer is ``tests/reference/vpt_torch.py`` (our PyTorch rewrite, slower than OpenAI's), and the
-script says so. ``lib/policy.py`` imports ``gym3`` only for action-space types that the network does not
-use; when gym3 is not installed, empty stand-ins for those names are registered so the module imports.
+script says so. ``lib/policy.py`` imports gym3 and the action-space modules (attrs, minerl) at module level
+for ``MinecraftAgentPolicy`` only; where they are not installed, empty stand-ins for those names are
+registered so that the network class, ``MinecraftPolicy``, imports (it uses none of them).
 
 Two comparisons, each with its contenders interleaved round by round on the same frames:
 
@@ -80,28 +81,34 @@ def openai_lib(repo: str | None, tmp: str) -> str | None:
     return tmp
 
 
-def _gym3_standins() -> None:
-    """``lib/policy.py`` imports gym3's type classes at module level; the network never uses them."""
-    try:
-        import gym3.types  # noqa: F401
-        return
-    except ImportError:
-        pass
-    gym3 = types.ModuleType("gym3")
-    gym3_types = types.ModuleType("gym3.types")
-    for name in ("DictType", "Discrete", "Real", "TensorType", "ValType"):
-        setattr(gym3_types, name, type(name, (), {}))
-    gym3.types = gym3_types
-    sys.modules.setdefault("gym3", gym3)
-    sys.modules.setdefault("gym3.types", gym3_types)
+def _agent_only_standins() -> None:
+    """``lib/policy.py`` imports, at module level, what only ``MinecraftAgentPolicy`` (the action space and
+    heads) uses: ``gym3.types``, ``lib.action_head`` and ``lib.action_mapping`` (-> ``lib.actions`` -> attrs,
+    minerl). The network (``MinecraftPolicy``) needs none of them; empty stand-ins are registered for those
+    names that are not importable, so the module imports without gym3 / attrs / minerl."""
+    names = {"gym3.types": ("DictType", "Discrete", "Real", "TensorType", "ValType"),
+             "lib.action_head": ("make_action_head",), "lib.action_mapping": ("CameraHierarchicalMapping",)}
+    for module, attrs in names.items():
+        try:
+            __import__(module)
+            continue
+        except ImportError:
+            pass
+        stub = types.ModuleType(module)
+        for name in attrs:
+            setattr(stub, name, type(name, (), {}))
+        sys.modules[module] = stub
+        parent = module.split(".")[0]
+        if parent == "gym3" and parent not in sys.modules:
+            sys.modules[parent] = types.ModuleType(parent)
 
 
 class OpenAINet:
     """OpenAI's ``MinecraftPolicy`` with the weights of a written ``.weights`` file (``net.`` keys, strict)."""
 
     def __init__(self, lib_root: str, kwargs: dict, weights_path):
-        _gym3_standins()
         sys.path.insert(0, lib_root)
+        _agent_only_standins()
         from lib.policy import MinecraftPolicy
 
         self.net = MinecraftPolicy(**kwargs).eval()
