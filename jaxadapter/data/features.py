@@ -8,8 +8,8 @@ the on-disk layout, the manifest, the checks that refuse a stale or mismatched c
 Layout of a cache folder::
 
     CACHE/
-      manifest.json              header (backbone identity, kind, feature_dim, input size, preprocessing,
-                                 dtype, reader options; backbone path and data folder for information),
+      manifest.json              header (backbone identity, kind, feature_dim, input size, compute
+                                 precision (fp32 / bf16), preprocessing, dtype, reader options; backbone path and data folder for information),
                                  episodes_found (every episode name in the data folder at the last run),
                                  totals, one entry per finished episode ("episodes") and "failed"
       .lock                      empty; flock'd while the manifest is created or rebuilt
