@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 
 import jaxadapter.distributed as distributed
-from jaxadapter.backbones import siglip, vpt
+from jaxadapter.backbones import DEFAULT_PRECISION, PRECISIONS, siglip, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.cli import run
 from jaxadapter.data import contractor, synthetic
@@ -61,6 +61,9 @@ def parse_args(argv):
                    help="where XLA keeps compiled train steps between runs (default cache/xla; '' to turn off)")
     p.add_argument("--rollouts", type=int, metavar="N", help="after training, play every run's agent N episodes in the "
                    f"synthetic world (python -m jaxadapter.rollout; demo default {DEMO_ROLLOUTS}, else off)")
+    p.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                   help=f"compute precision of extraction and of the adapter step (default {DEFAULT_PRECISION}; "
+                        "bf16: bfloat16 products with float32 accumulation, norms and softmax)")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -86,7 +89,8 @@ def train_config_factory(args):
             recorded = TrainConfig(ADAPTER_CONFIGS[kind](feature_dim=feature_dim))
         return dataclasses.replace(
             recorded,
-            adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim, **given(window=args.window)),
+            adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim,
+                                        **given(window=args.window, precision=args.precision)),
             data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
@@ -160,7 +164,7 @@ def _train(args) -> int:
     if not episodes:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
-                               args.overwrite, options)
+                               args.overwrite, options, precision=args.precision)
     summary = experiment.run_grid(spec, train_config_factory(args))
     print()
     print(experiment.format_table(summary))

@@ -181,9 +181,11 @@ def load_actions(contractor, ep, options) -> dict:
     return {"rows": {k: v[keep] for k, v in rows.items()}, "null_dropped": int((~keep).sum())}
 
 
-def _load_backbone(backbone):
+def _load_backbone(backbone, precision: str | None):
     if isinstance(backbone, (str, os.PathLike)):
-        return load_backbone(backbone)
+        return load_backbone(backbone, precision=precision or "fp32")
+    if precision is not None and getattr(backbone, "precision", "fp32") != precision:
+        raise ExtractError(f"the backbone was loaded at precision {getattr(backbone, 'precision', 'fp32')}, not {precision}")
     return backbone
 
 
@@ -581,6 +583,7 @@ def extract(
     chunk: int | None = None,
     prefetch: int = PREFETCH,
     devices=None,
+    precision: str | None = None,
 ) -> dict:
     """Encode every episode of ``data_dir`` (of this shard, not yet cached) into ``cache_dir``.
 
@@ -589,7 +592,8 @@ def extract(
     bytes do not depend on it beyond float rounding. ``devices``: where episodes are encoded side by side
     (default: this process's local devices); with several processes (:mod:`jaxadapter.distributed`) each
     takes its share of the episodes, by the ``shard`` rule, and waits for the others before returning.
-    Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
+    ``precision``: ``"fp32"`` / ``"bf16"`` for a folder (default fp32); for a loaded backbone None takes its
+    own (given, it must match). The manifest records it. Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
     ``failed``, ``failures`` (messages), ``no_pair`` (files without their .mp4/.jsonl pair, in the whole
     folder), ``frames`` (encoded now), ``null_dropped``, ``seconds``, ``ok`` (nothing failed, nothing
     without its pair). Raises :class:`ExtractError` (no episodes),
@@ -598,7 +602,7 @@ def extract(
     """
     t0 = time.perf_counter()
     options = options if options is not None else contractor.ReaderOptions()
-    bb = _load_backbone(backbone)
+    bb = _load_backbone(backbone, precision)
     chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
     devices = list(jax.local_devices() if devices is None else devices)
     procs = distributed.processes()

@@ -36,6 +36,7 @@ class GridSpec:
     resume: bool = False  # continue the runs of an existing run_dir from their checkpoints
     overwrite: bool = False  # remove an existing run_dir first
     options: object = None  # contractor.ReaderOptions; None: VPT's defaults
+    precision: str = "fp32"  # the backbones' compute precision for extraction ("fp32" or "bf16")
 
 
 def is_run_folder(path: Path) -> bool:
@@ -78,7 +79,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     before anything is written, so a wrong path leaves no run folder behind; an existing run folder is
     refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`).
     """
-    loaded = [(Path(p), load_backbone(p)) for p in spec.backbones]
+    loaded = [(Path(p), load_backbone(p, precision=spec.precision)) for p in spec.backbones]
     for _, backbone in loaded:  # a configuration that cannot be made fails before an old run is replaced
         for adapter in spec.adapters:
             train_cfg_for(adapter, int(backbone.feature_dim), None)
