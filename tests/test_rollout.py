@@ -18,12 +18,16 @@ from jaxadapter.data.env import SyntheticEnv
 from jaxadapter.data.extract import extract
 from jaxadapter.data.features import open_cache
 from jaxadapter.errors import EnvError
+from jaxadapter.training import adapters
 from jaxadapter.training import loop as training
 
 ROOT = Path(__file__).resolve().parents[1]
 # demo-like: the demo's SigLIP2-shaped random backbone, synthetic episodes of seed 0, a small transformer adapter
 EPISODES, FRAMES = 8, 400
-CFG = training.TrainConfig(epochs=4, width=64, depth=1, heads=2, batch=64, window=8)
+CFG = training.TrainConfig(
+    adapters.TransformerAdapterConfig(feature_dim=siglip.demo_config().hidden_size, window=8, width=64, depth=1, heads=2),
+    data=training.DataConfig(batch=64), epochs=4,
+)
 
 
 def quiet(*_):
