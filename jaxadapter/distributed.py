@@ -118,9 +118,9 @@ def _join(kwargs: dict, init_timeout_s: int, heartbeat_timeout_s: int, where: st
     # ignore this setting. Asking the backend first would start it, and it must not start before this.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if not jax.live_arrays():
-        # Importing the package already starts the backend (backbones/vpt.py asks jax.default_backend() at
-        # import to pick compiler options); with no array made yet the client can be dropped, and must be,
-        # for jax.distributed.initialize to start it again as part of the group.
+        # Something may have started the backend already (asked jax.default_backend(), say); with no array
+        # made yet the client can be dropped, and must be, for jax.distributed.initialize to start it again
+        # as part of the group.
         jax.extend.backend.clear_backends()
     try:
         jax.distributed.initialize(initialization_timeout=init_timeout_s,

@@ -48,6 +48,7 @@ Parameters are a plain pytree whose ``/``-joined paths are the PyTorch keys with
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import re
 import warnings
@@ -658,7 +659,11 @@ def _cpu_compiler_options() -> dict | None:
     return {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_REDUCE"}
 
 
-_forward_chunk_jit = jax.jit(forward_chunk, static_argnums=(1,), compiler_options=_cpu_compiler_options())
+@functools.cache
+def _forward_chunk_jit():
+    """The jitted chunk function, made on first use: asking for the backend at import would start it before
+    ``jax.distributed.initialize`` could (:mod:`jaxadapter.distributed`)."""
+    return jax.jit(forward_chunk, static_argnums=(1,), compiler_options=_cpu_compiler_options())
 
 
 def _bucket(t: int, cap: int) -> int:
@@ -691,7 +696,7 @@ def forward(params: dict, cfg: VPTConfig, frames_bthwc_uint8, first_bt, state, m
         if size > n:  # pad at the end with copies of the last frame (causal: earlier outputs unaffected)
             f = xp.concatenate([f, xp.broadcast_to(f[:, -1:], (b, size - n, *f.shape[2:]))], axis=1)
             fl = xp.concatenate([fl, xp.zeros((b, size - n), bool)], axis=1)
-        latent, state = _forward_chunk_jit(params, cfg, jnp.asarray(f), jnp.asarray(fl), state, jnp.int32(n))
+        latent, state = _forward_chunk_jit()(params, cfg, jnp.asarray(f), jnp.asarray(fl), state, jnp.int32(n))
         outs.append(latent[:, :n])
     if not outs:
         return jnp.zeros((b, 0, cfg.hidsize), jnp.float32), state
