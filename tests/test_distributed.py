@@ -75,19 +75,20 @@ TRAIN_SCRIPT = textwrap.dedent(
     import json, sys
     import jax
     from jaxadapter import distributed
-    from jaxadapter.training import loop
+    from jaxadapter.training import adapters, loop
     from tests.test_training import make_standin
 
     if len(sys.argv) > 2:  # --coordinator HOST:PORT N I: one of several processes
         distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
     out, devices = sys.argv[1], jax.device_count()
     cache = make_standin(n_episodes=6, length=60, dim=16, seed=3)
-    cfg = loop.TrainConfig(window=8, batch=16, epochs=1, width=32, depth=1, heads=2, hidden=32, log_every=1,
-                           eval_batch=36, seed=5)
+    acfg = adapters.TransformerAdapterConfig(feature_dim=16, window=8, width=32, depth=1, heads=2)
+    cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=36), epochs=1, seed=5, log_every=1)
     result = {"devices": devices}
     try:
         if devices == 4:
-            loop.train(cache, out + "-bad", loop.TrainConfig(window=8, batch=10, epochs=1), log=lambda *a: None)
+            loop.train(cache, out + "-bad", loop.TrainConfig(acfg, data=loop.DataConfig(batch=10), epochs=1),
+                       log=lambda *a: None)
     except distributed.DistributedError as e:
         result["bad_batch"] = str(e)
     record = loop.train(cache, out, cfg, log=lambda *a: None)

@@ -156,7 +156,7 @@ def episode_dirname(name: str) -> str:
 def default_cache_dir(data_dir, backbone, *, options=None, dtype: str = "float16", root="cache") -> Path:
     """Where a cache goes when no ``--out`` is given.
 
-    ``<root>/<data-name>-<backbone-name>-<identity[:8]>[-f32][-keepnull][-floatcam][-joined]`` under the
+    ``<root>/<data-name>-<backbone-name>-<identity[:8]>[-f32][-bf16][-keepnull][-floatcam][-joined]`` under the
     current directory: ``data-name`` is the data folder's name, ``backbone-name`` the converted folder's
     name (the kind when the backbone was built in memory); non-default dtype and reader options add a
     suffix, so two caches that could not share a folder never get the same default one.
@@ -169,6 +169,8 @@ def default_cache_dir(data_dir, backbone, *, options=None, dtype: str = "float16
         identity = load_backbone(backbone).identity
     opts = options_dict(options)
     suffix = "-f32" if dtype == "float32" else ""
+    if getattr(backbone, "precision", "fp32") != "fp32":
+        suffix += f"-{backbone.precision}"  # a bf16 backbone's features are not the fp32 ones
     if opts.get("drop_null") is False:
         suffix += "-keepnull"
     if opts.get("truncate_camera") is False:
