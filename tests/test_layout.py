@@ -72,3 +72,15 @@ def test_leaves_import_nothing_of_ours():
     edges, _ = _edges()
     for leaf in ("jaxadapter.errors", "jaxadapter.utils"):
         assert edges[leaf] == set(), f"{leaf} imports {edges[leaf]}"
+
+
+def test_no_long_functions_outside_the_model_ports():
+    """A reader can follow every function; the backbones port their references' layer-by-layer structure."""
+    long = []
+    for f in PKG.rglob("*.py"):
+        if f.parent.name == "backbones":
+            continue
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 90:
+                long.append(f"{f.relative_to(PKG.parent)}:{node.lineno} {node.name}")
+    assert long == [], f"functions over 90 lines: {long}"

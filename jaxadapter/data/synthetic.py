@@ -38,9 +38,9 @@ import json
 import math
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -763,7 +763,6 @@ class Player:
         keys: set = set()
         buttons: set = set()
         dx = dy = 0.0
-        wheel = 0
         self.jx = 0.85 * self.jx + r.normal(0, self.jitter)
         self.jy = 0.85 * self.jy + r.normal(0, self.jitter * 0.6)
 
@@ -789,36 +788,7 @@ class Player:
             if self.timer <= 0:
                 self.mode = "explore"
         elif mode == "target":
-            tx, ty = self.target
-            if w.grid[ty, tx] == AIR:  # broken
-                self.mode = "linger"
-                self.timer = int(r.integers(2, 12))
-                self.linger_attack = r.random() < 0.3
-            else:
-                vis = bool(((rays.cell_x == tx) & (rays.cell_y == ty)).any())
-                self.lost = 0 if vis else self.lost + 1
-                bearing = math.degrees(math.atan2(ty + 0.5 - w.y, tx + 0.5 - w.x))
-                err = (bearing - w.yaw + 180) % 360 - 180
-                dist = math.hypot(tx + 0.5 - w.x, ty + 0.5 - w.y)
-                rate = float(_clamp(err * self.turn_gain, -self.max_rate, self.max_rate))
-                dx = (rate / CAMERA_SCALER if abs(err) > 1.5 else 0.0) + self.jx * 0.5
-                want = math.degrees(math.atan2(rays.eye - 1.0, max(dist - 0.5, 0.5)))
-                dy = self._pitch_dy(w.pitch, want, 0.35) + self.jy * 0.5
-                if abs(err) < 30 and dist > 2.0:
-                    keys.add(KEY_W)
-                    if dist > 6 and self.sprint_left > 0:
-                        keys.add(KEY_CTRL)
-                if rays.crosshair is not None and rays.crosshair != self.target and abs(err) < 12 and dist < 3.5:
-                    self.target = rays.crosshair  # something is in the way (leaves around a log): dig it
-                on_it = rays.crosshair == self.target
-                if on_it and (dist < 3.0 or r.random() < 0.1):
-                    buttons.add(0)
-                busy = 0 in buttons or (KEY_W in keys and moved > 0.01) or abs(err) > 3
-                self.still = 0 if busy else self.still + 1
-                self.timer -= 1
-                if self.lost > 15 or self.timer <= 0 or self.still > 25:
-                    self.cooldown = int(r.integers(20, 80))
-                    self._start_turn(rays)
+            keys, buttons, dx, dy = self._toward_target(w, rays, moved)
         elif mode == "linger":
             if self.linger_attack:
                 buttons.add(0)
@@ -827,46 +797,22 @@ class Player:
             if self.timer <= 0:
                 self.mode = "explore"
                 self.cooldown = int(r.integers(30, 150))
-        else:  # explore
-            fwd = r.random() > 0.03
-            if fwd:
-                keys.add(KEY_W)
-                if self.sprint_left > 0:
-                    keys.add(KEY_CTRL)
-            if self.sprint_left <= 0 and ahead > 6 and r.random() < 0.05 * self.sprint_prob:
-                self.sprint_left = int(r.integers(20, 80))
-            if r.random() < 0.025:
-                self.turn_rate = float(r.uniform(-6, 6))
-                self.look_left = int(r.integers(4, 14))
-            if self.look_left > 0:
-                self.look_left -= 1
-                dx = self.turn_rate / CAMERA_SCALER
-            dx += self.jx
-            dy = self._pitch_dy(w.pitch, self.pitch_pref) + self.jy
-            if KEY_W in keys and moved < 0.01:
-                self.still += 1
-            else:
-                self.still = 0
-            tgt = self._visible_target(w, rays) if self.cooldown <= 0 else None
-            self.cooldown -= 1
-            if tgt is not None and r.random() < 0.15:
-                self.mode, self.target, self.timer, self.lost, self.still = "target", tgt, 400, 0, 0
-            elif ahead < 1.4 or self.still > 8:
-                if rays.crosshair is not None and r.random() < 0.2:  # dig through the wall
-                    self.mode, self.target, self.timer, self.lost, self.still = "target", rays.crosshair, 200, 0, 0
-                else:
-                    self._start_turn(rays)
-            elif r.random() < self.idle_rate:
-                self.mode, self.timer = "idle", int(r.integers(10, 60))
-            elif r.random() < 0.003:
-                self.overlay[KEY_E] = int(r.integers(1, 4))
-                self.gui_plan = []
+        else:
+            keys, dx, dy = self._explore(w, rays, ahead, moved)
         self.sprint_left -= 1
         if self.mode in ("explore", "target", "turn"):
             self._rand_key_overlays(self.mode == "explore")
+        wheel = self._apply_overlays(keys, buttons)
+        if KEY_E in keys:  # humans stop moving to open the inventory
+            keys -= {KEY_W, KEY_CTRL, KEY_A, KEY_D, KEY_S}
+        return self._intent(keys, buttons, dx, dy, wheel)
+
+    def _apply_overlays(self, keys: set, buttons: set) -> int:
+        """Add the keys and buttons held over several frames (``overlay``) and count them down; the wheel turn."""
+        wheel = 0
         for k in list(self.overlay):
             if k == "wheel":
-                wheel = 1 if r.random() < 0.5 else -1
+                wheel = 1 if self.rng.random() < 0.5 else -1
             elif isinstance(k, int):
                 buttons.add(k)
             else:
@@ -874,9 +820,85 @@ class Player:
             self.overlay[k] -= 1
             if self.overlay[k] <= 0:
                 del self.overlay[k]
-        if KEY_E in keys:  # humans stop moving to open the inventory
-            keys -= {KEY_W, KEY_CTRL, KEY_A, KEY_D, KEY_S}
-        return self._intent(keys, buttons, dx, dy, wheel)
+        return wheel
+
+    def _toward_target(self, w: World, rays: Rays, moved: float) -> tuple[set, set, float, float]:
+        """Turn to the target block, walk up to it and attack it; give up when it is lost or nothing moves."""
+        r = self.rng
+        keys: set = set()
+        buttons: set = set()
+        dx = dy = 0.0
+        tx, ty = self.target
+        if w.grid[ty, tx] == AIR:  # broken
+            self.mode = "linger"
+            self.timer = int(r.integers(2, 12))
+            self.linger_attack = r.random() < 0.3
+        else:
+            vis = bool(((rays.cell_x == tx) & (rays.cell_y == ty)).any())
+            self.lost = 0 if vis else self.lost + 1
+            bearing = math.degrees(math.atan2(ty + 0.5 - w.y, tx + 0.5 - w.x))
+            err = (bearing - w.yaw + 180) % 360 - 180
+            dist = math.hypot(tx + 0.5 - w.x, ty + 0.5 - w.y)
+            rate = float(_clamp(err * self.turn_gain, -self.max_rate, self.max_rate))
+            dx = (rate / CAMERA_SCALER if abs(err) > 1.5 else 0.0) + self.jx * 0.5
+            want = math.degrees(math.atan2(rays.eye - 1.0, max(dist - 0.5, 0.5)))
+            dy = self._pitch_dy(w.pitch, want, 0.35) + self.jy * 0.5
+            if abs(err) < 30 and dist > 2.0:
+                keys.add(KEY_W)
+                if dist > 6 and self.sprint_left > 0:
+                    keys.add(KEY_CTRL)
+            if rays.crosshair is not None and rays.crosshair != self.target and abs(err) < 12 and dist < 3.5:
+                self.target = rays.crosshair  # something is in the way (leaves around a log): dig it
+            on_it = rays.crosshair == self.target
+            if on_it and (dist < 3.0 or r.random() < 0.1):
+                buttons.add(0)
+            busy = 0 in buttons or (KEY_W in keys and moved > 0.01) or abs(err) > 3
+            self.still = 0 if busy else self.still + 1
+            self.timer -= 1
+            if self.lost > 15 or self.timer <= 0 or self.still > 25:
+                self.cooldown = int(r.integers(20, 80))
+                self._start_turn(rays)
+        return keys, buttons, dx, dy
+
+    def _explore(self, w: World, rays: Rays, ahead: float, moved: float) -> tuple[set, float, float]:
+        """Walk (and sometimes sprint), look around; pick a visible target, turn from walls, idle, open the GUI."""
+        r = self.rng
+        keys: set = set()
+        dx = 0.0
+        fwd = r.random() > 0.03
+        if fwd:
+            keys.add(KEY_W)
+            if self.sprint_left > 0:
+                keys.add(KEY_CTRL)
+        if self.sprint_left <= 0 and ahead > 6 and r.random() < 0.05 * self.sprint_prob:
+            self.sprint_left = int(r.integers(20, 80))
+        if r.random() < 0.025:
+            self.turn_rate = float(r.uniform(-6, 6))
+            self.look_left = int(r.integers(4, 14))
+        if self.look_left > 0:
+            self.look_left -= 1
+            dx = self.turn_rate / CAMERA_SCALER
+        dx += self.jx
+        dy = self._pitch_dy(w.pitch, self.pitch_pref) + self.jy
+        if KEY_W in keys and moved < 0.01:
+            self.still += 1
+        else:
+            self.still = 0
+        tgt = self._visible_target(w, rays) if self.cooldown <= 0 else None
+        self.cooldown -= 1
+        if tgt is not None and r.random() < 0.15:
+            self.mode, self.target, self.timer, self.lost, self.still = "target", tgt, 400, 0, 0
+        elif ahead < 1.4 or self.still > 8:
+            if rays.crosshair is not None and r.random() < 0.2:  # dig through the wall
+                self.mode, self.target, self.timer, self.lost, self.still = "target", rays.crosshair, 200, 0, 0
+            else:
+                self._start_turn(rays)
+        elif r.random() < self.idle_rate:
+            self.mode, self.timer = "idle", int(r.integers(10, 60))
+        elif r.random() < 0.003:
+            self.overlay[KEY_E] = int(r.integers(1, 4))
+            self.gui_plan = []
+        return keys, dx, dy
 
     def _intent(self, keys, buttons, dx, dy, wheel) -> Intent:
         return Intent(frozenset(keys), frozenset(buttons), int(round(dx)), int(round(dy)), int(wheel))
@@ -996,7 +1018,7 @@ class Simulation:
         self.rng = _rng(seed, index, 0)
         self.world = World(self.rng)
         self.player = Player(self.rng, stuck_attack=(index % 4 == 3))
-        self.t0_ms = int(_start_time(seed, index).replace(tzinfo=_dt.timezone.utc).timestamp() * 1000)
+        self.t0_ms = int(_start_time(seed, index).replace(tzinfo=_dt.UTC).timestamp() * 1000)
         self.frame_index = 0
         self.prev = Intent()  # the intent applied last (the world's "new key" reference)
         self.rays: Rays | None = None
