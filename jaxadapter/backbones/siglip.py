@@ -357,8 +357,10 @@ def _self_attention(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Ar
     b, t, d = x_btd.shape
     h = cfg.num_attention_heads
     qkv = p["qkv"] if "qkv" in p else _fuse_qkv(p)
-    qkv_3bhtk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h).transpose(2, 0, 3, 1, 4)
-    out_bhtk = nn.attention(qkv_3bhtk[0], qkv_3bhtk[1], qkv_3bhtk[2], (d // h) ** -0.5, _key_mask(mask_bn))
+    qkv_bt3hk = nn.dense(qkv, x_btd).reshape(b, t, 3, h, d // h)
+    # each of q, k, v goes to [B, H, T, K] on its own: XLA then moves k once, straight to the [B, H, K, T] of q k^T
+    q_bhtk, k_bhtk, v_bhtk = (qkv_bt3hk[:, :, i].transpose(0, 2, 1, 3) for i in range(3))
+    out_bhtk = nn.attention(q_bhtk, k_bhtk, v_bhtk, (d // h) ** -0.5, _key_mask(mask_bn))
     return nn.dense(p["out_proj"], nn.merge_heads(out_bhtk))
 
 
@@ -442,9 +444,10 @@ def map_head(p: Params, cfg: AnyConfig, x_btd: jax.Array, mask_bn: jax.Array | N
     w_q, w_kv = att["in_proj_weight"][:, :d], att["in_proj_weight"][:, d:]
     b_q, b_kv = att["in_proj_bias"][:d], att["in_proj_bias"][d:]
     q_1d = jnp.matmul(p["probe"][0], w_q) + b_q
-    kv_2bhnk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h).transpose(2, 0, 3, 1, 4)
+    kv_bn2hk = (jnp.matmul(x_btd, w_kv) + b_kv).reshape(b, n, 2, h, d // h)
+    k_bhnk, v_bhnk = (kv_bn2hk[:, :, i].transpose(0, 2, 1, 3) for i in range(2))
     q_bh1k = jnp.broadcast_to(q_1d.reshape(1, h, 1, d // h), (b, h, 1, d // h))
-    out_bh1k = nn.attention(q_bh1k, kv_2bhnk[0], kv_2bhnk[1], (d // h) ** -0.5, _key_mask(mask_bn))
+    out_bh1k = nn.attention(q_bh1k, k_bhnk, v_bhnk, (d // h) ** -0.5, _key_mask(mask_bn))
     y_bd = nn.dense(att["out_proj"], out_bh1k.reshape(b, d))
     return y_bd + _mlp(p["mlp"], cfg, nn.layer_norm(p["layernorm"], y_bd, cfg.layer_norm_eps))
 
