@@ -28,22 +28,15 @@ os.environ["XLA_FLAGS"] = " ".join(
     + ["--xla_force_host_platform_device_count=4"]
 )
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402  (after XLA_FLAGS)
 import numpy as np  # noqa: E402
+from common import random_batch  # noqa: E402
 
 import jaxadapter.distributed as distributed  # noqa: E402
 from jaxadapter.training import adapters  # noqa: E402
 from jaxadapter.training import loop as training  # noqa: E402
-
-
-def _batch(rng, b, t, d):
-    return {
-        "feats": rng.normal(size=(b, t, d)).astype(np.float32),
-        "prev": (rng.random((b, t - 1, 42)) < 0.2).astype(np.float32),
-        "button": rng.integers(0, 8641, b).astype(np.int32),
-        "camera": rng.integers(0, 121, b).astype(np.int32),
-    }
 
 
 def setup(k: int, cfg, acfg, batches):
@@ -54,7 +47,7 @@ def setup(k: int, cfg, acfg, batches):
     params = adapters.init(jax.random.PRNGKey(0), acfg)
     state = {"p": distributed.replicate(params, mesh)}
     state["o"] = distributed.replicate(tx.init(params), mesh)
-    placed = [distributed.put_batch(b, mesh, cfg.batch) for b in batches]
+    placed = [distributed.putrandom_batch(b, mesh, cfg.batch) for b in batches]
     state["p"], state["o"], loss = step(state["p"], state["o"], placed[0])  # compile
     jax.block_until_ready(loss)
 
@@ -80,7 +73,7 @@ def main(argv=None) -> int:
     cfg = training.TrainConfig(adapter=args.adapter, batch=args.batch)
     acfg = training.adapter_config(cfg, args.feature_dim)
     rng = np.random.default_rng(0)
-    batches = [_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
+    batches = [random_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
     counts = [k for k in (1, 2, 4) if k <= jax.device_count()]
     runs = {k: setup(k, cfg, acfg, batches) for k in counts}
     times = {k: [] for k in counts}

@@ -40,16 +40,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import DotPeak  # noqa: E402
-
-
-def _batch(rng, b, t, d):
-    return {
-        "feats": rng.normal(size=(b, t, d)).astype(np.float32),
-        "prev": (rng.random((b, t - 1, 42)) < 0.2).astype(np.float32),
-        "button": rng.integers(0, 8641, b).astype(np.int32),
-        "camera": rng.integers(0, 121, b).astype(np.int32),
-    }
+from common import DotPeak, random_batch  # noqa: E402
 
 
 def _best(times):
@@ -210,7 +201,7 @@ def main(argv=None) -> int:
     for kind in args.adapters:
         cfg = training.TrainConfig(adapters.make_config(kind, args.feature_dim, 16))
         acfg = cfg.adapter
-        batches = [_batch(rng, cfg.data.batch, cfg.window, args.feature_dim) for _ in range(4)]
+        batches = [random_batch(rng, cfg.data.batch, cfg.window, args.feature_dim) for _ in range(4)]
         n_params = adapters.param_count(acfg)
         print(f"\n{kind} adapter: {n_params:,} parameters, batch {cfg.data.batch}, T={cfg.window}, D={args.feature_dim}")
         r = {"params": n_params}

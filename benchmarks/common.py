@@ -79,3 +79,13 @@ def report(rows: list[tuple[str, str, float]], flops_per_item: float, peak: DotP
     for name, precision, rate in rows:
         gflops = rate * flops_per_item / 1e9
         print(f"  {name:24s} {rate:10.2f} {gflops:8.0f} {100 * gflops / max(peak.peak(precision), 1e-9):7.0f}%")
+
+
+def random_batch(rng, b, t, d):
+    """A batch of ``b`` random windows of ``t`` steps of ``d``-d features, as the train step takes it."""
+    return {
+        "feats": rng.normal(size=(b, t, d)).astype(np.float32),
+        "prev": (rng.random((b, t - 1, 42)) < 0.2).astype(np.float32),
+        "button": rng.integers(0, 8641, b).astype(np.int32),
+        "camera": rng.integers(0, 121, b).astype(np.int32),
+    }
