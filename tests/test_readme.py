@@ -6,7 +6,6 @@ features so that the test takes seconds, not the demo's minutes)."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import re
 import shlex
@@ -21,16 +20,10 @@ from jaxadapter.backbones import load_backbone, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.data import contractor, synthetic
 from jaxadapter.training import loop as training
+from tests.test_train_cli import _train_module
 from tests.test_training import CFG, make_standin
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _train_module():
-    spec = importlib.util.spec_from_file_location("train_cli_readme", ROOT / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def readme_api() -> tuple[str, list[list[str]]]:
