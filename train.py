@@ -124,12 +124,17 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    return run(lambda: _train(args), resume_hint="run the same command with --resume to continue")
+    return run(lambda: _train_everywhere(args), resume_hint="run the same command with --resume to continue")
+
+
+def _train_everywhere(args) -> int:
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)  # before any device is touched
+    with distributed.stop_if_lost():  # several processes: a lost one ends this one with a line, not a hang
+        return _train(args)
 
 
 def _train(args) -> int:
     start = time.perf_counter()
-    distributed.initialize(args.coordinator, args.num_processes, args.process_id)  # before any device is touched
     if str(args.compile_cache) not in ("", "."):
         # A warm rerun (data and feature caches present) otherwise spends most of its first epochs compiling
         # the same train and eval steps again, one pair per backbone x adapter.

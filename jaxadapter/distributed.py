@@ -12,9 +12,10 @@ knows has started the processes (SLURM with more than one task, Open MPI with mo
 process then holds only its part of every batch (:func:`local_rows`): the rows its devices keep, and
 :func:`put_batch` assembles the global array from those parts without moving data between hosts.
 
-A process that dies is noticed by the coordination service's heartbeat: the others stop with an error
-within ``heartbeat_timeout`` seconds instead of hanging in a collective; a process that never arrives
-makes :func:`initialize` fail after ``initialization_timeout`` seconds.
+A process that dies ends the others with one ``error:`` line instead of a hang or XLA's abort: at once
+when they next meet it in a collective (:func:`stop_if_lost` around a command's work), else within
+``heartbeat_timeout_s`` by a watch over the coordination service's key-value store (:func:`_start_watch`).
+A process that never arrives makes :func:`initialize` fail after ``init_timeout_s`` seconds.
 
 Imports nothing of the package but :mod:`jaxadapter.errors`.
 """
@@ -22,8 +23,13 @@ Imports nothing of the package but :mod:`jaxadapter.errors`.
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import dataclasses
 import os
+import sys
+import threading
+import time
 
 import jax
 import jax.extend.backend
@@ -35,6 +41,7 @@ from .errors import DistributedError
 AXIS = "data"
 INIT_TIMEOUT_S = 120  # a process that never joins: the others give up after this
 HEARTBEAT_TIMEOUT_S = 30  # a process that stops answering: the others stop after about this
+EXIT_LOST = 2  # as every command's error exit (jaxadapter.cli)
 
 
 # ------------------------------------------------------------------------------------ process group
@@ -123,11 +130,106 @@ def _join(kwargs: dict, init_timeout_s: int, heartbeat_timeout_s: int, where: st
         # as part of the group.
         jax.extend.backend.clear_backends()
     try:
+        # JAX's own heartbeat is set longer than the watch below, which therefore sees a lost process first:
+        # XLA's reaction to one is an abort with a C++ stack trace (exit 134) that Python cannot intercept.
         jax.distributed.initialize(initialization_timeout=init_timeout_s,
-                                   heartbeat_timeout_seconds=heartbeat_timeout_s, **kwargs)
+                                   heartbeat_timeout_seconds=2 * heartbeat_timeout_s + 10, **kwargs)
     except (RuntimeError, ValueError) as e:  # jaxlib's XlaRuntimeError is a RuntimeError
         raise DistributedError(f"cannot join the process group at {where} within {init_timeout_s} s: "
                                f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    _start_watch(heartbeat_timeout_s)
+
+
+# ------------------------------------------------------------------------------------- lost processes
+
+_ALIVE = "jaxadapter/alive/"  # key-value directory of the coordination service: one counter per process
+_DONE = "done"
+RESUME_HINT = "start every process again with the same command (train.py: add --resume) to continue"
+
+
+def _start_watch(timeout_s: float, interval_s: float = 1.0) -> None:
+    """Watch the other processes of the group from a daemon thread; stop this one when one is lost.
+
+    Every ``interval_s`` each process bumps its counter under ``jaxadapter/alive/`` in the coordination
+    service's key-value store (the service process 0 runs) and reads the others'. A counter that has not
+    moved for ``timeout_s`` (that process died, or hangs) or a store that does not answer (process 0
+    died) ends this process with one line (:func:`stop_lost`). A process that ends normally marks itself
+    done at exit, so the ones still finishing do not take it for lost.
+    """
+    from jax._src import distributed as jax_distributed  # the runtime client jax.distributed made
+
+    client = getattr(jax_distributed.global_state, "client", None)
+    if client is None:
+        return
+    me, count = jax.process_index(), jax.process_count()
+    atexit.register(_mark_done, client, me)  # runs before JAX's own shutdown (registered earlier)
+    threading.Thread(target=_watch, args=(client, me, count, timeout_s, interval_s), name="jaxadapter-peers",
+                     daemon=True).start()
+
+
+def _mark_done(client, me: int) -> None:
+    try:
+        client.key_value_set(f"{_ALIVE}{me}", _DONE, allow_overwrite=True)
+    except Exception:  # the coordinator is gone already: nobody is left to tell
+        pass
+
+
+def _watch(client, me: int, count: int, timeout_s: float, interval_s: float) -> None:
+    seen: dict[int, tuple[str | None, float]] = {}  # process -> (its counter, when it last moved)
+    beat = 0
+    while True:
+        beat += 1
+        try:
+            client.key_value_set(f"{_ALIVE}{me}", str(beat), allow_overwrite=True)
+            values = {k.rsplit("/", 1)[-1]: v for k, v in client.key_value_dir_get(_ALIVE)}
+        except Exception as e:  # the service is process 0's: it is gone, or its host unreachable
+            stop_lost(f"lost process 0, the coordinator ({_first_line(e)})")
+        now = time.monotonic()
+        for p in range(count):
+            value = values.get(str(p))
+            if p == me or value == _DONE:
+                continue
+            if p not in seen or seen[p][0] != value:
+                seen[p] = (value, now)
+            elif now - seen[p][1] > timeout_s:
+                stop_lost(f"lost process {p}: no sign of life for {timeout_s:g} s (it died, hangs, or its host is "
+                          "unreachable)")
+        time.sleep(interval_s)
+
+
+def stop_lost(what: str) -> None:
+    """End this process at once with one ``error:`` line saying what the group lost (exit 2).
+
+    Called from the watching thread while the main thread may wait in a collective that never completes,
+    or from :func:`stop_if_lost` with a collective's error; ``os._exit`` skips JAX's exit-time shutdown,
+    which would wait for the lost process. Nothing finished is lost: the run folder holds the checkpoint
+    of the last finished epoch (written atomically), a cache every finished episode.
+    """
+    sys.stderr.write(f"error: process {jax.process_index()} of {jax.process_count()} stops: the process group "
+                     f"{what}; {RESUME_HINT}\n")
+    sys.stderr.flush()
+    sys.stdout.flush()
+    os._exit(EXIT_LOST)
+
+
+
+@contextlib.contextmanager
+def stop_if_lost():
+    """Around a command's work: with several processes, a failed computation (a collective whose peer died:
+    ``Gloo all-reduce failed ... Connection closed by peer``) ends this process with :func:`stop_lost`'s
+    line instead of a traceback and a hung exit."""
+    try:
+        yield
+    except jax.errors.JaxRuntimeError as e:
+        if jax.process_count() > 1:
+            stop_lost(f"failed in a computation across processes ({_first_line(e)}): another process has most "
+                      "likely died")
+        raise
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0][:300] if text else type(e).__name__
 
 
 def processes() -> Processes:
@@ -232,4 +334,6 @@ __all__ = [
     "put_batch",
     "replicate",
     "replicated",
+    "stop_if_lost",
+    "stop_lost",
 ]

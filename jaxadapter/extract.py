@@ -61,10 +61,11 @@ def _extract(args) -> int:
         join_segments=args.join_segments,
         frame_slack=args.frame_slack,
     )
-    summary = extract(
-        args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
-        progress=not args.no_progress, chunk=args.chunk, precision=args.precision,
-    )
+    with distributed.stop_if_lost():  # several processes: a lost one ends this one with a line, not a hang
+        summary = extract(
+            args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
+            progress=not args.no_progress, chunk=args.chunk, precision=args.precision,
+        )
     return 0 if summary["ok"] else EXIT_INCOMPLETE
 
 

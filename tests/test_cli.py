@@ -114,8 +114,10 @@ def test_an_expected_error_is_one_line_and_exit_2(command, bad_runs):
 
 def test_ctrl_c_is_one_line_and_exit_130(tmp_path):
     out = tmp_path / "syn"
+    # as a terminal's Ctrl-C finds it: a test run started in the background (`pytest &`) ignores SIGINT, and
+    # its children inherit that unless the default is put back
     p = _start(["-m", "jaxadapter.synthetic", "--out", str(out), "--episodes", "50", "--frames", "1200", "--no-progress"],
-               tmp_path)
+               tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 240
     while not (out / ".partial").is_dir():  # it is writing its first episode
         assert p.poll() is None and time.monotonic() < deadline, p.communicate()

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import jax
@@ -24,8 +27,12 @@ from jaxadapter.distributed import DistributedError
 REPO = Path(__file__).resolve().parents[1]
 
 
+COMPILED = Path(tempfile.mkdtemp(prefix="jaxadapter-test-xla-"))  # one compile per program for all the runs below
+
+
 def env_with(devices: int | None = None, **extra) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
+    env.update(JAX_COMPILATION_CACHE_DIR=str(COMPILED), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
     if devices:
         flags.append(f"--xla_force_host_platform_device_count={devices}")
@@ -72,7 +79,7 @@ def test_one_device_mesh_holds_every_row():
 
 TRAIN_SCRIPT = textwrap.dedent(
     """
-    import json, sys
+    import json, os, signal, sys
     import jax
     from jaxadapter import distributed
     from jaxadapter.training import adapters, loop
@@ -83,7 +90,7 @@ TRAIN_SCRIPT = textwrap.dedent(
     out, devices = sys.argv[1], jax.device_count()
     cache = make_standin(n_episodes=6, length=60, dim=16, seed=3)
     acfg = adapters.TransformerAdapterConfig(feature_dim=16, window=8, width=32, depth=1, heads=2)
-    cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=36), epochs=1, seed=5, log_every=1)
+    cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=36), epochs=2, seed=5, log_every=1)
     result = {"devices": devices}
     try:
         if devices == 4:
@@ -91,13 +98,27 @@ TRAIN_SCRIPT = textwrap.dedent(
                        log=lambda *a: None)
     except distributed.DistributedError as e:
         result["bad_batch"] = str(e)
-    record = loop.train(cache, out, cfg, log=lambda *a: None)
+    die = os.environ.get("DIE_AFTER_EPOCH")  # this process dies (SIGKILL) right after that epoch's line
+
+    def log(message):
+        if die and f"] epoch {die}/" in message:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    with distributed.stop_if_lost():
+        record = loop.train(cache, out, cfg, resume=bool(os.environ.get("RESUME")), log=log)
     result["process"] = jax.process_index()
-    result["val_ce"] = record["epochs"][-1]["val_ce"]
-    result["val_mae"] = record["epochs"][-1]["val_mae"]
+    result["epochs"] = record["epochs"]
     print("RESULT " + json.dumps(result))
     """
 )
+
+
+def _same_epochs(got: dict, want: dict, rtol: float) -> None:
+    """val CE and MAE of every epoch within ``rtol`` (relative)."""
+    assert [e["epoch"] for e in got["epochs"]] == [e["epoch"] for e in want["epochs"]] == [1, 2]
+    for g, w in zip(got["epochs"], want["epochs"]):
+        for k in ("val_ce", "val_mae"):
+            assert abs(g[k] - w[k]) <= rtol * abs(w[k]), (k, g[k], w[k])
 
 
 def _result(stdout: str) -> dict:
@@ -133,36 +154,117 @@ def test_four_devices_train_as_one(tmp_path, one_device):
     assert len(losses_1) == len(losses_4) >= 10
     rel = np.abs(np.subtract(losses_4, losses_1)) / np.abs(losses_1)
     assert rel[:5].max() <= 1e-5, rel
-    assert abs(four["val_ce"] - one["val_ce"]) / abs(one["val_ce"]) <= 1e-4
-    assert abs(four["val_mae"] - one["val_mae"]) / abs(one["val_mae"]) <= 1e-4
+    _same_epochs(four, one, 1e-4)
 
 
-def test_two_processes_train_as_one(tmp_path, one_device):
-    """Two processes on localhost (jax.distributed, CPU collectives over gloo), one device each: each gathers
-    half of every batch, and the run is the one-device run; only process 0 writes the run folder."""
+def _free_port() -> int:
     import socket
 
-    one, losses_1 = one_device
-    script = tmp_path / "train_dp.py"
-    script.write_text(TRAIN_SCRIPT)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    run = tmp_path / "run-2proc"
-    procs = [subprocess.Popen([sys.executable, str(script), str(run), f"127.0.0.1:{port}", "2", str(i)], env=env_with(),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO) for i in range(2)]
+        return s.getsockname()[1]
+
+
+def _group(script: Path, args: list[str], envs: list[dict]) -> list[subprocess.Popen]:
+    """One process per ``envs`` entry, ``script ARGS HOST:PORT N I``: a group on localhost."""
+    port = _free_port()
+    return [subprocess.Popen([sys.executable, str(script), *args, f"127.0.0.1:{port}", str(len(envs)), str(i)],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+            for i, env in enumerate(envs)]
+
+
+def _finish(procs: list[subprocess.Popen], timeout: float = 300) -> list[tuple[str, str]]:
     try:
-        outs = [p.communicate(timeout=300) for p in procs]
+        return [p.communicate(timeout=timeout) for p in procs]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
+
+
+@pytest.fixture(scope="module")
+def two_processes(tmp_path_factory):
+    """Two processes on localhost (jax.distributed, CPU collectives over gloo), one device each."""
+    tmp = tmp_path_factory.mktemp("two-processes")
+    script = tmp / "train_dp.py"
+    script.write_text(TRAIN_SCRIPT)
+    run = tmp / "run-2proc"
+    procs = _group(script, [str(run)], [env_with(), env_with()])
+    outs = _finish(procs)
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    results = [_result(o[0]) for o in outs]
+    return [_result(o[0]) for o in outs], run, script
+
+
+def test_two_processes_train_as_one(one_device, two_processes):
+    """Each process gathers half of every batch, and the run is the one-device run; only process 0 writes
+    the run folder."""
+    one, losses_1 = one_device
+    results, run, _ = two_processes
     assert [r["devices"] for r in results] == [2, 2] and [r["process"] for r in results] == [0, 1]
     losses_2 = _losses(run)  # written by process 0 alone: one record per step, not two
     assert len(losses_2) == len(losses_1)
     rel = np.abs(np.subtract(losses_2, losses_1)) / np.abs(losses_1)
     assert rel[:5].max() <= 1e-5, rel
     for r in results:
-        assert abs(r["val_ce"] - one["val_ce"]) / abs(one["val_ce"]) <= 1e-4
+        _same_epochs(r, one, 1e-4)
+
+
+def test_a_killed_process_stops_the_other_and_resume_finishes_the_run(tmp_path, two_processes):
+    """Process 1 dies (SIGKILL) right after epoch 1; process 0 meets the loss in the next step's collective and
+    ends with one line; both started again with ``resume`` finish with the uninterrupted run's numbers."""
+    uninterrupted, _, script = two_processes
+    run = tmp_path / "run"
+    procs = _group(script, [str(run)], [env_with(), env_with(DIE_AFTER_EPOCH="1")])
+    deadline, died = time.monotonic() + 300, None
+    while procs[0].poll() is None and time.monotonic() < deadline:
+        if died is None and procs[1].poll() is not None:
+            died = time.monotonic()
+        time.sleep(0.1)
+    ended = time.monotonic()
+    (_, err), _ = _finish(procs, timeout=10)
+    assert procs[1].returncode == -signal.SIGKILL and died is not None
+    assert procs[0].returncode == 2 and ended - died < 60, (procs[0].returncode, ended - died, err[-2000:])
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error: process 0 of 2 stops: the process group failed in a computation across processes")
+    assert "another process has most likely died" in last and "--resume" in last and "Traceback" not in err
+    assert [json.loads(x)["epoch"] for x in (run / "metrics.jsonl").read_text().splitlines()
+            if json.loads(x)["kind"] == "epoch"] == [1]
+
+    procs = _group(script, [str(run)], [env_with(RESUME="1"), env_with(RESUME="1")])
+    outs = _finish(procs)
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    for (out, _), want in zip(outs, uninterrupted):
+        _same_epochs(_result(out), want, 1e-6)
+
+
+WAIT_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    from jaxadapter import distributed
+
+    distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), heartbeat_timeout_s=5)
+    print("READY", flush=True)
+    time.sleep(float(sys.argv[1].split(",")[int(sys.argv[4])]))  # seconds, per process
+    """
+)
+
+
+def test_a_lost_process_outside_a_collective_is_noticed_within_the_timeout(tmp_path):
+    """Nobody waits in a collective: the watch over the coordination service notices the killed process within
+    its timeout (5 s here) and ends the other with one line. A process that just ends first is not lost."""
+    script = tmp_path / "wait.py"
+    script.write_text(WAIT_SCRIPT)
+    killed = _group(script, ["120,120"], [env_with(), env_with()])
+    finished = _group(script, ["12,0"], [env_with(), env_with()])  # process 1 ends normally long before process 0
+    for p in killed:
+        assert p.stdout.readline().strip() == "READY"
+    t0 = time.monotonic()
+    killed[1].kill()
+    (_, err), _ = _finish(killed, timeout=60)
+    assert killed[0].returncode == 2 and time.monotonic() - t0 < 20, (killed[0].returncode, err[-2000:])
+    assert err.strip().splitlines()[-1] == (
+        "error: process 0 of 2 stops: the process group lost process 1: no sign of life for 5 s (it died, hangs, or "
+        "its host is unreachable); start every process again with the same command (train.py: add --resume) to "
+        "continue")
+    outs = _finish(finished, timeout=120)
+    assert [p.returncode for p in finished] == [0, 0], [o[1][-2000:] for o in outs]
