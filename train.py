@@ -35,7 +35,7 @@ from jaxadapter.training.config import TrainConfig
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
-DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 1.0  # 1 x 300 keeps the demo's time
+DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 0.5  # 1 x 300 keeps the demo's time; 0.5: README "Playing"
 
 
 def parse_args(argv):

@@ -27,7 +27,9 @@ from jaxadapter.distributed import DistributedError
 REPO = Path(__file__).resolve().parents[1]
 
 
-COMPILED = Path(tempfile.mkdtemp(prefix="jaxadapter-test-xla-"))  # one compile per program for all the runs below
+# one compile per program for all the runs below (removed when the test session ends)
+_COMPILED = tempfile.TemporaryDirectory(prefix="jaxadapter-test-xla-")
+COMPILED = Path(_COMPILED.name)
 
 
 def env_with(devices: int | None = None, **extra) -> dict:

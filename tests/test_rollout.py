@@ -30,6 +30,13 @@ CFG = training.TrainConfig(
 )
 
 
+# Sampling temperature of the agent (measured, 3 worlds x 300 steps, this agent): argmax (and 0.3) holds still --
+# button agreement 0.37 but no block broken, distance 0; 0.5 breaks 0.67 blocks per world at agreement 0.29; 0.7
+# and 1.0 break more (1.7, 2.3) and walk further, but their button agreement (0.17, 0.14) falls to the random
+# agent's (0.14).
+TEMPERATURE = 0.5
+
+
 def quiet(*_):
     pass
 
@@ -48,7 +55,7 @@ def trained(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def played(trained):
-    return R.run_rollouts(trained / "run", episodes=3, frames=300, seed=1000, temperature=1.0, log=quiet)
+    return R.run_rollouts(trained / "run", episodes=3, frames=300, seed=1000, temperature=TEMPERATURE, log=quiet)
 
 
 def test_summary_shape_and_the_trained_agent_beats_random_and_null(trained, played):
@@ -69,13 +76,13 @@ def test_summary_shape_and_the_trained_agent_beats_random_and_null(trained, play
     assert scripted["agreement_buttons"] == scripted["agreement_camera"] == 1.0
     assert null["blocks_broken"] == null["distance"] == null["gui_fraction"] == 0.0
     assert scripted["blocks_broken"] >= 1 and scripted["distance"] > 10
-    # measured (3 worlds x 300 steps, temperature 1): blocks broken agent >= 1.0, random and null 0. Button-class
-    # agreement: agent 0.210 with the first adapter initialisation, 0.138 with today's (its draws changed), random
-    # 0.142, null 0.046 -- so this small agent reliably beats the null agent but not the random one on agreement.
-    # (Camera-class agreement is not better than the null agent's, 0.061 vs 0.072: the scripted player mostly wants
-    # to turn towards targets.)
-    assert agent["blocks_broken"] >= max(rand["blocks_broken"], null["blocks_broken"]) + 0.5
-    assert agent["agreement_buttons"] >= null["agreement_buttons"] + 0.05
+    # measured (3 worlds x 300 steps, temperature 0.5), with this adapter's seed 0 (and seeds 1, 2): blocks broken
+    # agent 0.67 (0.33, 0.33), random and null 0; button-class agreement agent 0.289 (0.209, 0.261), random 0.142
+    # (0.164, 0.150), null 0.046; camera-class agreement agent 0.103 (0.082, 0.148), random 0.051 (0.050, 0.054),
+    # null 0.072 (the scripted player mostly holds the camera still or turns towards a target).
+    assert agent["blocks_broken"] > max(rand["blocks_broken"], null["blocks_broken"])
+    assert agent["agreement_buttons"] >= max(rand["agreement_buttons"], null["agreement_buttons"]) + 0.03
+    assert agent["agreement_camera"] > max(rand["agreement_camera"], null["agreement_camera"])
 
 
 def test_scripted_scores_count_what_the_recorder_records():
@@ -95,7 +102,7 @@ def test_scripted_scores_count_what_the_recorder_records():
 
 def test_rollouts_are_reproducible_by_seed(trained, played):
     """An episode's scores depend on its seed only (not on the episodes played before it in the process)."""
-    sampled = R.AgentPolicy(_agent(trained, sample=True, temperature=1.0))
+    sampled = R.AgentPolicy(_agent(trained, sample=True, temperature=TEMPERATURE))
     assert R.play(SyntheticEnv(seed=1001, episode_frames=300), sampled, 1001) == played["per_episode"][1]["agent"]
     run = json.loads((trained / "run" / "run.json").read_text())
     rand = R.RandomPolicy(*R.training_prior(trained / "run", run))
