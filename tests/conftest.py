@@ -1,6 +1,20 @@
-import jax
-import numpy as np
-import pytest
+import atexit
+import os
+import shutil
+import tempfile
+
+# One persistent XLA compilation cache for the whole test session: the same train/eval steps and backbones are
+# compiled by several tests, by the subprocesses the command-line and multi-process tests start (they inherit
+# the variable) and by the parallel workers (pytest -n 2, which inherit it from the first process). Set before
+# jax is imported; removed at the end by the process that made it.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _made = tempfile.mkdtemp(prefix="jaxadapter-test-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _made
+    atexit.register(shutil.rmtree, _made, ignore_errors=True)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "allow")
 
@@ -14,3 +28,14 @@ def rel_err(a, b) -> float:
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+# The files that take longest start first, so that with several workers (pytest -n) none of them is left
+# running alone at the end; the rest keep their order.
+SLOW_FIRST = ("test_distributed.py", "test_rollout.py", "test_train_cli.py", "test_features.py", "test_precision.py",
+              "test_training.py", "test_readme.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))

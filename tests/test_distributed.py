@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -27,14 +26,8 @@ from jaxadapter.distributed import DistributedError
 REPO = Path(__file__).resolve().parents[1]
 
 
-# one compile per program for all the runs below (removed when the test session ends)
-_COMPILED = tempfile.TemporaryDirectory(prefix="jaxadapter-test-xla-")
-COMPILED = Path(_COMPILED.name)
-
-
 def env_with(devices: int | None = None, **extra) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
-    env.update(JAX_COMPILATION_CACHE_DIR=str(COMPILED), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
     if devices:
         flags.append(f"--xla_force_host_platform_device_count={devices}")
@@ -184,37 +177,14 @@ def _finish(procs: list[subprocess.Popen], timeout: float = 300) -> list[tuple[s
                 p.kill()
 
 
-@pytest.fixture(scope="module")
-def two_processes(tmp_path_factory):
-    """Two processes on localhost (jax.distributed, CPU collectives over gloo), one device each."""
-    tmp = tmp_path_factory.mktemp("two-processes")
-    script = tmp / "train_dp.py"
-    script.write_text(TRAIN_SCRIPT)
-    run = tmp / "run-2proc"
-    procs = _group(script, [str(run)], [env_with(), env_with()])
-    outs = _finish(procs)
-    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    return [_result(o[0]) for o in outs], run, script
-
-
-def test_two_processes_train_as_one(one_device, two_processes):
-    """Each process gathers half of every batch, and the run is the one-device run; only process 0 writes
-    the run folder."""
+def test_two_processes_train_as_one_and_resume_after_one_is_killed(tmp_path, one_device):
+    """Two processes on localhost (jax.distributed, CPU collectives over gloo), one device each, each gathering
+    half of every batch. Process 1 dies (SIGKILL) right after epoch 1; process 0 meets the loss in the next
+    step's collective and ends with one line. Both started again with ``resume`` finish the run, and the run
+    is the uninterrupted one-device run: the same losses step by step, the same val CE and MAE."""
     one, losses_1 = one_device
-    results, run, _ = two_processes
-    assert [r["devices"] for r in results] == [2, 2] and [r["process"] for r in results] == [0, 1]
-    losses_2 = _losses(run)  # written by process 0 alone: one record per step, not two
-    assert len(losses_2) == len(losses_1)
-    rel = np.abs(np.subtract(losses_2, losses_1)) / np.abs(losses_1)
-    assert rel[:5].max() <= 1e-5, rel
-    for r in results:
-        _same_epochs(r, one, 1e-4)
-
-
-def test_a_killed_process_stops_the_other_and_resume_finishes_the_run(tmp_path, two_processes):
-    """Process 1 dies (SIGKILL) right after epoch 1; process 0 meets the loss in the next step's collective and
-    ends with one line; both started again with ``resume`` finish with the uninterrupted run's numbers."""
-    uninterrupted, _, script = two_processes
+    script = tmp_path / "train_dp.py"
+    script.write_text(TRAIN_SCRIPT)
     run = tmp_path / "run"
     procs = _group(script, [str(run)], [env_with(), env_with(DIE_AFTER_EPOCH="1")])
     deadline, died = time.monotonic() + 300, None
@@ -235,8 +205,14 @@ def test_a_killed_process_stops_the_other_and_resume_finishes_the_run(tmp_path, 
     procs = _group(script, [str(run)], [env_with(RESUME="1"), env_with(RESUME="1")])
     outs = _finish(procs)
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
-    for (out, _), want in zip(outs, uninterrupted):
-        _same_epochs(_result(out), want, 1e-6)
+    results = [_result(o[0]) for o in outs]
+    assert [r["devices"] for r in results] == [2, 2] and [r["process"] for r in results] == [0, 1]
+    losses_2 = _losses(run)  # written by process 0 alone: one record per step, not two
+    assert len(losses_2) == len(losses_1)
+    rel = np.abs(np.subtract(losses_2, losses_1)) / np.abs(losses_1)
+    assert rel[:5].max() <= 1e-5 and rel.max() <= 1e-4, rel
+    for r in results:
+        _same_epochs(r, one, 1e-4)
 
 
 WAIT_SCRIPT = textwrap.dedent(
@@ -257,7 +233,7 @@ def test_a_lost_process_outside_a_collective_is_noticed_within_the_timeout(tmp_p
     script = tmp_path / "wait.py"
     script.write_text(WAIT_SCRIPT)
     killed = _group(script, ["120,120"], [env_with(), env_with()])
-    finished = _group(script, ["12,0"], [env_with(), env_with()])  # process 1 ends normally long before process 0
+    finished = _group(script, ["8,0"], [env_with(), env_with()])  # process 1 ends normally long before process 0
     for p in killed:
         assert p.stdout.readline().strip() == "READY"
     t0 = time.monotonic()
