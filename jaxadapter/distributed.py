@@ -34,6 +34,7 @@ import time
 import jax
 import jax.extend.backend
 import numpy as np
+from jax._src import distributed as _jax_distributed  # the runtime client jax.distributed made (no public handle)
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .errors import DistributedError
@@ -136,7 +137,7 @@ def _join(kwargs: dict, init_timeout_s: int, heartbeat_timeout_s: int, where: st
                                    heartbeat_timeout_seconds=2 * heartbeat_timeout_s + 10, **kwargs)
     except (RuntimeError, ValueError) as e:  # jaxlib's XlaRuntimeError is a RuntimeError
         raise DistributedError(f"cannot join the process group at {where} within {init_timeout_s} s: "
-                               f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+                               f"{_first_line(e)}") from None
     _start_watch(heartbeat_timeout_s)
 
 
@@ -156,9 +157,7 @@ def _start_watch(timeout_s: float, interval_s: float = 1.0) -> None:
     died) ends this process with one line (:func:`stop_lost`). A process that ends normally marks itself
     done at exit, so the ones still finishing do not take it for lost.
     """
-    from jax._src import distributed as jax_distributed  # the runtime client jax.distributed made
-
-    client = getattr(jax_distributed.global_state, "client", None)
+    client = getattr(_jax_distributed.global_state, "client", None)
     if client is None:
         return
     me, count = jax.process_index(), jax.process_count()
@@ -205,12 +204,14 @@ def stop_lost(what: str) -> None:
     which would wait for the lost process. Nothing finished is lost: the run folder holds the checkpoint
     of the last finished epoch (written atomically), a cache every finished episode.
     """
-    sys.stderr.write(f"error: process {jax.process_index()} of {jax.process_count()} stops: the process group "
-                     f"{what}; {RESUME_HINT}\n")
-    sys.stderr.flush()
-    sys.stdout.flush()
+    line = f"error: process {jax.process_index()} of {jax.process_count()} stops: the process group {what}; {RESUME_HINT}\n"
+    for stream, text in ((sys.stdout, ""), (sys.stderr, line)):
+        try:
+            stream.write(text)
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be said there
+            pass
     os._exit(EXIT_LOST)
-
 
 
 @contextlib.contextmanager
