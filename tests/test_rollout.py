@@ -1,8 +1,6 @@
 """jaxadapter.rollout: a small demo-like run plays the synthetic world against the scripted, random and null agents."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import cv2
 import jax
@@ -21,7 +19,6 @@ from jaxadapter.errors import EnvError
 from jaxadapter.training import adapters
 from jaxadapter.training import loop as training
 
-ROOT = Path(__file__).resolve().parents[1]
 # demo-like: the demo's SigLIP2-shaped random backbone, synthetic episodes of seed 0, a small transformer adapter
 EPISODES, FRAMES = 8, 400
 CFG = training.TrainConfig(
@@ -165,20 +162,3 @@ def test_video_and_command_line(trained, capsys):
         R.main(["--run", str(run), "--episodes", "0"])
     with pytest.raises(EnvError, match="temperature must be > 0"):
         R.run_rollouts(run, 1, 5, temperature=0.0)
-
-
-def test_train_py_rollouts_flag(trained, monkeypatch, capsys, tmp_path):
-    spec = importlib.util.spec_from_file_location("train_cli", ROOT / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
-    monkeypatch.setattr(train, "ROLLOUT_FRAMES", 20)
-    monkeypatch.chdir(tmp_path)
-    argv = ["--data", str(trained / "data"), "--backbone", str(trained / "bb"), "--cache", str(trained / "cache"),
-            "--epochs", "1", "--window", "8", "--runs", str(tmp_path / "runs"), "--name", "g", "--rollouts", "1"]
-    assert train.main(argv) == 0
-    out = capsys.readouterr().out
-    assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
-    summary = json.loads((tmp_path / "runs" / "g" / "summary.json").read_text())
-    (r,) = summary["runs"]
-    assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
-    assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()

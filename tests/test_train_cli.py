@@ -1,6 +1,8 @@
 """train.py end to end on a small synthetic dataset: the grid, the table, summary.json, and its errors."""
 
+import contextlib
 import importlib.util
+import io
 import json
 import shutil
 from pathlib import Path
@@ -26,14 +28,26 @@ def demo(tmp_path_factory):
     return train, root, data, backbones
 
 
-def test_compare_grid_beats_the_prior_and_writes_summary(demo, monkeypatch, capsys):
+@pytest.fixture(scope="module")
+def grid(demo):
+    """The 2 x 2 grid, 2 epochs, with its online column (1 world x 20 steps per run), trained once: (its printout,
+    summary.json, the SigLIP2 feature cache it made)."""
     train, root, data, (vpt_bb, siglip_bb) = demo
-    monkeypatch.chdir(root)
     argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare",
-            "--epochs", "2", "--runs", str(root / "runs"), "--name", "grid"]
-    assert train.main(argv) == 0
-    out = capsys.readouterr().out
-    summary = json.loads((root / "runs" / "grid" / "summary.json").read_text())
+            "--epochs", "2", "--runs", str(root / "runs"), "--name", "grid", "--rollouts", "1"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        mp.setattr(train, "ROLLOUT_FRAMES", 20)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert train.main(argv) == 0
+    (siglip_cache,) = (root / "cache").glob("*-demo-siglip2-*")
+    return out.getvalue(), json.loads((root / "runs" / "grid" / "summary.json").read_text()), siglip_cache
+
+
+def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
+    train, root, data, (vpt_bb, siglip_bb) = demo
+    out, summary, _ = grid
 
     runs = {(r["backbone"], r["adapter"]): r for r in summary["runs"]}
     assert set(runs) == {("vpt", "transformer"), ("vpt", "film"), ("siglip2", "transformer"), ("siglip2", "film")}
@@ -50,10 +64,17 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, monkeypatch, caps
         assert final["val_ce"] < 0.8 * prior["val_ce"], (backbone, final["val_ce"], prior["val_ce"])
         assert final["val_mae"] < prior["val_mae"]
     assert "SigLIP2 is" in out and "than VPT" in out and "baseline: prior" in out
+    # the online column: every run's agent and the baselines on the same world, in the table and in summary.json
+    assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
+    for r in runs.values():
+        assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
+        assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()
+        assert r["rollouts"]["baselines"]["scripted"]["agreement_buttons"] == 1.0
 
 
-def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
+def test_errors_are_one_clear_line(demo, grid, monkeypatch, capsys, tmp_path):
     train, root, data, (vpt_bb, siglip_bb) = demo
+    siglip_cache = grid[2]
     monkeypatch.chdir(tmp_path)
 
     assert train.main(["--data", str(data), "--backbone", str(tmp_path)]) == 2
@@ -66,14 +87,12 @@ def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
     assert train.main(["--data", str(tmp_path / "empty"), "--backbone", str(vpt_bb)]) == 2
     assert "no episodes found" in capsys.readouterr().err
 
-    cache = tmp_path / "cache-x"
-    assert train.main(["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(cache), "--epochs", "1",
-                       "--runs", str(tmp_path / "runs")]) == 0
-    capsys.readouterr()
-    assert train.main(["--data", str(data), "--backbone", str(vpt_bb), "--cache", str(cache)]) == 2
-    assert "cache-x" in capsys.readouterr().err
+    # the grid's SigLIP2 cache named for the VPT backbone; then a window no episode holds
+    assert train.main(["--data", str(data), "--backbone", str(vpt_bb), "--cache", str(siglip_cache)]) == 2
+    err = capsys.readouterr().err
+    assert str(siglip_cache) in err and err.count("\n") == 1
 
-    assert train.main(["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(cache),
+    assert train.main(["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(siglip_cache),
                        "--window", "100000", "--runs", str(tmp_path / "runs"), "--name", "long"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error:") and "100000" in err
@@ -81,11 +100,11 @@ def test_errors_are_one_clear_line(demo, monkeypatch, capsys, tmp_path):
     shutil.rmtree(tmp_path / "runs", ignore_errors=True)
 
 
-def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, monkeypatch, capsys, tmp_path):
+def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, monkeypatch, capsys, tmp_path):
     train, root, data, (vpt_bb, siglip_bb) = demo
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
-    common = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(tmp_path / "cache")]
+    common = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2])]
     argv = common + ["--epochs", "1", "--runs", str(runs), "--name", "r"]
     assert train.main(argv) == 0
     capsys.readouterr()

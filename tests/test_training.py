@@ -172,7 +172,7 @@ def test_checkpoint_round_trip_and_what_does_not_fit(tmp_path):
     params = adapters.init(jax.random.PRNGKey(3), CFG.adapter)
     grads = jax.tree_util.tree_map(lambda x: 0.01 * x + 0.1, params)
     opt = tx.init(params)
-    _, opt = tx.update(grads, opt, params)  # non-zero moments, count 1
+    _, opt = jax.jit(tx.update)(grads, opt, params)  # non-zero moments, count 1 (one compile, not op by op)
     ratio = (np.linspace(-1, 1, 8641, dtype=np.float32), np.linspace(0, 1, 121, dtype=np.float32))
     path = tmp_path / "ck.safetensors"
     checkpoint.save(path, params, opt, config=CFG, step=7, epoch=1, ratio=ratio)
