@@ -161,27 +161,35 @@ def _start_watch(timeout_s: float, interval_s: float = 1.0) -> None:
     if client is None:
         return
     me, count = jax.process_index(), jax.process_count()
-    atexit.register(_mark_done, client, me)  # runs before JAX's own shutdown (registered earlier)
-    threading.Thread(target=_watch, args=(client, me, count, timeout_s, interval_s), name="jaxadapter-peers",
-                     daemon=True).start()
+    stop = threading.Event()
+    watch = threading.Thread(target=_watch, args=(client, me, count, timeout_s, interval_s, stop),
+                             name="jaxadapter-peers", daemon=True)
+    watch.start()
+    atexit.register(_end_watch, client, me, stop, watch)  # runs before JAX's own shutdown (registered earlier)
 
 
-def _mark_done(client, me: int) -> None:
+def _end_watch(client, me: int, stop: threading.Event, watch: threading.Thread) -> None:
+    """At a normal exit: stop watching before JAX shuts the client down (a call on a client being shut down
+    aborts the process), then mark this process done for the others."""
+    stop.set()
+    watch.join(timeout=10)
     try:
         client.key_value_set(f"{_ALIVE}{me}", _DONE, allow_overwrite=True)
     except Exception:  # the coordinator is gone already: nobody is left to tell
         pass
 
 
-def _watch(client, me: int, count: int, timeout_s: float, interval_s: float) -> None:
+def _watch(client, me: int, count: int, timeout_s: float, interval_s: float, stop: threading.Event) -> None:
     seen: dict[int, tuple[str | None, float]] = {}  # process -> (its counter, when it last moved)
     beat = 0
-    while True:
+    while not stop.is_set():
         beat += 1
         try:
             client.key_value_set(f"{_ALIVE}{me}", str(beat), allow_overwrite=True)
             values = {k.rsplit("/", 1)[-1]: v for k, v in client.key_value_dir_get(_ALIVE)}
         except Exception as e:  # the service is process 0's: it is gone, or its host unreachable
+            if stop.is_set():  # this process is ending anyway
+                return
             stop_lost(f"lost process 0, the coordinator ({_first_line(e)})")
         now = time.monotonic()
         for p in range(count):
@@ -190,10 +198,10 @@ def _watch(client, me: int, count: int, timeout_s: float, interval_s: float) -> 
                 continue
             if p not in seen or seen[p][0] != value:
                 seen[p] = (value, now)
-            elif now - seen[p][1] > timeout_s:
+            elif now - seen[p][1] > timeout_s and not stop.is_set():
                 stop_lost(f"lost process {p}: no sign of life for {timeout_s:g} s (it died, hangs, or its host is "
                           "unreachable)")
-        time.sleep(interval_s)
+        stop.wait(interval_s)
 
 
 def stop_lost(what: str) -> None:
