@@ -30,10 +30,11 @@ def rng():
     return np.random.default_rng(0)
 
 
-# The files that take longest start first, so that with several workers (pytest -n) none of them is left
-# running alone at the end; the rest keep their order.
-SLOW_FIRST = ("test_distributed.py", "test_rollout.py", "test_train_cli.py", "test_features.py", "test_precision.py",
-              "test_training.py", "test_readme.py")
+# The files that take longest start first (longest first, as measured with --durations=0), so that with several
+# workers (pytest -n) no long one is left running alone at the end; the rest keep their order.
+SLOW_FIRST = ("test_distributed.py", "test_train_cli.py", "test_rollout.py", "test_features.py", "test_vpt.py",
+              "test_precision.py", "test_training.py", "test_cli.py", "test_siglip.py", "test_adapters.py",
+              "test_readme.py", "test_agent.py")
 
 
 def pytest_collection_modifyitems(items):
