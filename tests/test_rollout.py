@@ -27,10 +27,8 @@ CFG = training.TrainConfig(
 )
 
 
-# Sampling temperature of the agent (measured, 3 worlds x 300 steps, this agent): argmax (and 0.3) holds still --
-# button agreement 0.37 but no block broken, distance 0; 0.5 breaks 0.67 blocks per world at agreement 0.29; 0.7
-# and 1.0 break more (1.7, 2.3) and walk further, but their button agreement (0.17, 0.14) falls to the random
-# agent's (0.14).
+# the agent's sampling temperature, as README "Playing"'s sweep chose it: colder it holds still (no block broken),
+# hotter its button agreement falls to the random agent's
 TEMPERATURE = 0.5
 
 
