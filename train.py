@@ -30,7 +30,7 @@ from jaxadapter.data import contractor, synthetic
 from jaxadapter.errors import JaxAdapterError
 from jaxadapter.rollout import online_column
 from jaxadapter.training import adapters, experiment
-from jaxadapter.training.config import TrainConfig
+from jaxadapter.training.config import AntiCopyConfig, TrainConfig
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
@@ -64,6 +64,13 @@ def parse_args(argv):
     p.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                    help=f"compute precision of extraction and of the adapter step (default {DEFAULT_PRECISION}; "
                         "bf16: bfloat16 products with float32 accumulation, norms and softmax)")
+    c = p.add_argument_group("against copying the previous action (README \"Does the adapter see?\")")
+    c.add_argument("--history-dropout", type=float, metavar="P",
+                   help=f"withhold a training window's whole action history with probability P (default {DEFAULT_ANTI_COPY.history_dropout:g})")
+    c.add_argument("--change-weight", type=float, metavar="W",
+                   help=f"loss weight of the windows whose target differs from the previous action (default {DEFAULT_ANTI_COPY.change_weight:g})")
+    c.add_argument("--no-ablations", action="store_true",
+                   help="with --compare and in the demo: skip the transformer adapter's history-only and vision-only ablations")
     r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
     r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
     r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
@@ -73,6 +80,7 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+DEFAULT_ANTI_COPY = AntiCopyConfig()
 ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": adapters.FilmAdapterConfig}
 
 
@@ -94,6 +102,8 @@ def train_config_factory(args):
             data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
+            anti_copy=dataclasses.replace(recorded.anti_copy, **given(history_dropout=args.history_dropout,
+                                                                      change_weight=args.change_weight)),
             **given(epochs=args.epochs, seed=args.seed),
         )
 
@@ -169,7 +179,8 @@ def _train(args) -> int:
     if not episodes:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
-                               args.overwrite, options, precision=args.precision)
+                               args.overwrite, options, precision=args.precision,
+                               ablations=(demo or args.compare) and not args.no_ablations)
     summary = experiment.run_grid(spec, train_config_factory(args))
     print()
     print(experiment.format_table(summary))

@@ -421,6 +421,29 @@ def target_binary(button_class, camera_class) -> jax.Array:
     return jnp.concatenate([jnp.asarray(_BUTTONS_CB)[bc], pitch, yaw], axis=-1)
 
 
+# button -> its option number within its group (0: not in that group), for the 8 groups before the camera
+_CHOICE_BG = np.zeros((N_BUTTONS, len(BUTTON_GROUPS) - 1), np.float32)
+for _g, (_, _opts) in enumerate(BUTTON_GROUPS[:-1]):
+    for _k, _opt in enumerate(_opts[1:], start=1):
+        _CHOICE_BG[BUTTON_INDEX[_opt], _g] = _k
+
+
+def binary_to_classes(binary) -> tuple[jax.Array, jax.Array]:
+    """The classes of round-trip binary vectors (jit-safe): ``[..., 42] -> (button_class, camera_class)``
+    int32 ``[...]``, the inverse of ``binary_vector(*classes_to_factored(b, c))`` for every valid pair
+    (such a vector holds at most one option per group, so each group's choice is a dot product)."""
+    x = jnp.asarray(binary, jnp.float32)
+    pitch = jnp.argmax(x[..., N_BUTTONS : N_BUTTONS + N_CAMERA_BINS], axis=-1)
+    yaw = jnp.argmax(x[..., N_BUTTONS + N_CAMERA_BINS :], axis=-1)
+    on = ~((pitch == CAMERA_NULL_BIN) & (yaw == CAMERA_NULL_BIN))
+    choices = x[..., :N_BUTTONS] @ _CHOICE_BG  # [..., 8], small exact integers
+    button = jnp.round(choices @ _GROUP_STRIDES[:-1].astype(np.float32)).astype(jnp.int32) + on.astype(jnp.int32)
+    inventory = x[..., BUTTON_INDEX["inventory"]] > 0.5
+    button = jnp.where(inventory, INVENTORY_CLASS, button)
+    camera = jnp.where(inventory, CAMERA_NULL_CLASS, pitch * N_CAMERA_BINS + yaw).astype(jnp.int32)
+    return button, camera
+
+
 def camera_on(button_class) -> jax.Array:
     """1.0 where the button class's camera meta-action is on, else 0.0: ``[N] -> [N]``."""
     return jnp.asarray(_CAMERA_ON_C)[jnp.asarray(button_class)]

@@ -373,7 +373,8 @@ def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int
     table of val CE and MAE beside the online scores."""
     grid_dir = Path(grid_dir)
     shared: dict = {}
-    for r in summary["runs"]:
+    played = [r for r in summary["runs"] if r.get("ablation", "none") == "none"]  # ablations are not agents to ship
+    for r in played:
         run_dir = Path(r.get("run_dir") or grid_dir / r["name"])
         ro = run_rollouts(run_dir, episodes, frames, seed, temperature, log=log, shared=shared)
         r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
@@ -385,13 +386,13 @@ def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int
             f"{'gui':>6} {'agree btn':>9} {'agree cam':>9}")
     lines = [f"online: {episodes} x {frames} steps in held-out synthetic worlds (seeds {seed}..{seed + episodes - 1}), "
              f"agents {how}", head]
-    for r in summary["runs"]:
+    for r in played:
         last = r["epochs"][-1] if r.get("epochs") else {}
         ce, mae = last.get("val_ce"), last.get("val_mae")
         cells = f"{_num(ce, 4):>8} {_num(mae, 4):>8}"
         lines.append(f"{r['name']:<24} {cells}" + score_line("", r["rollouts"]["agent"], 0))
-    if summary["runs"]:
-        base = summary["runs"][0]["rollouts"]["baselines"]  # the same worlds for every run
+    if played:
+        base = played[0]["rollouts"]["baselines"]  # the same worlds for every run
         for b in BASELINES:
             lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8}" + score_line("", base[b], 0))
     return "\n".join(lines)

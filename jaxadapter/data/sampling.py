@@ -103,7 +103,8 @@ class EpisodeArrays:
 class Windows:
     """Every window of a set of episodes: ``episode [N]`` (index into ``episodes``) and ``start [N]``.
 
-    ``target_button [N]``, ``target_camera [N]`` are the classes of each window's last step.
+    ``target_button [N]``, ``target_camera [N]`` are the classes of each window's last step, ``prev_button
+    [N]``, ``prev_camera [N]`` those of the step before it (a_{T-1}, what "repeat the last action" predicts).
     ``skipped``: names of the episodes shorter than ``window``.
     """
 
@@ -113,6 +114,8 @@ class Windows:
     start: np.ndarray
     target_button: np.ndarray
     target_camera: np.ndarray
+    prev_button: np.ndarray
+    prev_camera: np.ndarray
     skipped: tuple
 
     def __len__(self) -> int:
@@ -150,14 +153,17 @@ def make_windows(episodes, window: int, stride: int = 1, what: str = "episodes")
         where = f"the longest has {longest.length} steps ({longest.name})" if longest else "there are none"
         raise TrainError(f"window T={window} is longer than every one of the {len(arrays)} {what}: {where}; use a smaller window")
     ep_idx, starts = np.concatenate(ep_idx), np.concatenate(starts)
-    tb = np.array([arrays[e].button_class[s + window - 1] for e, s in zip(ep_idx, starts)], np.int32)
-    tc = np.array([arrays[e].camera_class[s + window - 1] for e, s in zip(ep_idx, starts)], np.int32)
-    return Windows(tuple(arrays), window, ep_idx, starts, tb, tc, tuple(skipped))
+    def classes_at(offset):
+        return (np.array([arrays[e].button_class[s + offset] for e, s in zip(ep_idx, starts)], np.int32),
+                np.array([arrays[e].camera_class[s + offset] for e, s in zip(ep_idx, starts)], np.int32))
+
+    return Windows(tuple(arrays), window, ep_idx, starts, *classes_at(window - 1), *classes_at(window - 2), tuple(skipped))
 
 
 def gather(windows: Windows, idx) -> dict:
     """The batch of windows ``idx``: ``feats float32 [B, T, D]``, ``prev float32 [B, T-1, 42]``,
-    ``button int32 [B]``, ``camera int32 [B]``."""
+    ``button int32 [B]``, ``camera int32 [B]`` (the target a_T) and ``prev_button``, ``prev_camera`` int32
+    ``[B]`` (the classes of a_{T-1})."""
     t = windows.window
     idx = np.asarray(idx)
     ep0 = windows.episodes[int(windows.episode[idx[0]])] if idx.size else None
@@ -169,7 +175,30 @@ def gather(windows: Windows, idx) -> dict:
         s = int(windows.start[i])
         feats[j] = ep.features[s : s + t]
         prev[j] = ep.binary[s : s + t - 1]
-    return {"feats": feats, "prev": prev, "button": windows.target_button[idx], "camera": windows.target_camera[idx]}
+    return {"feats": feats, "prev": prev, "button": windows.target_button[idx], "camera": windows.target_camera[idx],
+            "prev_button": windows.prev_button[idx], "prev_camera": windows.prev_camera[idx]}
+
+
+def changed(button, camera, prev_button, prev_camera) -> np.ndarray:
+    """``[N]`` bool: the target action differs from the previous one (its button class or its camera class;
+    the camera class is the null class 60 wherever the camera meta-action is off)."""
+    return (np.asarray(button) != np.asarray(prev_button)) | (np.asarray(camera) != np.asarray(prev_camera))
+
+
+ABLATIONS = ("none", "history-only", "vision-only")
+
+
+def withhold(feats_btd, prev_bsa, ablation: str):
+    """The adapter's inputs under an ablation: ``"history-only"`` puts a constant (0) in place of every frame
+    feature, ``"vision-only"`` in place of every previous action (an all-zero action vector is no real action:
+    a real one always has a pitch and a yaw bin), ``"none"`` leaves both. numpy or jax arrays."""
+    if ablation == "history-only":
+        return feats_btd * 0, prev_bsa
+    if ablation == "vision-only":
+        return feats_btd, prev_bsa * 0
+    if ablation == "none":
+        return feats_btd, prev_bsa
+    raise TrainError(f"unknown ablation {ablation!r} (expected one of {', '.join(ABLATIONS)})")
 
 
 # -------------------------------------------------------------------------------------------- priors
@@ -326,10 +355,12 @@ def _renorm(logp):
 
 
 __all__ = [
+    "ABLATIONS",
     "BalancedSampler",
     "EpisodeArrays",
     "TrainError",
     "Windows",
+    "changed",
     "class_counts",
     "gather",
     "histogram_summary",
@@ -337,4 +368,5 @@ __all__ = [
     "prior_log_probs",
     "smoothed_prior",
     "split_episodes",
+    "withhold",
 ]

@@ -61,7 +61,7 @@ import numpy as np
 
 import jaxadapter.nn as nn
 
-from ..actions import BINARY_DIM, N_BUTTON_CLASSES, N_CAMERA_CLASSES
+from ..actions import BINARY_DIM, N_BUTTON_CLASSES, N_BUTTONS, N_CAMERA_CLASSES, binary_to_classes
 from ..errors import AdapterError
 
 PARAM_BUDGET = 500_000_000  # backbone + adapter, the seed abstract's budget
@@ -83,6 +83,7 @@ class TransformerAdapterConfig:
     n_camera_classes: int = N_CAMERA_CLASSES
     action_dim: int = BINARY_DIM
     precision: str = "fp32"
+    copy_residual: bool = False
 
     kind = "transformer"
 
@@ -107,6 +108,7 @@ class FilmAdapterConfig:
     n_camera_classes: int = N_CAMERA_CLASSES
     action_dim: int = BINARY_DIM
     precision: str = "fp32"
+    copy_residual: bool = False
 
     kind = "film"
 
@@ -164,10 +166,13 @@ def _recency_spec(heads: int) -> nn.Param:
 
 
 def _heads_spec(d: int, cfg) -> dict:
-    return {
+    heads = {
         "buttons": {"weight": nn.Param((d, cfg.n_button_classes), "normal", 0.01), "bias": nn.Param((cfg.n_button_classes,))},
         "camera": {"weight": nn.Param((d, cfg.n_camera_classes), "normal", 0.01), "bias": nn.Param((cfg.n_camera_classes,))},
     }
+    if cfg.copy_residual:  # per class, the logit added when the previous action had that class
+        heads["copy"] = {"buttons": nn.Param((cfg.n_button_classes,)), "camera": nn.Param((cfg.n_camera_classes,))}
+    return heads
 
 
 def _transformer_spec(cfg: TransformerAdapterConfig) -> dict:
@@ -256,7 +261,20 @@ def set_output_prior(params: dict, button_log_prior, camera_log_prior) -> dict:
         raise AdapterError(f"button prior has shape {new_head['buttons']['bias'].shape}, head needs {head['buttons']['bias'].shape}")
     if new_head["camera"]["bias"].shape != head["camera"]["bias"].shape:
         raise AdapterError(f"camera prior has shape {new_head['camera']['bias'].shape}, head needs {head['camera']['bias'].shape}")
-    return {**params, "head": new_head}
+    return {**params, "head": {**head, **new_head}}
+
+
+def set_copy_prior(params: dict, button_stay_logit, camera_stay_logit) -> dict:
+    """Return ``params`` with the copy-residual logits (``[8641]``, ``[121]``: what a class gains when it is
+    the previous action's) set, e.g. to :func:`jaxadapter.training.baselines.stay_logits`; unchanged
+    without a copy residual."""
+    if "copy" not in params["head"]:
+        return params
+    copy = {"buttons": jnp.asarray(button_stay_logit, jnp.float32), "camera": jnp.asarray(camera_stay_logit, jnp.float32)}
+    for k, v in copy.items():
+        if v.shape != params["head"]["copy"][k].shape:
+            raise AdapterError(f"{k} stay logits have shape {v.shape}, the copy residual needs {params['head']['copy'][k].shape}")
+    return {**params, "head": {**params["head"], "copy": copy}}
 
 
 # --------------------------------------------------------------------------------------------- apply
@@ -344,15 +362,28 @@ def transformer_tokens(params: dict, cfg: TransformerAdapterConfig, feats_btd, p
     return _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=False)
 
 
-def _heads(p: dict, h_bd, dtype=None):
-    """Float32 logits (the 8641- and 121-way log-softmax of the loss run on them in float32)."""
-    return nn.dense(p["buttons"], h_bd, dtype), nn.dense(p["camera"], h_bd, dtype)
+def _heads(p: dict, h_bd, prev_bsa, dtype=None):
+    """Float32 logits (the 8641- and 121-way log-softmax of the loss run on them in float32).
+
+    With a copy residual (``p["copy"]``), the class of the previous action a_{T-1} gets its learned stay
+    logit added in each head, so the trunk models how the next action *differs* from the last one rather
+    than spending itself on reproducing it; a withheld history (all zeros, no real action) adds nothing.
+    """
+    bl, cl = nn.dense(p["buttons"], h_bd, dtype), nn.dense(p["camera"], h_bd, dtype)
+    if "copy" not in p:
+        return bl, cl
+    last_ba = prev_bsa[:, -1].astype(jnp.float32)
+    has = (jnp.sum(last_ba[:, N_BUTTONS:], axis=-1) > 0.5).astype(jnp.float32)[:, None]
+    prev_b, prev_c = binary_to_classes(last_ba)
+    bl = bl + has * jax.nn.one_hot(prev_b, bl.shape[-1]) * p["copy"]["buttons"]
+    cl = cl + has * jax.nn.one_hot(prev_c, cl.shape[-1]) * p["copy"]["camera"]
+    return bl, cl
 
 
 def transformer_apply(params: dict, cfg: TransformerAdapterConfig, feats_btd, prev_bsa):
     """``feats [B, T, D]``, ``prev [B, T-1, 42]`` -> ``(button_logits [B, 8641], camera_logits [B, 121])``."""
     h_b1d = _transformer_forward(params, cfg, feats_btd, prev_bsa, query_only=True)
-    return _heads(params["head"], h_b1d[:, -1], _dtype(cfg))
+    return _heads(params["head"], h_b1d[:, -1], prev_bsa, _dtype(cfg))
 
 
 def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
@@ -366,7 +397,7 @@ def film_apply(params: dict, cfg: FilmAdapterConfig, feats_btd, prev_bsa):
     h = v_btd.reshape(b, -1)
     for layer in params["mlp"]:
         h = _gelu(nn.dense(layer, h, dtype))
-    return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps), dtype)
+    return _heads(params["head"], nn.layer_norm(params["final_norm"], h, cfg.ln_eps), prev_bsa, dtype)
 
 
 def apply(params: dict, cfg: AdapterConfig, feats_btd, prev_bsa):

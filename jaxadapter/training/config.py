@@ -6,6 +6,7 @@ A :class:`TrainConfig` is three parts and the run's length and seed::
         adapter=TransformerAdapterConfig(feature_dim=1024, window=16, width=128, ...),   # the model
         data=DataConfig(stride=1, batch=64, balance_power=0.25, ...),                    # windows, draws
         optim=OptimConfig(lr=2e-3, weight_decay=0.05, warmup=0.05, clip=1.0),            # the update rule
+        anti_copy=AntiCopyConfig(history_dropout=..., change_weight=..., ablation="none"), # against copying
         epochs=4, seed=0,
     )
 
@@ -24,6 +25,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+from ..data.sampling import ABLATIONS
 from ..errors import AdapterError, TrainError
 from . import adapters
 
@@ -68,12 +70,42 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
+class AntiCopyConfig:
+    """What a run does about the copycat problem: at 20 Hz a_T mostly repeats a_{T-1}, and a model that is
+    given a_1..a_{T-1} lowers its loss most cheaply by repeating the last one, which fails exactly where the
+    player decides something (Wen et al., "Fighting Copycat Agents in Behavioral Cloning from Observation
+    Histories", 2020; de Haan et al., "Causal Confusion in Imitation Learning", 2019).
+
+    ``history_dropout``: the probability that a training window's whole action history is withheld (all
+    zeros, which no real action is), so the model must also predict from the frames alone;
+    ``change_weight``: the loss weight of a training window whose target differs from the previous action
+    (the others weigh 1; the loss is the weighted mean), the "keyframe" weighting of Wen et al. 2021;
+    ``ablation``: ``"none"``, ``"history-only"`` (every frame feature replaced by a constant, in training
+    and evaluation) or ``"vision-only"`` (the action history replaced by zeros) — the baselines that say
+    what an adapter takes from each input (:func:`jaxadapter.data.sampling.withhold`)."""
+
+    history_dropout: float = 0.0
+    change_weight: float = 1.0
+    ablation: str = "none"
+
+    def __post_init__(self):
+        if not (isinstance(self.history_dropout, (int, float)) and 0 <= self.history_dropout < 1):
+            raise TrainError(f"history_dropout is a probability in [0, 1), got {self.history_dropout!r}")
+        if not (isinstance(self.change_weight, (int, float)) and math.isfinite(self.change_weight)
+                and self.change_weight > 0):
+            raise TrainError(f"change_weight must be a positive number, got {self.change_weight!r}")
+        if self.ablation not in ABLATIONS:
+            raise TrainError(f"ablation must be one of {', '.join(ABLATIONS)}, got {self.ablation!r}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a run depends on; see the module docstring. ``log_every``: steps per train-loss record."""
 
     adapter: adapters.AdapterConfig
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    anti_copy: AntiCopyConfig = field(default_factory=AntiCopyConfig)
     epochs: int = 4
     seed: int = 0
     log_every: int = 25
@@ -84,6 +116,8 @@ class TrainConfig:
         if not isinstance(self.data, DataConfig) or not isinstance(self.optim, OptimConfig):
             raise TrainError(f"data and optim must be DataConfig and OptimConfig, got {type(self.data).__name__} "
                              f"and {type(self.optim).__name__}")
+        if not isinstance(self.anti_copy, AntiCopyConfig):
+            raise TrainError(f"anti_copy must be an AntiCopyConfig, got {type(self.anti_copy).__name__}")
         _positive_ints(self, ("epochs", "log_every"))
         if not isinstance(self.seed, int):
             raise TrainError(f"seed must be an integer, got {self.seed!r}")
@@ -98,6 +132,7 @@ class TrainConfig:
             "adapter": adapters.config_to_dict(self.adapter),
             "data": dataclasses.asdict(self.data),
             "optim": dataclasses.asdict(self.optim),
+            "anti_copy": dataclasses.asdict(self.anti_copy),
             "epochs": self.epochs,
             "seed": self.seed,
             "log_every": self.log_every,
@@ -117,7 +152,7 @@ class TrainConfig:
         except (AdapterError, KeyError, TypeError) as e:
             raise TrainError(f"{where}: adapter: {e}") from None
         parts = {}
-        for name, part in (("data", DataConfig), ("optim", OptimConfig)):
+        for name, part in (("data", DataConfig), ("optim", OptimConfig), ("anti_copy", AntiCopyConfig)):
             sub = d.get(name, {})
             _refuse_unknown(sub, {f.name for f in dataclasses.fields(part)}, f"{where}: {name}")
             parts[name] = part(**sub)
@@ -149,4 +184,4 @@ def _refuse_unknown(d: dict, names: set, where: str) -> None:
         raise TrainError(f"{where}: unknown option {unknown[0]!r} (known: {', '.join(sorted(names))})")
 
 
-__all__ = ["DataConfig", "OptimConfig", "TrainConfig", "differences"]
+__all__ = ["AntiCopyConfig", "DataConfig", "OptimConfig", "TrainConfig", "differences"]

@@ -1,9 +1,11 @@
 """The paper's experiment: a grid of backbones × adapters over one dataset, and its comparison table.
 
 ``train.py`` is a thin command line over :func:`run_grid`. For each backbone the features are extracted
-into the cache (resuming whatever is already there), then each adapter is trained on them; the
-baselines (class prior; VPT's own pretrained head where a VPT backbone is in the grid) are evaluated on
-the same validation windows, and everything goes to ``runs/NAME/summary.json``.
+into the cache (resuming whatever is already there), then each adapter is trained on them — the
+transformer adapter also twice more as ablations, once with the frames withheld (``history-only``) and once
+with the action history withheld (``vision-only``), unless ``GridSpec.ablations`` is off; the baselines
+(class prior, "repeat the previous action", VPT's own pretrained head where a VPT backbone is in the grid)
+are evaluated on the same validation windows, and everything goes to ``runs/NAME/summary.json``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,16 @@ class GridSpec:
     overwrite: bool = False  # remove an existing run_dir first
     options: object = None  # contractor.ReaderOptions; None: VPT's defaults
     precision: str = "fp32"  # the backbones' compute precision for extraction ("fp32" or "bf16")
+    ablations: bool = False  # also train the transformer adapter history-only and vision-only
+
+
+ABLATED = ("history-only", "vision-only")
+
+
+def _ablated(cfg, ablation: str):
+    """``cfg`` with one input withheld; without history dropout, which would only blind the history-only
+    ablation further (the vision-only one has no history to drop)."""
+    return dataclasses.replace(cfg, anti_copy=dataclasses.replace(cfg.anti_copy, ablation=ablation, history_dropout=0.0))
 
 
 def is_run_folder(path: Path) -> bool:
@@ -100,18 +112,21 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         cache = features.open_cache(cache_dir)
         label = backbone_label(cache.kind)
         base_cfg = None
-        for adapter in spec.adapters:
-            name = f"{label}-{adapter}"
+        for adapter, ablation in _runs(spec):
+            name = f"{label}-{adapter}" + ("" if ablation == "none" else f"-{ablation}")
             names_seen[name] = names_seen.get(name, 0) + 1
             if names_seen[name] > 1:
                 name = f"{name}-{names_seen[name]}"
             ck = spec.run_dir / name / training.CHECKPOINT
             recorded = checkpoint.read_config(ck) if spec.resume and ck.is_file() else None
             cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
+            cfg = cfg if ablation == "none" else _ablated(cfg, ablation)
             base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
-            log(f"[{name}] training the {adapter} adapter on {bb_path.name} features")
+            what = "" if ablation == "none" else f" ({ablation} ablation)"
+            log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
             record = training.train(cache, spec.run_dir / name, cfg, resume=spec.resume, log=log)
-            record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name})
+            record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name,
+                           "ablation": ablation})
             summary["runs"].append(record)
         for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
@@ -121,38 +136,97 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     return summary
 
 
+def _runs(spec: GridSpec) -> list[tuple[str, str]]:
+    """``(adapter, ablation)`` of every run per backbone: each adapter, the transformer's ablations after it."""
+    out = []
+    for adapter in spec.adapters:
+        out.append((adapter, "none"))
+        if spec.ablations and adapter == "transformer":
+            out += [(adapter, a) for a in ABLATED]
+    return out
+
+
 def _fmt(x) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4f}"
 
 
+COLUMNS = (("val CE", "val_ce"), ("val MAE", "val_mae"), ("acc btn", "val_acc_buttons"), ("acc cam", "val_acc_camera"),
+           ("CE chg", "val_ce_change"), ("MAE chg", "val_mae_change"), ("btn chg", "val_acc_buttons_change"),
+           ("cam chg", "val_acc_camera_change"))
+
+
 def format_table(summary: dict) -> str:
-    """The seed-style table: per run and epoch, val CE and val MAE; then baselines and backbone deltas."""
-    lines = [f"{'run':<24} {'epoch':>5} {'train loss':>10} {'val CE':>8} {'val MAE':>8} {'acc btn':>8} {'acc cam':>8}"]
+    """The seed-style table: per run and epoch, val CE, MAE and accuracies, over all windows and over the
+    change steps (``chg``: the target differs from the previous action); then the baselines, the backbone
+    deltas and what the transformer adapter gains over its ablations and over copying."""
+    head = f"{'run':<34} {'epoch':>5} {'train loss':>10} " + " ".join(f"{c:>8}" for c, _ in COLUMNS)
+    lines = [head]
     for run in summary["runs"]:
         for e in run["epochs"]:
-            lines.append(
-                f"{run['name']:<24} {e['epoch']:>5} {_fmt(e.get('train_loss')):>10} {_fmt(e['val_ce']):>8} "
-                f"{_fmt(e['val_mae']):>8} {_fmt(e.get('val_acc_buttons')):>8} {_fmt(e.get('val_acc_camera')):>8}"
-            )
+            cells = " ".join(f"{_fmt(e.get(k)):>8}" for _, k in COLUMNS)
+            lines.append(f"{run['name']:<34} {e['epoch']:>5} {_fmt(e.get('train_loss')):>10} {cells}")
     for name, b in summary["baselines"].items():
-        lines.append(f"{'baseline: ' + name:<24} {'':>5} {'':>10} {_fmt(b['val_ce']):>8} {_fmt(b['val_mae']):>8}")
+        cells = " ".join(f"{_fmt(b.get(k)):>8}" for _, k in COLUMNS)
+        lines.append(f"{'baseline: ' + name:<34} {'':>5} {'':>10} {cells}")
     lines.extend(backbone_deltas(summary))
+    lines.extend(copy_margins(summary))
     return "\n".join(lines)
 
 
-def backbone_deltas(summary: dict) -> list[str]:
-    """'SigLIP2 is X% lower in CE and Y% lower in MAE than VPT' per adapter, from the last epochs."""
+def _last_epochs(summary: dict, ablation: str = "none") -> dict:
+    """``{adapter: {backbone: last epoch record}}`` of the runs with that ablation."""
     by = {}
     for run in summary["runs"]:
-        by.setdefault(run["adapter"], {})[run["backbone"]] = run["epochs"][-1]
+        if run.get("ablation", "none") == ablation and run["epochs"]:
+            by.setdefault(run["adapter"], {})[run["backbone"]] = run["epochs"][-1]
+    return by
+
+
+def backbone_deltas(summary: dict) -> list[str]:
+    """'SigLIP2 is X% lower in CE and Y% lower in MAE than VPT' per adapter, from the last epochs, over all
+    windows and over the change steps."""
     out = []
-    for adapter, runs in by.items():
+    for adapter, runs in _last_epochs(summary).items():
         if "siglip2" in runs and "vpt" in runs:
             s, v = runs["siglip2"], runs["vpt"]
-            d_ce = 100.0 * (v["val_ce"] - s["val_ce"]) / v["val_ce"]
-            d_mae = 100.0 * (v["val_mae"] - s["val_mae"]) / v["val_mae"]
-            out.append(f"{adapter}: SigLIP2 is {_rel(d_ce)} in CE and {_rel(d_mae)} in MAE than VPT")
+            for what, suffix in (("", ""), (" on change steps", "_change")):
+                d_ce = _pct_lower(v.get("val_ce" + suffix), s.get("val_ce" + suffix))
+                d_mae = _pct_lower(v.get("val_mae" + suffix), s.get("val_mae" + suffix))
+                if d_ce is not None and d_mae is not None:
+                    out.append(f"{adapter}{what}: SigLIP2 is {_rel(d_ce)} in CE and {_rel(d_mae)} in MAE than VPT")
     return out
+
+
+def copy_margins(summary: dict) -> list[str]:
+    """Per backbone, what the transformer adapter gains over copying the last action (accuracy) and over its
+    history-only ablation (CE, change-step accuracy): does it use what it sees?"""
+    copy = summary["baselines"].get("copy")
+    full, hist = _last_epochs(summary).get("transformer", {}), _last_epochs(summary, "history-only").get("transformer", {})
+    out = []
+    for backbone, e in full.items():
+        parts = []
+        if copy:
+            parts.append(f"accuracy {_signed(e.get('val_acc_buttons'), copy.get('val_acc_buttons'))} (buttons), "
+                         f"{_signed(e.get('val_acc_camera'), copy.get('val_acc_camera'))} (camera) over copy")
+        h = hist.get(backbone)
+        if h:
+            d_ce = _pct_lower(h.get("val_ce"), e.get("val_ce"))
+            parts.append(f"CE {_rel(d_ce) if d_ce is not None else '—'} than history-only; change-step accuracy "
+                         f"{_fmt(e.get('val_acc_buttons_change'))} / {_fmt(e.get('val_acc_camera_change'))} against "
+                         f"history-only's {_fmt(h.get('val_acc_buttons_change'))} / {_fmt(h.get('val_acc_camera_change'))}")
+        if parts:
+            out.append(f"{backbone}-transformer: " + "; ".join(parts))
+    return out
+
+
+def _pct_lower(ref, x) -> float | None:
+    if ref is None or x is None or not ref:
+        return None
+    return 100.0 * (ref - x) / ref
+
+
+def _signed(x, ref) -> str:
+    return "—" if x is None or ref is None else f"{x - ref:+.4f}"
 
 
 def _rel(pct: float) -> str:

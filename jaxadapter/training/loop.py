@@ -28,8 +28,8 @@ Runs are reproducible from ``seed``: the initial parameters come from ``PRNGKey(
 draws from ``numpy.random.default_rng([seed, e])``, so ``resume=True`` after an interruption continues
 with exactly the batches, parameters and optimiser state the uninterrupted run would have had.
 
-:func:`baselines` evaluates the class prior (training-set frequencies) and, for VPT caches, VPT's own
-pretrained head zero-shot, on the same validation targets.
+:func:`baselines` evaluates the class prior, "repeat the previous action" and, for VPT caches, VPT's own
+pretrained head zero-shot, on the same validation windows (:mod:`jaxadapter.training.baselines`).
 """
 
 from __future__ import annotations
@@ -51,12 +51,12 @@ import optax
 
 import jaxadapter.distributed as distributed
 
-from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
 from ..data import sampling
 from ..errors import TrainError
 from ..utils import atomic_write_bytes, atomic_write_json, progress_bar, put_until_stopped
 from . import adapters, checkpoint, losses
-from .config import DataConfig, OptimConfig, TrainConfig
+from . import baselines as baseline_scores
+from .config import AntiCopyConfig, DataConfig, OptimConfig, TrainConfig
 from .plots import training_curves
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -64,6 +64,7 @@ RUN_JSON = "run.json"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
 RUN_FORMAT = "jaxadapter.run/2"
+CHANGE_METRICS = ("ce_change", "mae_change", "acc_buttons_change", "acc_camera_change")
 
 
 def backbone_label(kind: str) -> str:
@@ -105,33 +106,50 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
     return Data(train_names, val_names, train, val)
 
 
-def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=jax.device_put) -> tuple[dict, int]:
+def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=jax.device_put,
+               anti_copy: AntiCopyConfig | None = None, keep_history=None) -> tuple[dict, int]:
     """The batch of windows ``idx`` on the device(s), and how many of its rows are real.
 
-    ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B]}`` (:func:`sampling.gather`);
-    with ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window. ``put`` places
+    ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B], "prev_button" [B],
+    "prev_camera" [B]}`` (:func:`sampling.gather`) and ``"weight" [B]``, each window's loss weight:
+    ``anti_copy.change_weight`` where the target differs from the previous action, 1 elsewhere. The
+    ``anti_copy.ablation``'s input is withheld (:func:`sampling.withhold`); ``keep_history [len(idx)]`` bool,
+    in training: the windows whose action history is kept, the others' is zeroed (history dropout).
+    With ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window. ``put`` places
     it (default ``jax.device_put``; training puts this process's rows split over the data mesh,
     :func:`jaxadapter.distributed.put_batch`).
     """
+    anti_copy = anti_copy or AntiCopyConfig()
     idx = np.asarray(idx)
     n = idx.size
     if pad_to is not None and n < pad_to:
         idx = np.concatenate([idx, np.full(pad_to - n, idx[0])])
-    return put(sampling.gather(windows, idx)), n
+    b = sampling.gather(windows, idx)
+    b["feats"], b["prev"] = sampling.withhold(b["feats"], b["prev"], anti_copy.ablation)
+    if keep_history is not None:
+        keep = np.ones(idx.size, np.float32)
+        keep[:n] = np.asarray(keep_history, np.float32)
+        b["prev"] *= keep[:, None, None]
+    chg = sampling.changed(b["button"], b["camera"], b["prev_button"], b["prev_camera"])
+    b["weight"] = np.where(chg, np.float32(anti_copy.change_weight), np.float32(1.0))
+    return put(b), n
 
 
 class Prefetcher:
     """Makes batches (:func:`make_batch`) in a background thread into a bounded queue.
 
-    ``Prefetcher(windows, index_batches, depth, pad_to, put)`` iterates over ``(batch_dict, n_valid)``, the batch
-    already on the device, so that the consumer's step does not wait on the copy. Errors in the thread are
-    raised in the consumer; ``close`` (or leaving the ``with``) stops the thread.
+    ``Prefetcher(windows, index_batches, depth, pad_to, put, **batch_options)`` iterates over
+    ``(batch_dict, n_valid)``, the batch already on the device, so that the consumer's step does not wait on
+    the copy; an item of ``index_batches`` is the window indices, or ``(indices, keep_history)``;
+    ``batch_options`` go to :func:`make_batch`. Errors in the thread are raised in the consumer; ``close``
+    (or leaving the ``with``) stops the thread.
     """
 
     _END = object()
 
-    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None, put=None):
-        self.windows, self.batches, self.pad_to = windows, list(index_batches), pad_to
+    def __init__(self, windows: sampling.Windows, index_batches, depth: int = 4, pad_to: int | None = None, put=None,
+                 **batch_options):
+        self.windows, self.batches, self.pad_to, self.options = windows, list(index_batches), pad_to, batch_options
         self.put = put or jax.device_put
         self.q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self.stop = threading.Event()
@@ -143,8 +161,9 @@ class Prefetcher:
 
     def _run(self):
         try:
-            for idx in self.batches:
-                if not self._put(make_batch(self.windows, idx, self.pad_to, self.put)):
+            for item in self.batches:
+                idx, keep = item if isinstance(item, tuple) else (item, None)
+                if not self._put(make_batch(self.windows, idx, self.pad_to, self.put, keep_history=keep, **self.options)):
                     return
             self._put(self._END)
         except BaseException as e:  # handed to the consumer
@@ -222,7 +241,7 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
 
     def loss_fn(params, batch):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
-        return losses.training_loss(bl, cl, batch["button"], batch["camera"])
+        return losses.training_loss(bl, cl, batch["button"], batch["camera"], batch["weight"])
 
     @partial(jax.jit, donate_argnums=(0, 1), compiler_options=_cpu_compiler_options(), **_shardings(mesh, "rrb", "rrr"))
     def step(params, opt_state, batch):
@@ -240,7 +259,8 @@ def make_eval_step(acfg: adapters.AdapterConfig, mesh=None):
     @partial(jax.jit, **_shardings(mesh, "rbbrr", "r"))
     def evaluate(params, batch, weight, ratio_b, ratio_c):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
-        return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight)
+        return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight,
+                                  batch["prev_button"], batch["prev_camera"])
 
     return evaluate
 
@@ -254,8 +274,9 @@ def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int,
 
 
 def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None,
-             mesh=None) -> dict:
-    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`).
+             mesh=None, ablation: str = "none") -> dict:
+    """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`),
+    with the ``ablation``'s input withheld as in training.
 
     Batches are split over ``mesh`` (default: every device) as in training, each process gathering only
     its rows; the batch is rounded up to a multiple of the devices, padding rows weigh 0.
@@ -275,7 +296,8 @@ def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 2
         weights.append(distributed.put_batch({"w": w[rows]}, mesh, bs)["w"])
     params, ratio = distributed.replicate((params, tuple(ratio)), mesh)
     total = None
-    with Prefetcher(windows, batches, prefetch, put=lambda b: distributed.put_batch(b, mesh, bs)) as pf:
+    with Prefetcher(windows, batches, prefetch, put=lambda b: distributed.put_batch(b, mesh, bs),
+                    anti_copy=AntiCopyConfig(ablation=ablation)) as pf:
         for (batch, _), w in zip(pf, weights):
             s = eval_step(params, batch, w, ratio[0], ratio[1])
             total = s if total is None else jax.tree_util.tree_map(jnp.add, total, s)
@@ -291,6 +313,7 @@ def _val_record(m: dict) -> dict:
         "val_mae": m["mae"],
         "val_acc_buttons": m["acc_buttons"],
         "val_acc_camera": m["acc_camera"],
+        **{f"val_{k}": m[k] for k in CHANGE_METRICS},
     }
 
 
@@ -438,7 +461,7 @@ def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
         f"stride {cfg.data.stride}, batch {batch}, {steps} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
     return RunPlan(data, sampler, sampler.log_prior_ratio(), batch, steps, steps * cfg.epochs, _backbone_info(cache),
-                   _prior_baseline(data), mesh, distributed.local_rows(mesh, batch), distributed.is_main())
+                   baseline_scores.prior(data.train, data.val), mesh, distributed.local_rows(mesh, batch), distributed.is_main())
 
 
 def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: bool, log) -> RunState:
@@ -461,7 +484,9 @@ def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: 
             p.unlink(missing_ok=True)
         _write_metrics(run.metrics, [])
     params = adapters.init(jax.random.PRNGKey(cfg.seed), cfg.adapter)
-    params = adapters.set_output_prior(params, *plan.sampler.sampled_log_prior())
+    log_prior = plan.sampler.sampled_log_prior()
+    params = adapters.set_output_prior(params, *log_prior)
+    params = adapters.set_copy_prior(params, *baseline_scores.stay_logits(plan.data.train, *log_prior))
     return RunState(params, tx.init(params))
 
 
@@ -539,10 +564,13 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
     t0 = time.perf_counter()
     order = plan.sampler.epoch(np.random.default_rng([cfg.seed, epoch]))
     order = order[: plan.steps_per_epoch * plan.batch].reshape(plan.steps_per_epoch, plan.batch)
+    # history dropout: which windows keep their action history, drawn per (seed, epoch) like the order
+    keep = np.random.default_rng([cfg.seed, epoch, 1]).random(order.shape) >= cfg.anti_copy.history_dropout
     wait = 0.0  # time the step loop spent waiting for the loader
     with progress_bar(plan.steps_per_epoch * plan.batch, f"[{run.name}] epoch {epoch}/{cfg.epochs}",
-                      unit="samples") as bar, Prefetcher(plan.data.train, order[:, plan.rows], cfg.data.prefetch,
-                                           put=lambda b: distributed.put_batch(b, plan.mesh, plan.batch)) as batches:
+                      unit="samples") as bar, Prefetcher(plan.data.train, list(zip(order[:, plan.rows], keep[:, plan.rows])),
+                                           cfg.data.prefetch, put=lambda b: distributed.put_batch(b, plan.mesh, plan.batch),
+                                           anti_copy=cfg.anti_copy) as batches:
         log = _LossLog(run, state, plan, cfg, epoch, bar)
         it = iter(batches)
         while True:
@@ -604,7 +632,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         stats = _train_epoch(run, state, plan, cfg, epoch, train_step)
         te = time.perf_counter()
         m = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch, eval_step,
-                     plan.mesh)
+                     plan.mesh, cfg.anti_copy.ablation)
         rec = {"kind": "epoch", "epoch": epoch, "step": state.step, **stats,
                **{k: _json_float(v) for k, v in _val_record(m).items()},
                "seconds": time.perf_counter() - t0, "eval_seconds": time.perf_counter() - te}
@@ -640,58 +668,19 @@ def _f(v, digits: int = 4) -> str:
 
 def _public_epoch(r: dict) -> dict:
     keys = ("epoch", "train_loss", "val_ce", "val_ce_buttons", "val_ce_camera", "val_ce_camera_on", "val_mae",
-            "val_acc_buttons", "val_acc_camera", "step", "seconds", "train_seconds", "eval_seconds",
-            "loader_wait_seconds")
+            "val_acc_buttons", "val_acc_camera", *(f"val_{k}" for k in CHANGE_METRICS), "step", "seconds",
+            "train_seconds", "eval_seconds", "loader_wait_seconds")
     return {k: r.get(k) for k in keys}
 
 
 # ------------------------------------------------------------------------------------------ baselines
 
 
-def _prior_baseline(data: Data) -> dict:
-    """The smoothed training-set prior as a constant prediction, scored on the validation targets (numpy)."""
-    lb, lc = sampling.prior_log_probs(data.train.target_button, data.train.target_camera)
-    tb, tc = data.val.target_button.astype(np.int64), data.val.target_camera.astype(np.int64)
-    on = CAMERA_ON_TABLE[tb].astype(np.float64)
-    ce_b = -lb.astype(np.float64)[tb]
-    ce_c = -lc.astype(np.float64)[tc] * on
-    pred = binary_marginals_numpy(lb[None], lc[None])  # [1, 42], the same for every sample
-    truth = binary_vector(*classes_to_factored(tb, tc)).astype(np.float64)
-    hit_c = (int(np.argmax(lc)) == tc) * on
-    return {"val_ce": float(np.mean(ce_b + ce_c)), "val_ce_buttons": float(ce_b.mean()), "val_ce_camera": float(ce_c.mean()),
-            "val_mae": float(np.abs(pred - truth).mean()), "val_acc_buttons": float(np.mean(int(np.argmax(lb)) == tb)),
-            "val_acc_camera": float(hit_c.sum() / on.sum()) if on.sum() > 0 else None}
-
-
 def baselines(cache, cfg: TrainConfig) -> dict:
-    """Baselines on the validation targets of ``cfg``'s split and windows.
-
-    ``"prior"``: the training-set class frequencies (smoothed, :func:`jaxadapter.sampling.prior_log_probs`)
-    as a constant prediction; ``"vpt_zero_shot"`` where the cache has VPT's zero-shot arrays: the
-    pretrained head's log-probabilities of the true classes and its binary marginals at the same target
-    steps. Each has ``val_ce`` and ``val_mae`` (+ per-head CE).
-    """
+    """The baselines (:mod:`jaxadapter.training.baselines`: class prior, copy-the-last-action, VPT's own head
+    where the cache has it) on the validation windows of ``cfg``'s split, fitted on its training windows."""
     data = prepare_data(cache, cfg)
-    out = {"prior": _prior_baseline(data)}
-    val_eps = data.val.episodes
-    by_name = {e.name: e for e in cache.episodes}
-    zs = [by_name[e.name] for e in val_eps]
-    if all(getattr(e, "zs_button_logp", None) is not None for e in zs):
-        ce_b, ce_c, err, n, n_on = 0.0, 0.0, 0.0, 0, 0
-        for e, ea, pos in zip(zs, val_eps, data.val.target_positions()):
-            if pos.size == 0:
-                continue
-            bc, cc = ea.button_class[pos], ea.camera_class[pos]
-            on = CAMERA_ON_TABLE[bc].astype(np.float64)
-            ce_b += float(-np.sum(np.asarray(e.zs_button_logp[pos], np.float64)))
-            ce_c += float(-np.sum(on * np.asarray(e.zs_camera_logp[pos], np.float64)))
-            truth = binary_vector(*classes_to_factored(bc, cc)).astype(np.float64)
-            err += float(np.abs(np.asarray(e.zs_marginals[pos], np.float64) - truth).mean(axis=1).sum())
-            n += pos.size
-            n_on += int(on.sum())
-        out["vpt_zero_shot"] = {"val_ce": (ce_b + ce_c) / n, "val_ce_buttons": ce_b / n, "val_ce_camera": ce_c / n,
-                                "val_mae": err / n}
-    return out
+    return baseline_scores.evaluate(data.train, data.val, cache.episodes)
 
 
 __all__ = [

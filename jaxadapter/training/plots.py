@@ -1,9 +1,12 @@
 """Training curves and the grid's comparison as PNGs, drawn with matplotlib (Agg, no display needed).
 
-:func:`training_curves` (``runs/NAME/<run>/curves.png``): cross-entropy and MAE against epoch for one
-run: the train loss as it was logged (fractional epochs), validation CE / MAE per epoch, and the class-prior
-baseline as a dashed line. :func:`comparison` (``runs/NAME/compare.png``): val CE and val MAE of every run
-of a grid, one colour per backbone, the transformer adapter solid and FiLM dashed, the prior dashed gray.
+:func:`training_curves` (``runs/NAME/<run>/curves.png``): cross-entropy, MAE and accuracy against epoch
+for one run: the train loss as it was logged (fractional epochs), validation CE / MAE / accuracy per
+epoch over all windows and over the change steps (the target differs from the previous action; thinner
+lines), and the class-prior baseline as a dashed line. :func:`comparison` (``runs/NAME/compare.png``): val
+CE, val MAE, button accuracy and button accuracy on change steps of every run of a grid, one colour per
+backbone, the transformer adapter solid, FiLM dashed, the ablations dotted; the prior dashed gray and
+"repeat the previous action" dotted black.
 
 Legends sit below the axes so that they never hide a line (the prior line included); the y axes get
 4-7 round ticks whatever the range, the epoch axes integer ticks. The figures are built on
@@ -24,6 +27,7 @@ from matplotlib.ticker import MaxNLocator
 from ..utils import atomic_write_bytes
 
 PRIOR_STYLE = {"color": "0.35", "linestyle": (0, (5, 3)), "linewidth": 1.6, "zorder": 3}
+COPY_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.8, "zorder": 3}
 PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
@@ -58,9 +62,9 @@ def _style(ax, title: str, ylabel: str, last_epoch: float) -> None:
         ax.text(0.5, 0.5, "no data yet", transform=ax.transAxes, ha="center", va="center", color="0.4")
 
 
-def _prior_line(ax, value, label: str = "class prior (val)") -> None:
+def _prior_line(ax, value, label: str = "class prior (val)", style=PRIOR_STYLE) -> None:
     if _finite(value):
-        ax.axhline(float(value), label=label, **PRIOR_STYLE)
+        ax.axhline(float(value), label=label, **style)
 
 
 def _write(fig: Figure, path) -> Path:
@@ -72,9 +76,9 @@ def _write(fig: Figure, path) -> Path:
     return path
 
 
-def _figure(title: str, n_legend_rows: int) -> tuple[Figure, list]:
-    fig = Figure(figsize=(12, 4.6 + 0.22 * n_legend_rows), layout="constrained")
-    axes = fig.subplots(1, 2)
+def _figure(title: str, n_legend_rows: int, rows: int = 1, cols: int = 2) -> tuple[Figure, list]:
+    fig = Figure(figsize=(6 * cols, (4.6 + 0.22 * n_legend_rows) * rows), layout="constrained")
+    axes = fig.subplots(rows, cols).ravel()
     if title:
         fig.suptitle(title, fontsize=12)
     return fig, list(axes)
@@ -90,22 +94,26 @@ def training_curves(path, epochs: list[dict], train_points: list[tuple[float, fl
     """
     ep = [e["epoch"] for e in epochs]
     last = max(ep + [1])
-    fig, (ce, mae) = _figure(title, 1)
+    fig, (ce, mae, acc) = _figure(title, 2, cols=3)
     if train_points:
         x, y = _points([p[0] for p in train_points], [p[1] for p in train_points])
         ce.plot(x, y, color="tab:blue", linewidth=1.2, label="train loss (sampled draws)")
     else:
         x, y = _points(ep, [e.get("train_loss") for e in epochs])
         ce.plot(x, y, "o-", color="tab:blue", label="train loss (sampled draws)")
-    x, y = _points(ep, [e.get("val_ce") for e in epochs])
-    ce.plot(x, y, "o-", color="tab:orange", linewidth=2, label="val CE", zorder=4)
-    x, y = _points(ep, [e.get("val_mae") for e in epochs])
-    mae.plot(x, y, "o-", color="tab:green", linewidth=2, label="val MAE", zorder=4)
+    lines = ((ce, "val_ce", "val CE", "tab:orange"), (mae, "val_mae", "val MAE", "tab:green"),
+             (acc, "val_acc_buttons", "buttons", "tab:purple"), (acc, "val_acc_camera", "camera", "tab:brown"))
+    for ax, key, label, color in lines:
+        x, y = _points(ep, [e.get(key) for e in epochs])
+        ax.plot(x, y, "o-", color=color, linewidth=2, label=label, zorder=4)
+        x, y = _points(ep, [e.get(key + "_change") for e in epochs])
+        ax.plot(x, y, "^:", color=color, linewidth=1.2, label=f"{label}, change steps", zorder=4)
     if prior:
         _prior_line(ce, prior.get("val_ce"))
         _prior_line(mae, prior.get("val_mae"))
     _style(ce, "cross-entropy", "CE (nats)", last)
     _style(mae, "MAE (binary action vectors)", "MAE", last)
+    _style(acc, "validation accuracy", "accuracy", last)
     return _write(fig, path)
 
 
@@ -117,23 +125,27 @@ def comparison(path, summary: dict, title: str = "") -> Path:
     """
     colors: dict[str, str] = {}
     runs = summary.get("runs", [])
-    fig, (ce, mae) = _figure(title, math.ceil((len(runs) + 1) / 3))
+    fig, axes = _figure(title, math.ceil((len(runs) + 2) / 3), rows=2)
+    panels = (("val_ce", "validation cross-entropy", "CE (nats)"), ("val_mae", "validation MAE (binary action vectors)", "MAE"),
+              ("val_acc_buttons", "button accuracy", "accuracy"),
+              ("val_acc_buttons_change", "button accuracy on change steps (copy: 0)", "accuracy"))
     last = 1
     for run in runs:
         color = colors.setdefault(run["backbone"], PALETTE[len(colors) % len(PALETTE)])
         ep = [e["epoch"] for e in run["epochs"]]
         last = max([last] + ep)
-        style = "o-" if run["adapter"] == "transformer" else "s--"
+        ablated = run.get("ablation", "none") != "none"
+        style = ("^:" if ablated else "o-") if run["adapter"] == "transformer" else "s--"
         label = run.get("name", f"{run['backbone']}-{run['adapter']}")
-        for ax, key in ((ce, "val_ce"), (mae, "val_mae")):
+        for ax, (key, _, _) in zip(axes, panels):
             x, y = _points(ep, [e.get(key) for e in run["epochs"]])
-            ax.plot(x, y, style, color=color, linewidth=1.8, markersize=5, label=label, zorder=4)
-    prior = summary.get("baselines", {}).get("prior")
-    if prior:
-        _prior_line(ce, prior.get("val_ce"), "class prior")
-        _prior_line(mae, prior.get("val_mae"), "class prior")
-    _style(ce, "validation cross-entropy", "CE (nats)", last)
-    _style(mae, "validation MAE (binary action vectors)", "MAE", last)
+            ax.plot(x, y, style, color=color, linewidth=1.2 if ablated else 1.8, markersize=5, label=label, zorder=4)
+    for name, style, label in (("prior", PRIOR_STYLE, "class prior"), ("copy", COPY_STYLE, "repeat previous action")):
+        b = summary.get("baselines", {}).get(name) or {}
+        for ax, (key, _, _) in zip(axes, panels):
+            _prior_line(ax, b.get(key), label, style)
+    for ax, (_, head, ylabel) in zip(axes, panels):
+        _style(ax, head, ylabel, last)
     return _write(fig, path)
 
 
