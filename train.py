@@ -34,7 +34,7 @@ from jaxadapter.training.config import AntiCopyConfig, TrainConfig
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
-DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
+DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 12, 500, 0
 DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 0.5  # 1 x 300 keeps the demo's time; 0.5: README "Playing"
 
 

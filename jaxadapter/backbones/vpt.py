@@ -824,16 +824,19 @@ def convert_checkpoint(model_path, weights_path) -> tuple[dict, dict, dict]:
 
 
 def demo_config() -> VPTConfig:
-    """A small VPT-shaped network (same key structure as the released ones, 128x128 input) for demos and tests."""
+    """A small VPT-shaped network (same key structure as the released ones) for demos and tests: 64x64 input
+    (a quarter of the released CNN's pixels, so the demo extracts its features fast) and 192-d latents, the
+    width of :func:`jaxadapter.backbones.siglip.demo_config`'s embedding, so that the demo's adapters over
+    either backbone have the same shapes and share their compiled train steps."""
     return VPTConfig(
-        img_shape=(128, 128, 3),
+        img_shape=(64, 64, 3),
         impala_width=1,
         impala_chans=(16, 32, 32),
         post_pool_groups=1,
         conv_norm_groups=1,
         first_conv_norm=False,
         dense_layer_norm=True,
-        hidsize=256,
+        hidsize=192,
         use_pre_lstm_ln=False,
         n_recurrence_layers=2,
         attention_heads=4,

@@ -85,7 +85,7 @@ class AntiCopyConfig:
     what an adapter takes from each input (:func:`jaxadapter.data.sampling.withhold`)."""
 
     history_dropout: float = 0.0
-    change_weight: float = 1.0
+    change_weight: float = 2.0  # measured: README "Does the adapter see?"
     ablation: str = "none"
 
     def __post_init__(self):
