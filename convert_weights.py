@@ -7,7 +7,8 @@
 Same as ``python -m jaxadapter.convert``.
 """
 
-from jaxadapter.convert import main
+import runpy
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # run as that module runs, so that --help and a bad flag answer before jax and torch are imported
+    runpy.run_module("jaxadapter.convert", run_name="__main__")

@@ -16,21 +16,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 import time
 from pathlib import Path
 
-import jax
-
-import jaxadapter.distributed as distributed
-from jaxadapter.backbones import DEFAULT_PRECISION, PRECISIONS, siglip, vpt
-from jaxadapter.backbones.checkpoints import save_converted
-from jaxadapter.cli import run
-from jaxadapter.data import contractor, synthetic
-from jaxadapter.errors import JaxAdapterError
-from jaxadapter.rollout import online_column
-from jaxadapter.training import adapters, experiment
-from jaxadapter.training.config import TrainConfig
+from jaxadapter import args as A
+from jaxadapter.cli import run, start
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
@@ -38,59 +30,100 @@ DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
 DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 0.5  # 1 x 300 keeps the demo's time; 0.5: README "Playing"
 
 
-def parse_args(argv):
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    """Every flag is checked here (``type=`` from :mod:`jaxadapter.args`, :func:`check_args` for the flags that
+    go together), before anything is imported or written. Training options default to None: given, they
+    override the recorded configuration of a resumed run, else the defaults their help names."""
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], formatter_class=A.HelpFormatter)
     p.add_argument("--data", type=Path, help="folder of recordings (NAME.mp4 + NAME.jsonl, searched recursively)")
     p.add_argument("--backbone", type=Path, action="append", help="converted backbone folder (repeat with --compare)")
     p.add_argument("--adapter", choices=["transformer", "film"], default="transformer")
     p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
     p.add_argument("--name", help="run name under runs/ (default: from backbone and adapter, or 'compare')")
-    p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written (default runs/)")
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written")
     p.add_argument("--cache", type=Path, help="feature cache folder, for one backbone (default: cache/<data>-<backbone>-<hash>)")
-    p.add_argument("--dtype", choices=["float16", "float32"], default="float16", help="feature cache dtype")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch", type=int)
-    p.add_argument("--window", type=int, help="window length T (frames o_1..o_T, actions a_1..a_{T-1}, target a_T)")
-    p.add_argument("--stride", type=int, help="take a window every STRIDE steps")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--seed", type=int)
-    p.add_argument("--balance-power", type=float, help="class-balanced sampling: 0 uniform, 1 fully balanced")
-    p.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run of the same --name")
+    p.add_argument("--dtype", choices=A.FEATURE_DTYPES, default="float16", help="feature cache dtype")
+    t = p.add_argument_group("training (given with --resume, an option overrides the resumed run's)")
+    t.add_argument("--epochs", type=A.positive_int, help="passes over the training windows (default 4)")
+    t.add_argument("--batch", type=A.positive_int, help="windows per step, over all devices (default 64)")
+    t.add_argument("--window", type=A.int_at_least(2),
+                   help="window length T: frames o_1..o_T, actions a_1..a_{T-1}, target a_T (default 16)")
+    t.add_argument("--stride", type=A.positive_int, help="take a window every STRIDE steps (default 1)")
+    t.add_argument("--lr", type=A.positive_float, help="peak learning rate of AdamW (default 0.002)")
+    t.add_argument("--seed", type=A.nonneg_int, help="seed of the initialisation, the split and the draws (default 0)")
+    t.add_argument("--balance-power", type=A.fraction, metavar="P",
+                   help="class-balanced draws, weight count^-P: 0 uniform, 1 fully balanced (default 0.25)")
+    t.add_argument("--precision", choices=A.PRECISION_CHOICES, default="auto",
+                   help="compute precision of extraction and of the adapter step; auto: bf16 where the machine has "
+                        "bfloat16 units (a GPU or TPU, an x86 CPU with AMX or AVX512-BF16), else fp32, or the "
+                        "precision of a feature cache already made (bf16: bfloat16 products with float32 "
+                        "accumulation, norms and softmax)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue interrupted runs from their last checkpoint")
+    g.add_argument("--overwrite", action="store_true", help="train the runs of an existing --name again; each one is "
+                   "replaced once its new training is complete")
     p.add_argument("--compile-cache", type=Path, default=Path("cache/xla"),
-                   help="where XLA keeps compiled train steps between runs (default cache/xla; '' to turn off)")
-    p.add_argument("--rollouts", type=int, metavar="N", help="after training, play every run's agent N episodes in the "
-                   f"synthetic world (python -m jaxadapter.rollout; demo default {DEMO_ROLLOUTS}, else off)")
-    p.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
-                   help=f"compute precision of extraction and of the adapter step (default {DEFAULT_PRECISION}; "
-                        "bf16: bfloat16 products with float32 accumulation, norms and softmax)")
-    r = p.add_argument_group("reading recordings (as VPT's pipeline by default)")
-    r.add_argument("--keep-null", action="store_true", help="keep the null actions VPT's BC pipeline drops")
-    r.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (VPT truncates)")
-    r.add_argument("--join-segments", action="store_true", help="join a session's 5-minute segments into one episode")
-    r.add_argument("--frame-slack", type=int, default=0, help="accept up to K more frames than lines or fewer")
-    distributed.add_arguments(p)
-    return p.parse_args(argv)
+                   help="where XLA keeps compiled train steps between runs ('' to turn off)")
+    p.add_argument("--rollouts", type=A.nonneg_int, metavar="N", help="after training, play every run's agent N episodes "
+                   f"in the synthetic world (python -m jaxadapter.rollout; demo default {DEMO_ROLLOUTS}, else off)")
+    A.add_reader_arguments(p)
+    A.add_distributed_arguments(p)
+    return p
 
+
+def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The checks that involve several flags (``p.error``: usage and one line, exit 2)."""
+    if (args.data is None) != (args.backbone is None):
+        p.error("give both --data and --backbone (or neither, for the demo)")
+    if args.backbone and len(args.backbone) > 1 and not args.compare:
+        p.error("several --backbone values need --compare")
+    if args.backbone and len(args.backbone) > 1 and args.cache:
+        p.error("--cache names one backbone's cache; leave it out with several --backbone")
+    A.check_distributed(p, args)
+
+
+def parse_args(argv):
+    p = build_parser()
+    args = p.parse_args(argv)
+    check_args(p, args)
+    return args
+
+
+start(__name__, lambda: parse_args(sys.argv[1:]))  # --help and bad flags answer here, before jax is imported
+
+import jax  # noqa: E402
+
+import jaxadapter.distributed as distributed  # noqa: E402
+from jaxadapter.backbones import resolve_precision, siglip, vpt  # noqa: E402
+from jaxadapter.backbones.checkpoints import save_converted  # noqa: E402
+from jaxadapter.data import contractor, synthetic  # noqa: E402
+from jaxadapter.errors import JaxAdapterError  # noqa: E402
+from jaxadapter.rollout import online_column  # noqa: E402
+from jaxadapter.training import adapters, experiment  # noqa: E402
+from jaxadapter.training.config import TrainConfig  # noqa: E402
 
 ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": adapters.FilmAdapterConfig}
 
 
-def train_config_factory(args):
+def train_config_factory(args, precision: str | None = None):
     """``(adapter kind, feature_dim, recorded) -> TrainConfig``: the options given on the command line over
     the recorded configuration of the run being resumed (``--resume`` needs no options repeated), else over
-    the defaults."""
+    the defaults. ``precision``: the adapter step's, ``--precision auto`` resolved (a resumed run keeps its own
+    unless ``--precision`` names one)."""
 
     def given(**kv):
         return {k: v for k, v in kv.items() if v is not None}
 
     def make(kind: str, feature_dim: int, recorded: TrainConfig | None) -> TrainConfig:
-        if recorded is None or recorded.adapter.kind != kind:
+        auto = args.precision == "auto"
+        fresh = recorded is None or recorded.adapter.kind != kind
+        step_precision = (precision or "fp32") if auto and fresh else None if auto else args.precision
+        if fresh:
             recorded = TrainConfig(ADAPTER_CONFIGS[kind](feature_dim=feature_dim))
         return dataclasses.replace(
             recorded,
             adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim,
-                                        **given(window=args.window, precision=args.precision)),
+                                        **given(window=args.window, precision=step_precision)),
             data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
@@ -124,7 +157,20 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    return run(lambda: _train_everywhere(args), resume_hint="run the same command with --resume to continue")
+    if args.overwrite:  # --resume would be refused beside --overwrite, and the runs not yet replaced are whole
+        hint = ("the runs not trained again yet are kept as they were (a run is replaced only once its new training "
+                "is complete); run the same command again to replace them")
+    else:
+        hint = f"run {_command_with('--resume')} to continue"
+    return run(lambda: _train_everywhere(args), resume_hint=hint)
+
+
+def _command_with(flag: str) -> str:
+    """The command line that was run, with ``flag`` added (once), as a user would type it again."""
+    words = [Path(sys.argv[0]).name if sys.argv and sys.argv[0].endswith("train.py") else "train.py", *sys.argv[1:]]
+    if flag not in words:
+        words.append(flag)
+    return "python " + " ".join(shlex.quote(w) for w in words)
 
 
 def _train_everywhere(args) -> int:
@@ -139,22 +185,14 @@ def _train(args) -> int:
         # A warm rerun (data and feature caches present) otherwise spends most of its first epochs compiling
         # the same train and eval steps again, one pair per backbone x adapter.
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache.resolve()))
-    if args.resume and args.overwrite:
-        raise JaxAdapterError("--resume continues a run and --overwrite replaces it: give one of them")
     demo = args.data is None and args.backbone is None
     if demo:
         if not args.overwrite:  # refuse before making the demo's data (run_grid removes the old run otherwise)
             experiment.claim_run_dir(args.runs / (args.name or "default"), args.resume, overwrite=False)
         data, backbones = prepare_demo()
         kinds, name = ("transformer", "film"), args.name or "default"
-    else:
-        if args.data is None or not args.backbone:
-            raise JaxAdapterError("give both --data and --backbone (or neither, for the demo)")
+    else:  # check_args made sure of --data with --backbone, --compare with several, no --cache with several
         data, backbones = args.data, tuple(args.backbone)
-        if len(backbones) > 1 and not args.compare:
-            raise JaxAdapterError("several --backbone values need --compare")
-        if len(backbones) > 1 and args.cache:
-            raise JaxAdapterError("--cache names one backbone's cache; leave it out with several --backbone")
         kinds = ("transformer", "film") if args.compare else (args.adapter,)
         name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
     if not data.is_dir():
@@ -170,7 +208,7 @@ def _train(args) -> int:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
                                args.overwrite, options, precision=args.precision)
-    summary = experiment.run_grid(spec, train_config_factory(args))
+    summary = experiment.run_grid(spec, train_config_factory(args, resolve_precision(args.precision)[0]))
     print()
     print(experiment.format_table(summary))
     print()

@@ -9,12 +9,24 @@
 * 130: interrupted (Ctrl-C), with one line saying how to resume;
 * a closed pipe (``... | head``): the rest of the listing is dropped without a word; exit 0 when it closed
   while the command was still printing (the reader asked for no more), else the command's own code.
+
+Ctrl-C gives the one line and 130 at every moment of a command, start-up included: a command calls
+:func:`start` at the top of its file, before its heavy imports, which parses its flags (``--help`` and a bad
+value answer before jax is imported) and, until :func:`run` begins, ends the process at once on SIGINT
+(nothing has been written yet; a ``KeyboardInterrupt`` raised inside ``import jax`` would be a traceback).
+While :func:`run` runs, SIGINT raises ``KeyboardInterrupt`` as usual, so ``finally`` blocks clean up, except
+inside a garbage-collector callback (jax installs one), where Python would print "Exception ignored" and
+drop it; there it is raised again a moment later, once the callback has returned.
 """
 
 from __future__ import annotations
 
+import _thread
+import gc
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 from .errors import JaxAdapterError
@@ -23,9 +35,34 @@ EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
 
 
+def start(module_name: str, parse: Callable[[], object], resume_hint: str = "nothing was written; run the same command again") -> None:
+    """At the top of a command's file, before its heavy imports: when it runs as the program (``module_name ==
+    "__main__"``), Ctrl-C ends it at once with one line and exit 130, and ``parse()`` checks its flags
+    (argparse exits on ``--help`` or a bad value). Imported as a module, nothing happens."""
+    if module_name != "__main__":
+        return
+    line = f"interrupted; {resume_hint}\n".encode()
+
+    def stop(signum, frame):  # nothing to clean up yet; exit before a traceback from inside an import
+        os.write(2, line)
+        os._exit(EXIT_INTERRUPTED)
+
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # left alone when ignored (nohup, cmd &)
+        signal.signal(signal.SIGINT, stop)
+    parse()
+
+
 def run(main: Callable[[], int | None], resume_hint: str = "run the same command again to resume") -> int:
     """Call ``main()`` and turn expected failures into one line on stderr and an exit code."""
-    code = _call(main, resume_hint)
+    previous = signal.getsignal(signal.SIGINT)
+    ours = previous is not signal.SIG_IGN and threading.current_thread() is threading.main_thread()
+    if ours:
+        signal.signal(signal.SIGINT, _interrupt)
+    try:
+        code = _call(main, resume_hint)
+    finally:
+        if ours:
+            signal.signal(signal.SIGINT, previous)
     try:  # a closed pipe shows here, not at exit as Python's "Exception ignored ... BrokenPipeError", exit 120
         sys.stdout.flush()
     except BrokenPipeError:
@@ -49,6 +86,19 @@ def _call(main: Callable[[], int | None], resume_hint: str) -> int:
         lead = "\n" if sys.stderr.isatty() else ""
         print(f"{lead}interrupted; {resume_hint}", file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGINT while a command works: ``KeyboardInterrupt``, unless it would be raised inside a garbage-collector
+    callback (Python prints it as "Exception ignored" and the command carries on): then once that returned."""
+    callbacks = {getattr(cb, "__code__", None) for cb in gc.callbacks} - {None}
+    f = frame
+    while f is not None:
+        if f.f_code in callbacks:
+            threading.Timer(0.05, _thread.interrupt_main).start()  # delivered to this handler again
+            return
+        f = f.f_back
+    raise KeyboardInterrupt
 
 
 def os_message(e: OSError) -> str:

@@ -17,32 +17,39 @@ import argparse
 import sys
 from pathlib import Path
 
-from .cli import run
-from .data.contractor import ReaderOptions, check_folder, download, read_index
+from .args import nonneg_int
+from .cli import run, start
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m jaxadapter.contractor", description=__doc__.split("\n")[0],
                                  epilog=__doc__.split("\n\n")[2].replace("``", ""), formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     u = sub.add_parser("urls", help="print the .mp4 and .jsonl URLs an index file lists (no network needed)")
-    u.add_argument("index")
-    u.add_argument("--limit", type=int, default=None)
+    u.add_argument("index", help="an index file of OpenAI's (e.g. find-cave-Jul-28.json, listed in the README of "
+                   "github.com/openai/Video-Pre-Training)")
+    u.add_argument("--limit", type=nonneg_int, default=None, help="only the first N recordings")
     d = sub.add_parser("download", help="download what an index lists (needs network access)")
-    d.add_argument("index")
-    d.add_argument("--out", required=True)
-    d.add_argument("--limit", type=int, default=None)
+    d.add_argument("index", help="an index file, as for urls")
+    d.add_argument("--out", required=True, help="folder to download into")
+    d.add_argument("--limit", type=nonneg_int, default=None, help="only the first N recordings")
     c = sub.add_parser("check", help="find and read every episode under a folder; print counts and problems; "
                        "exit 1 if an episode is unreadable or a file has no pair")
-    c.add_argument("root")
-    c.add_argument("--join-segments", action="store_true")
-    c.add_argument("--frame-slack", type=int, default=0)
-    c.add_argument("--fractional-camera", action="store_true")
-    args = ap.parse_args(argv)
-    if getattr(args, "limit", None) is not None and args.limit < 0:
-        ap.error(f"--limit must be >= 0, got {args.limit}")
-    if getattr(args, "frame_slack", 0) < 0:
-        ap.error(f"--frame-slack must be >= 0, got {args.frame_slack}")
+    c.add_argument("root", help="folder of recordings (NAME.mp4 + NAME.jsonl, searched recursively)")
+    c.add_argument("--join-segments", action="store_true", help="join a session's segments into one episode")
+    c.add_argument("--frame-slack", type=nonneg_int, default=0, metavar="K",
+                   help="accept up to K more frames than lines, or fewer (default 0)")
+    c.add_argument("--fractional-camera", action="store_true", help="keep fractional camera degrees")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+from .data.contractor import ReaderOptions, check_folder, download, read_index  # noqa: E402
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     return run(lambda: _command(args))
 
 

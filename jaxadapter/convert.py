@@ -10,10 +10,46 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-from .backbones import siglip, vpt
-from .backbones.checkpoints import save_converted, summary_line
-from .cli import run
+from .args import describe
+from .cli import run, start
+
+SIGLIP_FAMILIES = {
+    "siglip2": "Google SigLIP2: a local Hugging Face folder of Siglip2Model / Siglip2VisionModel (NaFlex) or a "
+               "fixed-resolution SigLIP2 saved as SiglipModel / SiglipVisionModel (save_pretrained layout)",
+    "siglip": "Google SigLIP 1: a local Hugging Face folder of SiglipModel / SiglipVisionModel (save_pretrained "
+              "layout); the same reader as siglip2, which tells the two apart by the folder's config.json",
+}
+
+
+def parser(prog: str | None = None) -> argparse.ArgumentParser:
+    """``prog``: the name the command was called by (``convert_weights.py`` or ``python -m jaxadapter.convert``)."""
+    p = argparse.ArgumentParser(prog=prog or _prog(), description=describe(__doc__) + " Nothing in a checkpoint is ever executed.")
+    sub = p.add_subparsers(dest="family", required=True)
+    p_vpt = sub.add_parser("vpt", help="OpenAI VPT: a .model file (kwargs) and its .weights (state dict)",
+                           description="Convert an OpenAI VPT checkpoint: a .model file (its kwargs) and its .weights")
+    p_vpt.add_argument("--model", type=Path, required=True, help="e.g. foundation-model-1x.model")
+    p_vpt.add_argument("--weights", type=Path, required=True, help="e.g. foundation-model-1x.weights")
+    p_vpt.add_argument("--out", type=Path, required=True, help="output folder, e.g. weights/vpt-1x")
+    for name, text in SIGLIP_FAMILIES.items():
+        p_sig = sub.add_parser(name, help=text, description=f"Convert {text}. The text tower is dropped.")
+        p_sig.add_argument("--checkpoint", type=Path, required=True,
+                           help="folder with config.json and model.safetensors / shards / pytorch_model.bin")
+        p_sig.add_argument("--out", type=Path, required=True, help=f"output folder, e.g. weights/{name}-b16")
+    return p
+
+
+def _prog() -> str:
+    script = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else ""
+    return script if script.endswith(".py") and script != "convert.py" else "python -m jaxadapter.convert"
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax and torch are imported
+
+from .backbones import siglip, vpt  # noqa: E402
+from .backbones.checkpoints import save_converted, summary_line  # noqa: E402
 
 
 def convert(args: argparse.Namespace) -> int:
@@ -29,29 +65,9 @@ def convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="convert_weights.py",
-        description="Convert released PyTorch checkpoints into jaxadapter backbone folders "
-        "(params.safetensors + config.json). Nothing in a checkpoint is ever executed.",
-    )
-    sub = p.add_subparsers(dest="family", required=True)
-    p_vpt = sub.add_parser("vpt", help="OpenAI VPT: a .model file (kwargs) and its .weights (state dict)")
-    p_vpt.add_argument("--model", required=True, help="e.g. foundation-model-1x.model")
-    p_vpt.add_argument("--weights", required=True, help="e.g. foundation-model-1x.weights")
-    p_vpt.add_argument("--out", required=True, help="output folder, e.g. weights/vpt-1x")
-    for name in ("siglip2", "siglip"):
-        p_sig = sub.add_parser(name, help="a local Hugging Face SigLIP/SigLIP2 folder (save_pretrained layout)")
-        p_sig.add_argument(
-            "--checkpoint", required=True, help="folder with config.json and model.safetensors / shards / pytorch_model.bin"
-        )
-        p_sig.add_argument("--out", required=True, help="output folder, e.g. weights/siglip2-b16")
-    return p
-
-
 def main(argv=None) -> int:
     """``convert_weights.py vpt --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
-    args = parser().parse_args(argv)
+    args = parser().parse_args(argv)  # convert_weights.py calls this
     return run(lambda: convert(args), resume_hint="nothing was written; run it again")
 
 

@@ -22,34 +22,59 @@ from __future__ import annotations
 
 import argparse
 
-import jaxadapter.distributed as distributed
-
-from .backbones import DEFAULT_PRECISION, PRECISIONS
-from .cli import run
-from .data import features as F
-from .data.contractor import ReaderOptions
-from .data.extract import extract, parse_shard
+from .args import (
+    FEATURE_DTYPES,
+    PRECISION_CHOICES,
+    HelpFormatter,
+    add_distributed_arguments,
+    add_reader_arguments,
+    check_distributed,
+    describe,
+    positive_int,
+    shard,
+)
+from .cli import run, start
 
 EXIT_INCOMPLETE = 1  # the run went through, but some episode failed or had no pair
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.extract", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.extract", description=describe(__doc__),
+                                 formatter_class=HelpFormatter)
     ap.add_argument("--backbone", required=True, help="converted backbone folder (weights/NAME)")
     ap.add_argument("--data", required=True, help="recordings folder (contractor NAME.mp4 + NAME.jsonl pairs)")
     ap.add_argument("--out", default=None, help="cache folder (default: cache/<data>-<backbone>-<identity>)")
-    ap.add_argument("--dtype", default="float16", choices=F.FEATURE_DTYPES, help="stored feature dtype")
-    ap.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS,
-                    help=f"backbone compute precision (default {DEFAULT_PRECISION}; recorded in the cache manifest)")
-    ap.add_argument("--shard", default="0/1", help="i/n: do every n-th episode from the i-th (default 0/1)")
-    ap.add_argument("--keep-null", action="store_true", help="keep null-action frames (dropped by default)")
-    ap.add_argument("--float-camera", action="store_true", help="keep fractional camera degrees (truncated by default)")
-    ap.add_argument("--join-segments", action="store_true", help="join consecutive segments of a session into one episode")
-    ap.add_argument("--frame-slack", type=int, default=0, help="tolerated |frames - lines| per segment (tail dropped)")
-    ap.add_argument("--chunk", type=int, default=None, help="frames per encode step (default: the backbone's)")
-    ap.add_argument("--no-progress", action="store_true")
-    distributed.add_arguments(ap)
+    ap.add_argument("--dtype", default="float16", choices=FEATURE_DTYPES, help="stored feature dtype")
+    ap.add_argument("--precision", default="auto", choices=PRECISION_CHOICES,
+                    help="backbone compute precision, recorded in the cache manifest; auto: bf16 where the machine "
+                         "has bfloat16 units (a GPU or TPU, an x86 CPU with AMX or AVX512-BF16), else fp32, or "
+                         "the precision of the cache already at --out")
+    ap.add_argument("--shard", type=shard, default=(0, 1), metavar="i/n",
+                    help="i/n: do every n-th episode from the i-th (default 0/1)")
+    add_reader_arguments(ap)
+    ap.add_argument("--chunk", type=positive_int, default=None, help="frames per encode step (default: the backbone's)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_distributed_arguments(ap)
+    return ap
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = parser()
     args = ap.parse_args(argv)
+    check_distributed(ap, args)
+    return args
+
+
+start(__name__, parse_args)  # --help and bad flags answer here, before jax is imported
+
+import jaxadapter.distributed as distributed  # noqa: E402
+
+from .data.contractor import ReaderOptions  # noqa: E402
+from .data.extract import extract  # noqa: E402
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     return run(lambda: _extract(args))
 
 
@@ -63,7 +88,7 @@ def _extract(args) -> int:
     )
     with distributed.stop_if_lost():  # several processes: a lost one ends this one with a line, not a hang
         summary = extract(
-            args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=parse_shard(args.shard),
+            args.backbone, args.data, args.out, options=options, dtype=args.dtype, shard=args.shard,
             progress=not args.no_progress, chunk=args.chunk, precision=args.precision,
         )
     return 0 if summary["ok"] else EXIT_INCOMPLETE

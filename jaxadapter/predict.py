@@ -30,15 +30,34 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
-
-import jaxadapter.actions as actions
-
-from .agent import Agent, to_env
+from .args import HelpFormatter, describe, nonneg_int
 from .cli import run as run_cli
-from .data import contractor
-from .errors import PredictError
-from .utils import atomic_write_bytes, atomic_write_json
+from .cli import start
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.predict", description=describe(__doc__),
+                                 formatter_class=HelpFormatter)
+    ap.add_argument("--run", required=True, type=Path, help="training run folder (runs/NAME/<backbone>-<adapter>)")
+    ap.add_argument("--video", required=True, type=Path, help="the video (.mp4)")
+    ap.add_argument("--jsonl", type=Path, help="its recorded actions, for the per-frame comparison and metrics")
+    ap.add_argument("--out", type=Path, help="output .jsonl (default RUN/predictions/<video name>.jsonl)")
+    ap.add_argument("--backbone", type=Path, help="backbone folder (default: the one the run recorded)")
+    ap.add_argument("--sample", action="store_true", help="sample actions instead of taking the argmax")
+    ap.add_argument("--seed", type=nonneg_int, default=0, help="seed of the draws of --sample")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+import numpy as np  # noqa: E402
+
+import jaxadapter.actions as actions  # noqa: E402
+
+from .agent import Agent, to_env  # noqa: E402
+from .data import contractor  # noqa: E402
+from .errors import PredictError  # noqa: E402
+from .utils import atomic_write_bytes, atomic_write_json  # noqa: E402
 
 
 def _video_frames(path: Path, size_hw, chunk: int = 64):
@@ -197,15 +216,7 @@ def _finish(s: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.predict", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", required=True, type=Path, help="training run folder (runs/NAME)")
-    ap.add_argument("--video", required=True, type=Path, help="the video (.mp4)")
-    ap.add_argument("--jsonl", type=Path, help="its recorded actions, for the per-frame comparison and metrics")
-    ap.add_argument("--out", type=Path, help="output .jsonl (default RUN/predictions/<video name>.jsonl)")
-    ap.add_argument("--backbone", type=Path, help="backbone folder (default: the one the run recorded)")
-    ap.add_argument("--sample", action="store_true", help="sample actions instead of taking the argmax")
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
     return run_cli(lambda: _predict(args))
 
 

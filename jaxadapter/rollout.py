@@ -46,27 +46,49 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from .args import HelpFormatter, nonneg_int, positive_float, positive_int
+from .cli import run, start
 
-import jaxadapter.actions as A
+DEFAULT_SEED = 1000  # far from the demo data's seed 0
+ROLLOUTS = "rollouts"
 
-from .agent import Agent, to_env
-from .cli import run
-from .data import sampling
-from .data.contractor import ReaderOptions
-from .data.env import SyntheticEnv, is_target
-from .data.features import open_cache
-from .data.synthetic import FPS, HEIGHT, WIDTH, session_prefix
-from .errors import CacheError, EnvError
-from .training import loop as training
-from .utils import atomic_write_json
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.rollout", description=__doc__.split("\n")[0],
+                                 formatter_class=HelpFormatter)
+    ap.add_argument("--run", type=Path, required=True, help="a training run folder (runs/NAME/<backbone>-<adapter>)")
+    ap.add_argument("--episodes", type=positive_int, default=4, help="worlds to play (seeds S .. S+N-1)")
+    ap.add_argument("--frames", type=positive_int, default=600, help="steps per episode (20 per second)")
+    ap.add_argument("--seed", type=nonneg_int, default=DEFAULT_SEED, help="first world seed S")
+    ap.add_argument("--temperature", type=positive_float,
+                    help="sample the agent's actions at this temperature (default: argmax; train.py's grid plays 0.5)")
+    ap.add_argument("--out", type=Path, help=f"folder for summary.json and the videos (default: RUN/{ROLLOUTS}, "
+                    "where train.py --rollouts writes its own)")
+    ap.add_argument("--video", action="store_true", help="write seed-<s>.mp4 of each agent episode")
+    ap.add_argument("--backbone", type=Path, help="converted backbone folder (default: the one the run records)")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+import numpy as np  # noqa: E402
+
+import jaxadapter.actions as A  # noqa: E402
+
+from .agent import Agent, to_env  # noqa: E402
+from .data import sampling  # noqa: E402
+from .data.contractor import ReaderOptions  # noqa: E402
+from .data.env import SyntheticEnv, is_target  # noqa: E402
+from .data.features import open_cache  # noqa: E402
+from .data.synthetic import FPS, HEIGHT, WIDTH, session_prefix  # noqa: E402
+from .errors import CacheError, EnvError  # noqa: E402
+from .training import loop as training  # noqa: E402
+from .utils import atomic_write_json  # noqa: E402
 
 SCORES = ("blocks_broken", "items_collected", "distance", "stuck_fraction", "gui_fraction", "agreement_buttons",
           "agreement_camera")
 POLICIES = ("agent", "scripted", "random", "null")
 BASELINES = ("scripted", "random", "null")
-DEFAULT_SEED = 1000  # far from the demo data's seed 0
-ROLLOUTS = "rollouts"
 
 
 # ------------------------------------------------------------------------------------------ labels
@@ -234,8 +256,9 @@ def held_out_check(run: dict, run_dir, seeds) -> None:
 
 
 def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, temperature: float | None = None,
-                 video: bool = False, backbone=None, log=print, shared: dict | None = None) -> dict:
-    """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs).
+                 video: bool = False, backbone=None, log=print, shared: dict | None = None, out_dir=None) -> dict:
+    """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs),
+    or ``out_dir/summary.json``.
 
     ``shared``: a dict kept across calls (the runs of a grid) in which the scripted and null agents' scores,
     which do not depend on the run, are reused by world and reader options instead of played again.
@@ -254,7 +277,7 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
     agent = Agent(backbone, run_dir, sample=temperature is not None, temperature=temperature or 1.0)
     policies = {"agent": AgentPolicy(agent), "scripted": ScriptedPolicy(),
                 "random": RandomPolicy(*training_prior(run_dir, run_info)), "null": NullPolicy()}
-    out_dir = run_dir / ROLLOUTS
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / ROLLOUTS
     out_dir.mkdir(parents=True, exist_ok=True)
     per_episode = []
     seconds = dict.fromkeys(POLICIES, 0.0)
@@ -317,17 +340,40 @@ def _pressed(action: dict) -> list[str]:
     return [k for k in A.ENV_KEYS if k != "camera" and int(np.asarray(action.get(k, 0)).reshape(-1)[0])]
 
 
+def outlined_text(img: np.ndarray, s: str, origin: tuple[int, int], colour, scale: float = 0.5) -> None:
+    """``s`` in ``colour`` with a 1-px black outline, drawn into ``img`` (BGR uint8) in place.
+
+    The outline is the text's own mask grown by a pixel, not the text drawn again thicker: a Hershey font's
+    advance grows with the thickness (at 0.5 a 23-character line is 171 px wide at thickness 1 and 180 px
+    at 3), so a thick outline runs ahead of the letters and reads as doubled characters at the line's end.
+    """
+    import cv2
+
+    (w, h), base = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = origin
+    top, bottom = max(y - h - 2, 0), min(y + base + 2, img.shape[0])
+    left, right = max(x - 2, 0), min(x + w + 2, img.shape[1])
+    if top >= bottom or left >= right:
+        return
+    mask = np.zeros((bottom - top, right - left), np.uint8)
+    cv2.putText(mask, s, (x - left, y - top), cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1, cv2.LINE_AA)
+    outline = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    band = img[top:bottom, left:right].astype(np.float32)
+    band *= 1.0 - outline[..., None] / 255.0
+    a = mask[..., None] / 255.0
+    band = band * (1.0 - a) + np.asarray(colour, np.float32) * a
+    img[top:bottom, left:right] = np.clip(np.rint(band), 0, 255).astype(np.uint8)
+
+
 def annotate(pov_rgb: np.ndarray, action: dict, scripted: dict, tally: dict) -> np.ndarray:
     """A video frame (BGR): the observation with the chosen action (buttons, a camera arrow of 12 px a degree
     from the crosshair), the scripted player's choice, and the score so far."""
     import cv2
 
     img = cv2.cvtColor(pov_rgb, cv2.COLOR_RGB2BGR)
-    font = cv2.FONT_HERSHEY_SIMPLEX
 
     def text(s, y, colour):
-        cv2.putText(img, s, (8, y), font, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(img, s, (8, y), font, 0.5, colour, 1, cv2.LINE_AA)
+        outlined_text(img, s, (8, y), colour)
 
     pitch, yaw = np.asarray(action.get("camera", (0.0, 0.0)), np.float64).reshape(2)
     cx, cy = WIDTH // 2, HEIGHT // 2
@@ -405,29 +451,18 @@ def _num(v, digits: int) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.rollout", description=__doc__.split("\n")[0])
-    ap.add_argument("--run", type=Path, required=True, help="a training run folder (runs/NAME/<backbone>-<adapter>)")
-    ap.add_argument("--episodes", type=int, default=4, help="worlds to play (seeds S .. S+N-1)")
-    ap.add_argument("--frames", type=int, default=600, help="steps per episode (20 per second)")
-    ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"first world seed (default {DEFAULT_SEED})")
-    ap.add_argument("--temperature", type=float, help="sample the agent's actions at this temperature (default: argmax)")
-    ap.add_argument("--video", action="store_true", help="write rollouts/seed-<s>.mp4 of each agent episode")
-    ap.add_argument("--backbone", type=Path, help="converted backbone folder (default: the one the run records)")
-    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.episodes < 1 or args.frames < 1 or args.seed < 0:
-        ap.error(f"--episodes and --frames must be >= 1 and --seed >= 0, got {args.episodes}, {args.frames}, {args.seed}")
-    if args.temperature is not None and not args.temperature > 0:
-        ap.error(f"--temperature must be > 0, got {args.temperature}")
+    args = parser().parse_args(sys.argv[1:] if argv is None else argv)
     return run(lambda: _main(args))
 
 
 def _main(args) -> int:
     t0 = time.perf_counter()
-    summary = run_rollouts(args.run, args.episodes, args.frames, args.seed, args.temperature, args.video, args.backbone)
+    summary = run_rollouts(args.run, args.episodes, args.frames, args.seed, args.temperature, args.video, args.backbone,
+                           out_dir=args.out)
     seeds = f"seeds {args.seed}..{args.seed + args.episodes - 1}"
     print()
     print(format_table(summary, f"rollouts of {args.run} ({args.episodes} x {args.frames} steps, {seeds}):"))
-    print(f"summary: {args.run / ROLLOUTS / 'summary.json'}  ({time.perf_counter() - t0:.0f} s)")
+    print(f"summary: {(args.out or args.run / ROLLOUTS) / 'summary.json'}  ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

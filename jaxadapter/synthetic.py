@@ -10,24 +10,31 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .cli import run
-from .data.synthetic import write_dataset
-from .errors import JaxAdapterError
+from .args import HelpFormatter, describe, nonneg_int, positive_int
+from .cli import run, start
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.synthetic", description=describe(__doc__),
+                                 formatter_class=HelpFormatter)
+    ap.add_argument("--out", required=True, help="folder to write NAME.mp4 + NAME.jsonl pairs into")
+    ap.add_argument("--episodes", type=nonneg_int, default=4, help="episodes to write")
+    ap.add_argument("--frames", type=positive_int, default=1200, help="frames per episode (20 per second)")
+    ap.add_argument("--seed", type=nonneg_int, default=0, help="the world's seed (the same seed, the same files)")
+    ap.add_argument("--segment-frames", type=positive_int, default=None,
+                    help="split episodes into segments of this many frames")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+from .data.synthetic import write_dataset  # noqa: E402
+from .errors import JaxAdapterError  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.synthetic", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", required=True, help="folder to write NAME.mp4 + NAME.jsonl pairs into")
-    ap.add_argument("--episodes", type=int, default=4)
-    ap.add_argument("--frames", type=int, default=1200, help="frames per episode (20 per second)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--segment-frames", type=int, default=None, help="split episodes into segments of this many frames")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    if args.episodes < 0 or args.frames <= 0:
-        ap.error(f"--episodes must be >= 0 and --frames > 0, got {args.episodes} and {args.frames}")
-    if args.segment_frames is not None and args.segment_frames <= 0:
-        ap.error(f"--segment-frames must be > 0, got {args.segment_frames}")
+    args = parser().parse_args(argv)
     return run(lambda: _write(args))
 
 

@@ -308,7 +308,7 @@ def test_bad_input_messages(tmp_path):
     mp4.write_bytes(struct.pack(">I4s", 16, b"ftyp") + b"isom\0\0\0\0" + struct.pack(">I4s", 12, b"mdat") + b"abcd")
     assert C.video_problem(mp4).startswith("no 'moov' box")
     msg, (mp4, jsonl) = err("more_lines")
-    assert str(mp4) in msg and "6 frames" in msg and "8 lines" in msg and "frame_slack=2" in msg
+    assert str(mp4) in msg and "6 frames" in msg and "8 lines" in msg and "--frame-slack 2" in msg
     msg, (mp4, jsonl) = err("fewer_lines", frames=True)
     assert str(mp4) in msg and "6 frames" in msg and "5 lines" in msg
     msg, _ = err("off_by_one")

@@ -23,6 +23,9 @@ Every backbone class offers:
 from __future__ import annotations
 
 import os
+from pathlib import Path
+
+import jax
 
 import jaxadapter.nn as nn
 
@@ -32,10 +35,56 @@ from .siglip import SiglipBackbone
 from .vpt import VPTBackbone
 
 PRECISIONS = tuple(nn.PRECISIONS)  # ("fp32", "bf16")
-# What the command lines use when not told: measured, see the README's "Speed" section. On CPUs without
-# bfloat16 units (no AMX / AVX512-BF16: XLA and PyTorch then run a bf16 product at 0.3-0.7x the fp32 rate)
-# bf16 only loses; choose --precision bf16 on GPUs and on CPUs that have them.
-DEFAULT_PRECISION = "fp32"
+# What the command lines use when not told: "auto", resolved by auto_precision. Measured, see the README's
+# "Speed" section: on CPUs without bfloat16 units (no AMX / AVX512-BF16: XLA and PyTorch then run a bf16
+# product at 0.3-0.7x the fp32 rate) bf16 only loses; with them (and on GPUs) it wins.
+DEFAULT_PRECISION = "auto"
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of x86 bfloat16 units (AMX tiles, AVX512-BF16)
+
+
+def auto_precision(cpuinfo: str | None = None, backend: str | None = None,
+                   compute_capability: str | None = None) -> tuple[str, str]:
+    """``(precision, why)``: ``"bf16"`` where the machine has bfloat16 units, else ``"fp32"``.
+
+    ``backend``: JAX's platform (default :func:`jax.default_backend`); a TPU, and a GPU of compute capability
+    8.0 or more (Ampere on; older ones have no bf16 tensor cores), take bf16. On a CPU, ``cpuinfo`` (the text
+    of ``/proc/cpuinfo``, read when not given) decides: an x86 CPU whose flags include ``amx_bf16`` or
+    ``avx512_bf16``; anything else (no such flag, or no ``/proc/cpuinfo``) runs fp32.
+    """
+    backend = backend or jax.default_backend()
+    if backend == "tpu":
+        return "bf16", "a TPU"
+    if backend != "cpu":
+        if compute_capability is None:
+            compute_capability = getattr(jax.devices()[0], "compute_capability", None)
+        try:
+            if compute_capability is not None and float(compute_capability) < 8.0:
+                return "fp32", f"a {backend} device of compute capability {compute_capability} (no bf16 tensor cores)"
+        except ValueError:
+            pass
+        return "bf16", f"a {backend} device"
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            cpuinfo = ""
+    flags = set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            flags.update(value.split())
+    found = [f for f in BF16_CPU_FLAGS if f in flags]
+    if found:
+        return "bf16", f"this CPU has bfloat16 units ({', '.join(found)})"
+    return "fp32", "this CPU has no bfloat16 units (no amx_bf16 or avx512_bf16 flag)"
+
+
+def resolve_precision(precision: str) -> tuple[str, str]:
+    """``"auto"`` -> :func:`auto_precision`; ``"fp32"`` / ``"bf16"`` as given (``why``: "as asked")."""
+    if precision == "auto":
+        return auto_precision()
+    nn.compute_dtype(precision)  # a ValueError naming the choices
+    return precision, "as asked"
 
 
 def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
@@ -55,4 +104,4 @@ def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
     raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
 
 
-__all__ = ["load_backbone", "save_converted", "PRECISIONS", "DEFAULT_PRECISION"]
+__all__ = ["load_backbone", "save_converted", "PRECISIONS", "DEFAULT_PRECISION", "auto_precision", "resolve_precision"]

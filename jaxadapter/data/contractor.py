@@ -392,8 +392,8 @@ def _rows_for_segment(mp4: Path, jsonl: Path, n_lines: int, n_frames: int, optio
     more = "more" if n_frames > n_lines else "fewer"
     raise EpisodeError(
         f"{mp4}: the video has {n_frames} frames but {jsonl.name} has {n_lines} lines ({diff} {more} frames "
-        f"than lines; recordings pair one frame with one line). ReaderOptions(frame_slack={diff}) would drop "
-        "the unmatched tail instead"
+        f"than lines; recordings pair one frame with one line). --frame-slack {diff} (train.py, python -m "
+        "jaxadapter.extract) would drop the unmatched tail instead"
     )
 
 

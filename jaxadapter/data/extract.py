@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import json
 import os
 import queue
 import threading
@@ -37,7 +38,7 @@ import numpy as np
 import jaxadapter.actions as actions
 import jaxadapter.distributed as distributed
 
-from ..backbones import load_backbone, vpt
+from ..backbones import load_backbone, resolve_precision, vpt
 from ..errors import ExtractError
 from ..utils import progress_bar, put_until_stopped
 from . import contractor
@@ -183,10 +184,41 @@ def load_actions(contractor, ep, options) -> dict:
 
 def _load_backbone(backbone, precision: str | None):
     if isinstance(backbone, (str, os.PathLike)):
-        return load_backbone(backbone, precision=precision or "fp32")
+        return load_backbone(backbone, precision=resolve_precision(precision or "fp32")[0])
+    if precision == "auto":
+        return backbone
     if precision is not None and getattr(backbone, "precision", "fp32") != precision:
         raise ExtractError(f"the backbone was loaded at precision {getattr(backbone, 'precision', 'fp32')}, not {precision}")
     return backbone
+
+
+def cache_for(bb, data_dir, cache_dir, options, dtype: str, auto: bool) -> tuple[object, Path, str | None]:
+    """``(backbone, cache folder, why)``: where ``bb``'s features of ``data_dir`` go (``cache_dir``, else the
+    default folder), and with ``auto`` (``--precision auto``) a cache already made for this backbone at the
+    other precision (in ``cache_dir``, or in the other precision's default folder) is used as it is: the
+    backbone is then loaded again at that precision (``why`` says so; None when nothing changed)."""
+    here = Path(cache_dir) if cache_dir is not None else F.default_cache_dir(data_dir, bb, options=options, dtype=dtype)
+    if not auto or _cached_precision(here) == bb.precision or getattr(bb, "path", None) is None:
+        return bb, here, None
+    other = "fp32" if bb.precision == "bf16" else "bf16"
+    if cache_dir is None:
+        twin = dataclasses.make_dataclass("Twin", ["path", "identity", "kind", "precision"])(
+            bb.path, bb.identity, bb.kind, other)
+        there = F.default_cache_dir(data_dir, twin, options=options, dtype=dtype)
+    else:
+        there = here
+    if _cached_precision(here) is None and _cached_precision(there) != other:
+        return bb, here, None
+    return load_backbone(bb.path, precision=other), there, f"the cache {there} was made in {other}"
+
+
+def _cached_precision(cache_dir: Path) -> str | None:
+    """The precision a cache folder's manifest records (older caches: fp32), or None where there is none."""
+    try:
+        manifest = json.loads((Path(cache_dir) / F.MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return str(manifest.get("precision", "fp32")) if isinstance(manifest, dict) else None
 
 
 class _EpisodeJob:
@@ -592,8 +624,10 @@ def extract(
     bytes do not depend on it beyond float rounding. ``devices``: where episodes are encoded side by side
     (default: this process's local devices); with several processes (:mod:`jaxadapter.distributed`) each
     takes its share of the episodes, by the ``shard`` rule, and waits for the others before returning.
-    ``precision``: ``"fp32"`` / ``"bf16"`` for a folder (default fp32); for a loaded backbone None takes its
-    own (given, it must match). The manifest records it. Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
+    ``precision``: ``"fp32"`` / ``"bf16"`` for a folder (default fp32), or ``"auto"``: what the machine runs
+    best (:func:`~jaxadapter.backbones.auto_precision`), or the precision of a cache already made for this
+    backbone (:func:`cache_for`); for a loaded backbone None or ``"auto"`` takes its own (given, it must
+    match). The manifest records it. Returns a summary: ``cache``, ``episodes`` (in this shard), ``done``, ``skipped`` (already cached),
     ``failed``, ``failures`` (messages), ``no_pair`` (files without their .mp4/.jsonl pair, in the whole
     folder), ``frames`` (encoded now), ``null_dropped``, ``seconds``, ``ok`` (nothing failed, nothing
     without its pair). Raises :class:`ExtractError` (no episodes),
@@ -603,6 +637,9 @@ def extract(
     t0 = time.perf_counter()
     options = options if options is not None else contractor.ReaderOptions()
     bb = _load_backbone(backbone, precision)
+    if precision == "auto":
+        bb, cache_dir, why = cache_for(bb, data_dir, cache_dir, options, dtype, auto=True)
+        log(f"extract: precision {bb.precision} ({why or resolve_precision('auto')[1]})")
     chunk = int(chunk or getattr(bb, "chunk", None) or CHUNK)
     devices = list(jax.local_devices() if devices is None else devices)
     procs = distributed.processes()

@@ -224,7 +224,8 @@ class CacheWriter:
                 found = _read_json(path, "feature cache manifest")
                 diffs = header_differences(self.dir, found, {k: header[k] for k in _COMPARED})
                 if diffs:
-                    raise CacheError("; ".join(diffs) + " (use another --out folder, or delete this one)")
+                    raise CacheError("; ".join(diffs) + " (give another cache folder: --cache of train.py, --out of "
+                                     "python -m jaxadapter.extract)")
             else:
                 self._refuse_foreign()
                 atomic_write_json(path, self._manifest([], [], sources or []))
@@ -238,7 +239,7 @@ class CacheWriter:
             raise CacheError(
                 f"{self.dir}: not a feature cache (no {MANIFEST}) and not empty (holds {other[0]}"
                 + (f" and {len(other) - 1} more" if len(other) > 1 else "")
-                + "); choose another --out folder"
+                + "); give another cache folder (--cache of train.py, --out of python -m jaxadapter.extract)"
             )
 
     # ---- state

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import shutil
 from pathlib import Path
 
 import jaxadapter.distributed as distributed
 
-from ..backbones import load_backbone
+from ..backbones import load_backbone, resolve_precision
 from ..data import features
-from ..data.extract import extract
+from ..data.extract import cache_for, extract
 from ..errors import TrainError
 from ..utils import atomic_write_json
 from . import checkpoint, plots
@@ -34,9 +35,10 @@ class GridSpec:
     cache_dir: Path | None = None  # one backbone's cache; None: features.default_cache_dir per backbone
     dtype: str = "float16"
     resume: bool = False  # continue the runs of an existing run_dir from their checkpoints
-    overwrite: bool = False  # remove an existing run_dir first
+    overwrite: bool = False  # train the runs of an existing run_dir again, each replaced once complete
     options: object = None  # contractor.ReaderOptions; None: VPT's defaults
-    precision: str = "fp32"  # the backbones' compute precision for extraction ("fp32" or "bf16")
+    precision: str = "fp32"  # the backbones' compute precision for extraction: "fp32", "bf16" or "auto" (the
+    # machine's, or that of a cache already made: data.extract.cache_for)
 
 
 def is_run_folder(path: Path) -> bool:
@@ -47,11 +49,16 @@ def is_run_folder(path: Path) -> bool:
     return any((c / training.RUN_JSON).is_file() or (c / training.METRICS).is_file() for c in path.iterdir() if c.is_dir())
 
 
+OVERWRITE = ".overwrite"  # run_dir/.overwrite/<run>: a run trained again for --overwrite, until it is complete
+
+
 def claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """Refuse to mix a new grid into an existing run folder unless asked to resume it or to replace it.
 
-    With ``overwrite`` the old folder is removed, but only if it is a run folder (a mistyped ``--runs``
-    or ``--name`` must not delete someone's data). Nothing is created here.
+    With ``overwrite`` the old folder must be a run folder (a mistyped ``--runs`` or ``--name`` must not
+    delete someone's data); its runs are replaced one by one as their new trainings complete
+    (:func:`replace_run`), and what the new grid did not write is removed at its end (:func:`finish_overwrite`).
+    Nothing is created or removed here.
     """
     run_dir = Path(run_dir)
     if not run_dir.exists() or resume:
@@ -66,7 +73,37 @@ def claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     if not is_run_folder(run_dir):
         raise TrainError(f"{run_dir}: is not a training run folder (no summary.json or run.json in it); "
                          f"not removing it for --overwrite: give another --name or --runs")
-    shutil.rmtree(run_dir)
+
+
+def staging_dir(run_dir: Path, name: str, overwrite: bool) -> Path:
+    """Where run ``name`` trains: in place, or for ``overwrite`` under ``run_dir/.overwrite/`` (made afresh)."""
+    if not overwrite:
+        return run_dir / name
+    stage = run_dir / OVERWRITE / name
+    if stage.exists():
+        shutil.rmtree(stage)  # an earlier overwrite, interrupted: started again
+    return stage
+
+
+def replace_run(run_dir: Path, name: str, stage: Path) -> None:
+    """Put the complete run at ``stage`` in place of ``run_dir/name`` (a rename; the old one is removed after)."""
+    target = run_dir / name
+    if stage == target:
+        return
+    old = run_dir / OVERWRITE / f"{name}.old"
+    if old.exists():
+        shutil.rmtree(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(stage, target)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def finish_overwrite(run_dir: Path, kept: set[str]) -> None:
+    """The whole grid was trained again: remove what is left of the old one (runs not in the new grid, files)."""
+    for p in run_dir.iterdir():
+        if p.name not in kept:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
 def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
@@ -79,7 +116,9 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     before anything is written, so a wrong path leaves no run folder behind; an existing run folder is
     refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`).
     """
-    loaded = [(Path(p), load_backbone(p, precision=spec.precision)) for p in spec.backbones]
+    precision, why = resolve_precision(spec.precision)
+    log(f"precision: {precision} ({why})")
+    loaded = [(Path(p), load_backbone(p, precision=precision)) for p in spec.backbones]
     for _, backbone in loaded:  # a configuration that cannot be made fails before an old run is replaced
         for adapter in spec.adapters:
             train_cfg_for(adapter, int(backbone.feature_dim), None)
@@ -90,11 +129,10 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
     names_seen: dict[str, int] = {}
     while loaded:
         bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
-        cache_dir = spec.cache_dir or features.default_cache_dir(
-            spec.data_dir, backbone, options=spec.options, dtype=spec.dtype
-        )
+        backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
+                                             auto=spec.precision == "auto")
         log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
-            f"features {backbone.feature_dim}-d; cache {cache_dir}")
+            f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
         extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
         del backbone
         cache = features.open_cache(cache_dir)
@@ -110,7 +148,11 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
             base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
             log(f"[{name}] training the {adapter} adapter on {bb_path.name} features")
-            record = training.train(cache, spec.run_dir / name, cfg, resume=spec.resume, log=log)
+            stage = staging_dir(spec.run_dir, name, spec.overwrite and write)
+            record = training.train(cache, stage, cfg, resume=spec.resume, log=log)
+            if write:
+                replace_run(spec.run_dir, name, stage)
+            record.update(run_dir=str(spec.run_dir / name))
             record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name})
             summary["runs"].append(record)
         for key, value in training.baselines(cache, base_cfg).items():
@@ -118,6 +160,8 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         if write:
             atomic_write_json(spec.run_dir / "summary.json", summary)
             plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
+    if write and spec.overwrite:
+        finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | {"summary.json", "compare.png"})
     return summary
 
 
