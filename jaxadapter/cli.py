@@ -21,7 +21,6 @@ drop it; there it is raised again a moment later, once the callback has returned
 
 from __future__ import annotations
 
-import _thread
 import gc
 import os
 import signal
@@ -95,7 +94,9 @@ def _interrupt(signum, frame) -> None:
     f = frame
     while f is not None:
         if f.f_code in callbacks:
-            threading.Timer(0.05, _thread.interrupt_main).start()  # delivered to this handler again
+            # delivered to this handler again, as a signal to the main thread so that a wait there is woken
+            main = threading.main_thread().ident
+            threading.Timer(0.05, signal.pthread_kill, (main, signal.SIGINT)).start()
             return
         f = f.f_back
     raise KeyboardInterrupt

@@ -205,3 +205,188 @@ def test_ffmpeg_says_nothing_before_our_message(work, tmp_path):
     rc, out2, err = runs["ffmpeg's log on"]
     noise = out2 + err  # OpenCV's log callback writes to stdout
     assert rc == 0 and "moov atom not found" in noise and "damaged" in noise
+
+
+# ------------------------------------------------------------------------ flags checked at parse time
+
+# (command, flags, what argparse's one error line says): every value is refused before any work, naming its flag
+BAD_FLAGS = [
+    ("train.py", ["--rollouts", "-2"], "argument --rollouts: must be an integer >= 0, got '-2'"),
+    ("train.py", ["--epochs", "-1"], "argument --epochs: must be an integer >= 1, got '-1'"),
+    ("train.py", ["--batch", "0"], "argument --batch: must be an integer >= 1"),
+    ("train.py", ["--window", "0"], "argument --window: must be an integer >= 2"),
+    ("train.py", ["--window", "1"], "argument --window: must be an integer >= 2"),
+    ("train.py", ["--stride", "0"], "argument --stride: must be an integer >= 1"),
+    ("train.py", ["--lr=-1e-3"], "argument --lr: must be a number > 0"),
+    ("train.py", ["--lr", "nan"], "argument --lr: must be a number > 0"),
+    ("train.py", ["--seed", "-1"], "argument --seed: must be an integer >= 0"),
+    ("train.py", ["--balance-power", "1.5"], "argument --balance-power: must be a number in [0, 1]"),
+    ("train.py", ["--frame-slack", "-3"], "argument --frame-slack: must be an integer >= 0, got '-3'"),
+    ("train.py", ["--epochs", "four"], "argument --epochs: must be an integer >= 1, got 'four'"),
+    ("train.py", ["--precision", "fp16"], "argument --precision: invalid choice: 'fp16'"),
+    ("train.py", ["--resume", "--overwrite"], "argument --overwrite: not allowed with argument --resume"),
+    ("train.py", ["--data", "d"], "give both --data and --backbone"),
+    ("train.py", ["--data", "d", "--backbone", "a", "--backbone", "b"], "several --backbone values need --compare"),
+    ("train.py", ["--num-processes", "2", "--process-id", "2", "--coordinator", "h:1"], "need 0 <= I < N"),
+    ("train.py", ["--coordinator", "nohost"], "argument --coordinator: expected HOST:PORT"),
+    ("jaxadapter.extract", ["--backbone", "b", "--data", "d", "--shard", "2/2"], "argument --shard: need 0 <= i < n"),
+    ("jaxadapter.extract", ["--backbone", "b", "--data", "d", "--chunk", "0"], "argument --chunk: must be an integer >= 1"),
+    ("jaxadapter.extract", ["--backbone", "b", "--data", "d", "--frame-slack", "-1"], "argument --frame-slack: must be"),
+    ("jaxadapter.extract", ["--backbone", "b", "--data", "d", "--num-processes", "0"], "argument --num-processes: must be"),
+    ("jaxadapter.contractor", ["urls", "i.json", "--limit", "-1"], "argument --limit: must be an integer >= 0"),
+    ("jaxadapter.contractor", ["check", "r", "--frame-slack", "-3"], "argument --frame-slack: must be an integer >= 0"),
+    ("jaxadapter.synthetic", ["--out", "o", "--frames", "0"], "argument --frames: must be an integer >= 1"),
+    ("jaxadapter.synthetic", ["--out", "o", "--episodes", "-1"], "argument --episodes: must be an integer >= 0"),
+    ("jaxadapter.synthetic", ["--out", "o", "--segment-frames", "0"], "argument --segment-frames: must be"),
+    ("jaxadapter.predict", ["--run", "r", "--video", "v", "--seed", "-2"], "argument --seed: must be an integer >= 0"),
+    ("jaxadapter.rollout", ["--run", "r", "--episodes", "0"], "argument --episodes: must be an integer >= 1"),
+    ("jaxadapter.rollout", ["--run", "r", "--temperature", "0"], "argument --temperature: must be a number > 0"),
+    ("jaxadapter.rollout", ["--run", "r", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
+    ("jaxadapter.convert", ["vpt", "--model", "m"], "the following arguments are required: --weights, --out"),
+]
+HELPS = ["train.py", "jaxadapter.extract", "jaxadapter.contractor", "jaxadapter.synthetic", "jaxadapter.predict",
+         "jaxadapter.rollout", "jaxadapter.convert", "convert_weights.py"]
+
+# Every command as `python -m` / `python train.py` runs it, one after the other in one process (each exits in
+# argparse), with stderr caught per command; at the end, whether anything imported jax.
+PARSE_ALL = """
+import contextlib, io, json, runpy, sys
+cases, out = json.loads(sys.argv[1]), []
+for command, flags in cases:
+    sys.argv = [command, *flags]
+    err, std = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(std):
+        try:
+            if command.endswith(".py"):
+                runpy.run_path(command, run_name="__main__")
+            else:
+                runpy.run_module(command, run_name="__main__", alter_sys=True)
+            code = 0
+        except SystemExit as e:
+            code = e.code
+    out.append([code, err.getvalue(), std.getvalue()])
+print(json.dumps({"runs": out, "jax": "jax" in sys.modules, "torch": "torch" in sys.modules}))
+"""
+
+
+def _script(command: str) -> str:
+    return str(ROOT / command) if command.endswith(".py") else command
+
+
+@pytest.fixture(scope="module")
+def parsed():
+    cases = [[_script(c), f] for c, f, _ in BAD_FLAGS] + [[_script(c), ["--help"]] for c in HELPS]
+    p = subprocess.run([sys.executable, "-c", PARSE_ALL, json.dumps(cases)], cwd=ROOT, env=_env(), capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def test_every_bad_flag_is_refused_at_parse_time_naming_it(parsed):
+    for (command, flags, says), (code, err, out) in zip(BAD_FLAGS, parsed["runs"]):
+        assert code == 2 and out == "", (command, flags, code, out)
+        assert err.startswith("usage: ") and says in err.splitlines()[-1] and ": error: " in err, (command, flags, err)
+        assert "Traceback" not in err
+    assert not parsed["jax"] and not parsed["torch"]  # nothing heavy was imported: no work can have started
+
+
+def test_help_answers_before_jax_is_imported(parsed):
+    helps = parsed["runs"][len(BAD_FLAGS):]
+    for command, (code, err, out) in zip(HELPS, helps):
+        assert code == 0 and err == "" and out.startswith("usage: "), (command, code, err)
+    texts = dict(zip(HELPS, (o for _, _, o in helps)))
+    assert "usage: python -m jaxadapter.convert" in texts["jaxadapter.convert"]
+    assert "usage: convert_weights.py" in texts["convert_weights.py"]
+    assert "SigLIP2" in texts["convert_weights.py"] and "SigLIP 1" in texts["convert_weights.py"]
+    # the training options name their defaults: the ones TrainConfig has
+    import re
+    from jaxadapter.training import adapters
+    from jaxadapter.training.config import TrainConfig
+    cfg = TrainConfig(adapters.TransformerAdapterConfig(feature_dim=8))
+    train_help = " ".join(texts["train.py"].split())
+    for flag, value in (("--epochs", cfg.epochs), ("--batch", cfg.data.batch), ("--window", cfg.adapter.window),
+                        ("--stride", cfg.data.stride), ("--lr", cfg.optim.lr), ("--seed", cfg.seed),
+                        ("--balance-power", cfg.data.balance_power)):
+        m = re.search(rf"{flag} [A-Z_]+ ((?:(?! --).)*?)\(default ([0-9.e-]+)\)", train_help)
+        assert m and float(m.group(2)) == value, (flag, value, m and m.group(0))
+    assert not parsed["jax"]
+
+
+def test_the_parsers_choices_are_the_librarys():
+    from jaxadapter import args
+    from jaxadapter.data import features
+    from jaxadapter.nn import PRECISIONS
+    assert args.PRECISIONS == tuple(PRECISIONS) and args.FEATURE_DTYPES == tuple(features.FEATURE_DTYPES)
+
+
+# ------------------------------------------------------------------------------- Ctrl-C at start-up
+
+def _loaded(pid: int, name: str) -> bool:
+    """Whether process ``pid`` has mapped a shared library whose path holds ``name`` (it is importing it)."""
+    try:
+        return name in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").is_file(), reason="needs /proc to see how far start-up has come")
+def test_ctrl_c_during_start_up_is_one_line_and_exit_130(tmp_path):
+    """SIGINT at several moments of start-up: while numpy loads, while jaxlib loads (`import jax`), and 0.3, 1 and
+    2 s later (the rest of the imports, XLA's start, the first work): never a traceback, never "Exception
+    ignored", never carrying on to exit 0. (The first ~0.1 s, Python's own start before our first line, is
+    Python's.)"""
+    moments = (("numpy", 0.0), ("jaxlib", 0.0), ("jaxlib", 0.3), ("jaxlib", 1.0), ("jaxlib", 2.0))
+    procs = {}
+    for k, moment in enumerate(moments):  # each writes many episodes, so it is still working at the last moment
+        argv = ["-m", "jaxadapter.synthetic", "--out", str(tmp_path / f"o{k}"), "--episodes", "50", "--no-progress"]
+        procs[moment] = _start(argv, tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    due: dict = {}  # moment -> when to send, once it has come
+    sent: set = set()
+    deadline = time.monotonic() + 120
+    while len(sent) < len(moments):
+        for moment, p in procs.items():
+            if moment not in due and _loaded(p.pid, moment[0]):
+                due[moment] = time.monotonic() + moment[1]
+            if moment in due and moment not in sent and time.monotonic() >= due[moment]:
+                p.send_signal(signal.SIGINT)
+                sent.add(moment)
+            assert moment in sent or p.poll() is None, (moment, p.communicate())
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    for moment, p in procs.items():
+        o, err = p.communicate(timeout=120)
+        assert p.returncode == 130, (moment, p.returncode, err)
+        assert len(err.splitlines()) == 1 and err.startswith("interrupted; "), (moment, err)
+        assert o == ""
+
+
+def test_ctrl_c_inside_a_gc_callback_is_not_lost():
+    """Python drops an exception raised in a gc callback ("Exception ignored in: <function _xla_gc_callback>");
+    the command's handler raises it again once the callback has returned."""
+    import gc
+
+    from jaxadapter import cli
+
+    fired = []
+
+    def callback(phase, info):  # registered, as jax's is, while the signal comes
+        if phase == "start" and not fired:
+            fired.append(1)
+            signal.raise_signal(signal.SIGINT)
+
+    def work():
+        gc.callbacks.append(callback)
+        try:
+            gc.collect()
+            for _ in range(500):  # the interrupt comes back within 0.05 s
+                time.sleep(0.01)
+        finally:
+            gc.callbacks.remove(callback)
+        return 0
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        assert cli.run(work) == 130 and time.monotonic() - t0 < 2
+    finally:
+        signal.signal(signal.SIGINT, previous)
