@@ -48,9 +48,9 @@ defaults time the best of each form.
 grain is not a dependency of jaxadapter. To run this without touching the project's environment, put
 grain and the packages it needs that the venv lacks (none of them changes jax or numpy) in a folder::
 
-    pip install --target /work/grainlib --no-deps grain==0.2.19 array_record==0.10.0 cloudpickle==3.1.3 \
+    pip install --target ../grainlib --no-deps grain==0.2.19 array_record==0.10.0 cloudpickle==3.1.3 \
         etils==1.15.0 portpicker==1.6.0 protobuf==7.37.0 psutil==7.2.2 zipp==4.1.2
-    PYTHONPATH=/work/grainlib python benchmarks/bench_grain.py [--episodes 64] [--frames 2000] [--dim 768] \
+    PYTHONPATH=../grainlib python benchmarks/bench_grain.py [--episodes 64] [--frames 2000] [--dim 768] \
         [--window 16] [--batch 64] [--batches 100] [--rounds 9] [--threads 0 2] [--window-threads 0] [--workers 2]
 
 (or ``pip install grain`` into a scratch environment). About 75 s on 2 busy cores with the defaults.

@@ -125,3 +125,20 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", **kwargs):
     tty = sys.stderr.isatty()
     return tqdm(total=total, desc=desc, unit=unit, unit_scale=False, dynamic_ncols=True,
                 mininterval=0.2 if tty else 10.0, file=sys.stderr, **kwargs)
+
+
+def compiled_yet(fn) -> bool:
+    """Whether a jitted ``fn`` has compiled anything in this process (a plain function: True)."""
+    size = getattr(fn, "_cache_size", None)
+    return size is None or size() > 0
+
+
+def restart_clock(bar, postfix: str = "") -> None:
+    """Count a tqdm bar's rate and ETA from now, keeping its position: the first step that compiled (seconds
+    of XLA, once) is not the pace of the rest, and an ETA from it overstates the time left many times over."""
+    if getattr(bar, "disable", True):
+        return
+    n = bar.n
+    bar.reset()
+    bar.initial = bar.n = bar.last_print_n = n
+    bar.set_postfix_str(postfix, refresh=True)

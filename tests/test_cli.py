@@ -7,8 +7,10 @@ The subprocesses of one test start together (each imports jax, which is most of 
 
 from __future__ import annotations
 
+import gc
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -19,8 +21,13 @@ import jax
 import pytest
 from episodes import simple_lines, write_bad_variants, write_episode, write_unpaired
 
+from jaxadapter import args, cli
 from jaxadapter.backbones import siglip
 from jaxadapter.backbones.checkpoints import save_converted
+from jaxadapter.data import features
+from jaxadapter.nn import PRECISIONS
+from jaxadapter.training import adapters
+from jaxadapter.training.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = siglip.SiglipVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
@@ -299,9 +306,6 @@ def test_help_answers_before_jax_is_imported(parsed):
     assert "usage: convert_weights.py" in texts["convert_weights.py"]
     assert "SigLIP2" in texts["convert_weights.py"] and "SigLIP 1" in texts["convert_weights.py"]
     # the training options name their defaults: the ones TrainConfig has
-    import re
-    from jaxadapter.training import adapters
-    from jaxadapter.training.config import TrainConfig
     cfg = TrainConfig(adapters.TransformerAdapterConfig(feature_dim=8))
     train_help = " ".join(texts["train.py"].split())
     for flag, value in (("--epochs", cfg.epochs), ("--batch", cfg.data.batch), ("--window", cfg.adapter.window),
@@ -313,9 +317,6 @@ def test_help_answers_before_jax_is_imported(parsed):
 
 
 def test_the_parsers_choices_are_the_librarys():
-    from jaxadapter import args
-    from jaxadapter.data import features
-    from jaxadapter.nn import PRECISIONS
     assert args.PRECISIONS == tuple(PRECISIONS) and args.FEATURE_DTYPES == tuple(features.FEATURE_DTYPES)
 
 
@@ -363,10 +364,6 @@ def test_ctrl_c_during_start_up_is_one_line_and_exit_130(tmp_path):
 def test_ctrl_c_inside_a_gc_callback_is_not_lost():
     """Python drops an exception raised in a gc callback ("Exception ignored in: <function _xla_gc_callback>");
     the command's handler raises it again once the callback has returned."""
-    import gc
-
-    from jaxadapter import cli
-
     fired = []
 
     def callback(phase, info):  # registered, as jax's is, while the signal comes

@@ -134,5 +134,37 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     assert train.main(argv[:-1] + ["mine", "--overwrite"]) == 2
     assert "is not a training run folder" in capsys.readouterr().err
     assert (runs / "mine" / "notes.txt").is_file()
-    assert train.main(argv + ["--overwrite", "--resume"]) == 2
-    assert "give one of them" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused by argparse, before anything is done
+        train.main(argv + ["--overwrite", "--resume"])
+    assert e.value.code == 2 and "--overwrite: not allowed with argument --resume" in capsys.readouterr().err
+
+
+def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid, monkeypatch, capsys, tmp_path):
+    """--overwrite replaces a run only once its new training is complete; Ctrl-C during the second run leaves the
+    first one replaced, the other three as they were, and a hint that works."""
+    train, root, data, (vpt_bb, siglip_bb) = demo
+    shutil.copytree(root / "runs" / "grid", tmp_path / "grid")
+    before = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir() if p.is_dir()}
+    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", "--epochs", "1",
+            "--runs", str(tmp_path), "--name", "grid", "--rollouts", "0", "--overwrite"]
+    real, trained = train.experiment.training.train, []
+
+    def interrupted_second(cache, run_dir, cfg, **kw):
+        if trained:
+            (Path(run_dir) / "metrics.jsonl").parent.mkdir(parents=True, exist_ok=True)  # a run half-written
+            raise KeyboardInterrupt
+        trained.append(Path(run_dir).name)
+        return real(cache, run_dir, cfg, **kw)
+
+    monkeypatch.chdir(root)  # the grid's feature caches
+    monkeypatch.setattr(train.experiment.training, "train", interrupted_second)
+    assert train.main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("interrupted; ") and "run the same command again" in err and "--resume" not in err
+    after = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir()
+             if p.is_dir() and not p.name.startswith(".")}
+    assert trained == ["vpt-transformer"] and set(after) == set(before)
+    epochs = [r["epoch"] for r in map(json.loads, after["vpt-transformer"].splitlines()) if r["kind"] == "epoch"]
+    assert epochs == [1]  # the new one (the grid's had 2)
+    assert {k: v for k, v in after.items() if k != "vpt-transformer"} == {k: v for k, v in before.items()
+                                                                          if k != "vpt-transformer"}

@@ -40,7 +40,7 @@ import jaxadapter.distributed as distributed
 
 from ..backbones import load_backbone, resolve_precision, vpt
 from ..errors import ExtractError
-from ..utils import progress_bar, put_until_stopped
+from ..utils import progress_bar, put_until_stopped, restart_clock
 from . import contractor
 from . import features as F
 
@@ -372,7 +372,9 @@ class Tally:
 
     The bar counts ``.jsonl`` rows, a total known before the first frame and never changed: every encoded
     frame advances it by one, and when an episode ends the rows it did not encode (null actions dropped,
-    a tail cut by ``--frame-slack``, the rest of a failed episode) are added at once.
+    a tail cut by ``--frame-slack``) are added at once; a failed episode's are not (the bar then stops
+    short, and says how many failed). Until the first chunk is encoded it says "compiling" (XLA compiles
+    the encoder then), and its rate and ETA are counted from after that chunk.
     """
 
     plan: Plan
@@ -385,11 +387,13 @@ class Tally:
     frames: int = 0
     null_dropped: int = 0
     _advanced: dict = dataclasses.field(default_factory=dict)
+    _compiling: bool = True
     _lock: object = dataclasses.field(default_factory=threading.RLock)  # one tally, one worker per device
 
     def start_bar(self, progress: bool) -> None:
         if progress and self.plan.pending:
             self.bar = progress_bar(sum(self.plan.rows.values()), "extract", unit="rows")
+            self.bar.set_postfix_str("compiling the encoder", refresh=True)
 
     def encoded(self, ep, n: int) -> None:
         """``n`` more frames of ``ep`` are in the cache."""
@@ -401,12 +405,20 @@ class Tally:
             step = min(n, self.plan.rows.get(ep.name, 0) - self._advanced.get(ep.name, 0))
             self._advanced[ep.name] = self._advanced.get(ep.name, 0) + max(step, 0)
             self.bar.update(max(step, 0))
+            if self._compiling and n > 0:
+                self._compiling = False
+                restart_clock(self.bar, self._postfix())
 
-    def _close_episode(self, ep) -> None:
+    def _postfix(self) -> str:
+        failed = f", {self.failed} failed" if self.failed else ""
+        return f"{self.done}/{len(self.plan.pending)} episodes{failed}, {self.frames} frames"
+
+    def _close_episode(self, ep, failed: bool = False) -> None:
         if self.bar is not None:
             left = self.plan.rows.get(ep.name, 0) - self._advanced.pop(ep.name, 0)
-            self.bar.update(max(left, 0))
-            self.bar.set_postfix_str(f"{self.done}/{len(self.plan.pending)} episodes, {self.frames} frames")
+            if not failed:
+                self.bar.update(max(left, 0))
+            self.bar.set_postfix_str(self._postfix())
 
     def finished(self, ep, length: int, nulls: int, committed: bool) -> None:
         with self._lock:
@@ -430,7 +442,7 @@ class Tally:
         self.failures.append(msg)
         self.plan.cache.record_failure(ep.name, msg)
         self.log(f"skipping episode {ep.name}: {msg}")
-        self._close_episode(ep)
+        self._close_episode(ep, failed=True)
 
     def close(self) -> None:
         if self.bar is not None:

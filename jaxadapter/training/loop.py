@@ -54,7 +54,7 @@ import jaxadapter.distributed as distributed
 from ..actions import CAMERA_ON_TABLE, binary_marginals_numpy, binary_vector, classes_to_factored
 from ..data import sampling
 from ..errors import TrainError
-from ..utils import atomic_write_bytes, atomic_write_json, progress_bar, put_until_stopped
+from ..utils import atomic_write_bytes, atomic_write_json, compiled_yet, progress_bar, put_until_stopped, restart_clock
 from . import adapters, checkpoint, losses
 from .config import DataConfig, OptimConfig, TrainConfig
 from .plots import training_curves
@@ -544,6 +544,9 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
                       unit="samples") as bar, Prefetcher(plan.data.train, order[:, plan.rows], cfg.data.prefetch,
                                            put=lambda b: distributed.put_batch(b, plan.mesh, plan.batch)) as batches:
         log = _LossLog(run, state, plan, cfg, epoch, bar)
+        compiling = not compiled_yet(train_step)
+        if compiling:  # the first step waits for XLA; the bar says so, and counts its rate after it
+            bar.set_postfix_str("compiling the train step", refresh=True)
         it = iter(batches)
         while True:
             tw = time.perf_counter()
@@ -555,6 +558,9 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
             state.step += 1
             log.add(state.step, loss)
             bar.update(plan.batch)
+            if compiling:
+                compiling = False
+                restart_clock(bar)
         log.flush()
     seconds = time.perf_counter() - t0
     return {"train_loss": float(np.mean(log.losses)), "train_seconds": seconds, "loader_wait_seconds": wait,
