@@ -1,6 +1,6 @@
 """The README's "Python API" snippets run as written, in a folder laid out as ``python train.py`` leaves the
 repository: ``weights/demo-vpt`` (a random VPT, smaller than the demo's), ``data/synthetic-demo/`` (the demo's first
-recording, shorter) and ``runs/default/vpt-transformer`` (a run on that backbone, trained here on stand-in
+second recording, shorter: a validation episode) and ``runs/default/vpt-transformer`` (a run on that backbone, trained here on stand-in
 features so that the test takes seconds, not the demo's minutes)."""
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ import pytest
 from jaxadapter import actions
 from jaxadapter.backbones import load_backbone, vpt
 from jaxadapter.backbones.checkpoints import save_converted
-from jaxadapter.data import contractor, synthetic
+from jaxadapter.data import contractor, sampling, synthetic
 from jaxadapter.training import loop as training
+from jaxadapter.training.config import TrainConfig
 from tests.test_train_cli import _train_module
 from tests.test_training import CFG, make_standin
 
@@ -49,7 +50,7 @@ def demo_layout(tmp_path_factory):
                               attention_heads=2, attention_memory_size=8, timesteps=4, n_recurrence_layers=1)
     save_converted(weights, "vpt", cfg.to_json(), vpt.init(jax.random.PRNGKey(0), cfg), source={"random_init": True})
     bb = load_backbone(weights)
-    ep = synthetic.write_episode(root / train.DEMO_DATA, seed=train.DEMO_SEED, index=0, frames=40)
+    ep = synthetic.write_episode(root / train.DEMO_DATA, seed=train.DEMO_SEED, index=1, frames=40)
     cache = make_standin(dim=bb.feature_dim)
     cache.kind, cache.identity = bb.kind, bb.identity
     rel = (train.DEMO_WEIGHTS / "demo-vpt").as_posix()  # as the demo records it: relative to the repository
@@ -72,6 +73,14 @@ def test_python_api_block_runs_as_written(demo_layout, monkeypatch):
     assert sorted(ns["action"]) == sorted(actions.ENV_KEYS)
 
 
+def _demo_validation_episodes() -> list[str]:
+    """The episodes ``python train.py``'s runs validate on (the split of its data, default seed and fraction)."""
+    train = _train_module()
+    names = [synthetic.segment_names(train.DEMO_SEED, i, train.DEMO_FRAMES, None)[0] for i in range(train.DEMO_EPISODES)]
+    defaults = TrainConfig(CFG.adapter)
+    return sampling.split_episodes(names, defaults.data.val_fraction, defaults.seed)[1]
+
+
 def test_predict_command_runs_as_written(demo_layout, monkeypatch, capsys):
     from jaxadapter import predict
 
@@ -85,6 +94,7 @@ def test_predict_command_runs_as_written(demo_layout, monkeypatch, capsys):
         ran += 1
         video = Path(argv[argv.index("--video") + 1])
         assert video.resolve() == ep.segments[0][0].resolve()  # the README names the demo's own recording
+        assert video.stem in _demo_validation_episodes()  # ... one the demo's runs hold out
         out = root / "runs" / "default" / "vpt-transformer" / "predictions" / f"{video.stem}.jsonl"
         lines = [json.loads(x) for x in out.read_text().splitlines()]
         kept = contractor.load_episode_actions(ep)["frame"].tolist()
