@@ -17,7 +17,7 @@ when they next meet it in a collective (:func:`stop_if_lost` around a command's 
 ``heartbeat_timeout_s`` by a watch over the coordination service's key-value store (:func:`_start_watch`).
 A process that never arrives makes :func:`initialize` fail after ``init_timeout_s`` seconds.
 
-Imports nothing of the package but :mod:`jaxadapter.errors`.
+Imports nothing of the package but the leaves :mod:`jaxadapter.errors` and :mod:`jaxadapter.args`.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ import numpy as np
 from jax._src import distributed as _jax_distributed  # the runtime client jax.distributed made (no public handle)
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .args import add_distributed_arguments
 from .errors import DistributedError
 
 AXIS = "data"
@@ -64,11 +65,8 @@ class Processes:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags every distributed command takes (see :func:`initialize`)."""
-    g = parser.add_argument_group("several processes or hosts (jax.distributed)")
-    g.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0's coordinator (all processes the same)")
-    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes take part")
-    g.add_argument("--process-id", type=int, metavar="I", help="this process's number, 0..N-1")
+    """The flags every distributed command takes (see :func:`initialize`), checked as argparse reads them."""
+    add_distributed_arguments(parser)
 
 
 def cluster_detected(environ=None) -> str | None:

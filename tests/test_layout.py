@@ -70,7 +70,7 @@ def test_in_package_imports_are_at_the_top():
 
 def test_leaves_import_nothing_of_ours():
     edges, _ = _edges()
-    for leaf in ("jaxadapter.errors", "jaxadapter.utils"):
+    for leaf in ("jaxadapter.errors", "jaxadapter.utils", "jaxadapter.args"):
         assert edges[leaf] == set(), f"{leaf} imports {edges[leaf]}"
 
 
