@@ -156,18 +156,20 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
 
 
 def main(argv=None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
     if args.overwrite:  # --resume would be refused beside --overwrite, and the runs not yet replaced are whole
         hint = ("the runs not trained again yet are kept as they were (a run is replaced only once its new training "
                 "is complete); run the same command again to replace them")
     else:
-        hint = f"run {_command_with('--resume')} to continue"
+        hint = f"run {_command_with(argv, '--resume')} to continue"
     return run(lambda: _train_everywhere(args), resume_hint=hint)
 
 
-def _command_with(flag: str) -> str:
-    """The command line that was run, with ``flag`` added (once), as a user would type it again."""
-    words = [Path(sys.argv[0]).name if sys.argv and sys.argv[0].endswith("train.py") else "train.py", *sys.argv[1:]]
+def _command_with(argv: list[str], flag: str) -> str:
+    """The command line that was run (``argv``: its flags), with ``flag`` added once, as a user types it again."""
+    script = sys.argv[0] if sys.argv and sys.argv[0].endswith("train.py") else "train.py"
+    words = [script, *argv]
     if flag not in words:
         words.append(flag)
     return "python " + " ".join(shlex.quote(w) for w in words)
