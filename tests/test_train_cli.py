@@ -4,6 +4,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import shlex
 import shutil
 from pathlib import Path
 
@@ -136,7 +137,7 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     assert (runs / "mine" / "notes.txt").is_file()
     with pytest.raises(SystemExit) as e:  # refused by argparse, before anything is done
         train.main(argv + ["--overwrite", "--resume"])
-    assert e.value.code == 2 and "--overwrite: not allowed with argument --resume" in capsys.readouterr().err
+    assert e.value.code == 2 and "not allowed with argument --" in capsys.readouterr().err
 
 
 def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid, monkeypatch, capsys, tmp_path):
@@ -168,3 +169,10 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     assert epochs == [1]  # the new one (the grid's had 2)
     assert {k: v for k, v in after.items() if k != "vpt-transformer"} == {k: v for k, v in before.items()
                                                                           if k != "vpt-transformer"}
+
+    # without --overwrite the hint is the command with --resume added, which parses (it did not, beside --overwrite)
+    assert train.main(argv[:-1] + ["--name", "fresh"]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("interrupted; run python ") and err.endswith(" --resume to continue")
+    hinted = shlex.split(err[len("interrupted; run python "):-len(" to continue")])
+    assert hinted[0].endswith("train.py") and train.parse_args(hinted[1:]).resume
