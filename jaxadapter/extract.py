@@ -1,7 +1,7 @@
 """Command line of the extraction job: encode every episode of a recordings folder once into a feature cache.
 
     python -m jaxadapter.extract --backbone weights/NAME --data DIR [--out CACHE] [--dtype float16|float32]
-        [--precision fp32|bf16] [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
+        [--precision auto|fp32|bf16] [--shard i/n] [--keep-null] [--float-camera] [--join-segments] [--frame-slack K]
         [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Several processes (hosts) share the work through ``jax.distributed`` (:mod:`jaxadapter.distributed`): with
