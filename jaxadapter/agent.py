@@ -29,6 +29,7 @@ import numpy as np
 import jaxadapter.actions as actions
 
 from .backbones import load_backbone
+from .data.sampling import withhold
 from .errors import AgentError, TrainError
 from .training import adapters
 from .training import loop as training
@@ -71,10 +72,11 @@ class Agent:
         if temperature <= 0:
             raise AgentError(f"temperature must be > 0, got {temperature}")
         self.sample, self.seed, self.temperature = bool(sample), int(seed), float(temperature)
-        cfg = self.config
+        cfg, ablation = self.config, loaded["config"].anti_copy.ablation
 
         @jax.jit
         def _logits(params, feats_td, prev_sa, ratio_b, ratio_c):
+            feats_td, prev_sa = withhold(feats_td, prev_sa, ablation)  # an ablation run sees what it was trained on
             bl, cl = adapters.apply(params, cfg, feats_td[None], prev_sa[None])
             return jax.nn.log_softmax(bl[0] + ratio_b), jax.nn.log_softmax(cl[0] + ratio_c)
 
