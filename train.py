@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="withhold a training window's whole action history with probability P (default 0)")
     c.add_argument("--change-weight", type=A.positive_float, metavar="W",
                    help="loss weight of the windows whose target differs from the previous action (default 2)")
+    c.add_argument("--copy-residual", action="store_true", default=None,
+                   help="add a learned per-class 'stay' logit for the previous action's class to the heads (off by default)")
     c.add_argument("--no-ablations", action="store_true",
                    help="with --compare and in the demo: skip the transformer adapter's history-only and vision-only ablations")
     A.add_reader_arguments(p)
@@ -130,7 +132,8 @@ def train_config_factory(args, precision: str | None = None):
         return dataclasses.replace(
             recorded,
             adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim,
-                                        **given(window=args.window, precision=step_precision)),
+                                        **given(window=args.window, precision=step_precision,
+                                                copy_residual=args.copy_residual)),
             data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),

@@ -607,7 +607,8 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
         training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
     log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
         f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
-        f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])}; "
+        f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])} (on change steps "
+        f"{_f(rec['val_acc_buttons_change'])} / {_f(rec['val_acc_camera_change'])}); "
         f"{rec['train_samples_per_s']:.0f} samples/s, {rec['seconds']:.1f}s")
 
 
