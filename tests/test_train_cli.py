@@ -8,7 +8,10 @@ import shlex
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from jaxadapter import actions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,8 +53,12 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
     train, root, data, (vpt_bb, siglip_bb) = demo
     out, summary, _ = grid
 
-    runs = {(r["backbone"], r["adapter"]): r for r in summary["runs"]}
+    runs = {(r["backbone"], r["adapter"]): r for r in summary["runs"] if r["ablation"] == "none"}
     assert set(runs) == {("vpt", "transformer"), ("vpt", "film"), ("siglip2", "transformer"), ("siglip2", "film")}
+    ablations = {(r["backbone"], r["ablation"]) for r in summary["runs"] if r["ablation"] != "none"}
+    assert ablations == {(b, a) for b in ("vpt", "siglip2") for a in ("history-only", "vision-only")}
+    for e in [r["epochs"][-1] for r in summary["runs"]]:
+        assert {"val_acc_buttons_change", "val_acc_camera_change", "val_ce_change", "val_mae_change"} <= set(e)
     for r in runs.values():
         assert r["params"] > 0 and [e["epoch"] for e in r["epochs"]] == [1, 2]
         for e in r["epochs"]:
@@ -64,13 +71,36 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
         final = runs[(backbone, "transformer")]["epochs"][-1]
         assert final["val_ce"] < 0.8 * prior["val_ce"], (backbone, final["val_ce"], prior["val_ce"])
         assert final["val_mae"] < prior["val_mae"]
-    assert "SigLIP2 is" in out and "than VPT" in out and "baseline: prior" in out
+    assert "SigLIP2 is" in out and "than VPT" in out and "baseline: prior" in out and "baseline: copy" in out
+    assert "on change steps: SigLIP2 is" in out and "than history-only" in out
     # the online column: every run's agent and the baselines on the same world, in the table and in summary.json
     assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
     for r in runs.values():
         assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
         assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()
         assert r["rollouts"]["baselines"]["scripted"]["agreement_buttons"] == 1.0
+
+
+def test_the_copy_baseline_is_what_repeating_the_last_action_scores_in_the_cache(demo, grid):
+    """summary.json's copy baseline against the cache's own action classes, windowed here by hand."""
+    train, root, data, _ = demo
+    _, summary, siglip_cache = grid
+    run = json.loads((root / "runs" / "grid" / "siglip2-transformer" / "run.json").read_text())
+    t = run["train_config"]["adapter"]["window"]
+    repeat_b, repeat_c, change_b = [], [], []
+    for name in run["split"]["val"]:
+        b = np.load(siglip_cache / "episodes" / name / "button_class.npy").astype(np.int64)
+        c = np.load(siglip_cache / "episodes" / name / "camera_class.npy").astype(np.int64)
+        target = np.arange(t - 1, b.size)  # the last step of every window of T steps
+        on = actions.CAMERA_ON_TABLE[b[target]]
+        repeat_b += list(b[target] == b[target - 1])
+        repeat_c += list((c[target] == c[target - 1])[on])
+        change_b += list(b[target] != b[target - 1])
+    copy = summary["baselines"]["copy"]
+    assert copy["val_acc_buttons"] == pytest.approx(np.mean(repeat_b), abs=1e-12)
+    assert copy["val_acc_camera"] == pytest.approx(np.mean(repeat_c), abs=1e-12)
+    assert copy["val_acc_buttons_change"] == 0.0 and 0 < np.mean(change_b) < 0.5
+    assert copy["val_ce"] < summary["baselines"]["prior"]["val_ce"]
 
 
 def test_errors_are_one_clear_line(demo, grid, monkeypatch, capsys, tmp_path):
