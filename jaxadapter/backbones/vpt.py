@@ -190,7 +190,11 @@ _IMPALA_KWARGS = {"post_pool_groups", "pool"}
 _HEAD_KWARGS = {"temperature"}
 
 
-def _config_from_kwargs(net: dict, head: dict, filename: str) -> VPTConfig:
+def _config_from_kwargs(net: dict, head: dict, filename: str, mask_styles=("clipped_causal",), min_maxlen: int = 1,
+                        extra_net_kwargs=frozenset()) -> VPTConfig:
+    """The kwargs of ``MinecraftPolicy`` -> :class:`VPTConfig`. The IDM (:mod:`.idm`) reuses it with its own
+    mask style, no attention memory and its extra kwargs (``conv3d_params``)."""
+
     def unknown(keys, known, where):
         extra = sorted(set(keys) - known)
         if extra:
@@ -199,15 +203,16 @@ def _config_from_kwargs(net: dict, head: dict, filename: str) -> VPTConfig:
     def refuse(key, value, why):
         raise CheckpointError(f"{filename}: unsupported value {key}={value!r}: {why}")
 
-    unknown(net, _NET_KWARGS, "net kwargs")
+    unknown(net, _NET_KWARGS | set(extra_net_kwargs), "net kwargs")
     unknown(head, _HEAD_KWARGS, "pi_head_opts")
 
     rt = net.get("recurrence_type", "lstm")
     if rt != "transformer":
         refuse("recurrence_type", rt, "only the transformer policy (all released VPT models) is supported")
     style = net.get("attention_mask_style", "clipped_causal")
-    if style != "clipped_causal":
-        refuse("attention_mask_style", style, "only clipped_causal is supported (other styles see future frames)")
+    if style not in mask_styles:
+        refuse("attention_mask_style", style, f"only {' or '.join(mask_styles)} is supported here"
+               + (" (other styles see future frames)" if mask_styles == ("clipped_causal",) else ""))
     if net.get("timesteps") is None:
         refuse("timesteps", None, "the transformer needs timesteps (128 in the released models)")
     if net.get("img_shape") is None:
@@ -258,11 +263,11 @@ def _config_from_kwargs(net: dict, head: dict, filename: str) -> VPTConfig:
         )
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{filename}: malformed VPT kwargs ({type(e).__name__}: {e})") from None
-    _check_config(cfg, filename)
+    _check_config(cfg, filename, min_maxlen)
     return cfg
 
 
-def _check_config(cfg: VPTConfig, filename: str) -> None:
+def _check_config(cfg: VPTConfig, filename: str, min_maxlen: int = 1) -> None:
     def bad(key, value, why):
         raise CheckpointError(f"{filename}: unsupported value {key}={value!r}: {why}")
 
@@ -270,8 +275,9 @@ def _check_config(cfg: VPTConfig, filename: str) -> None:
         bad("img_shape", list(cfg.img_shape), "expected [height, width, channels]")
     if cfg.hidsize % cfg.attention_heads:
         bad("attention_heads", cfg.attention_heads, f"hidsize {cfg.hidsize} is not divisible by it")
-    if cfg.maxlen < 1:
-        bad("attention_memory_size", cfg.attention_memory_size, f"must exceed timesteps ({cfg.timesteps})")
+    if cfg.maxlen < min_maxlen:
+        bad("attention_memory_size", cfg.attention_memory_size,
+            f"must exceed timesteps ({cfg.timesteps})" if min_maxlen else f"must be at least timesteps ({cfg.timesteps})")
     if cfg.temperature <= 0:
         bad("temperature", cfg.temperature, "must be positive")
     normed = list(cfg.chans) + ([cfg.img_shape[2]] if cfg.first_conv_norm else [])
