@@ -2,6 +2,7 @@
 
     python -m jaxadapter.convert vpt --model foundation-model-1x.model --weights foundation-model-1x.weights --out weights/vpt-1x
     python -m jaxadapter.convert siglip2 --checkpoint DIR --out weights/siglip2-b16
+    python -m jaxadapter.convert idm --model 4x_idm.model --weights 4x_idm.weights --out weights/idm-4x
 
 (``python convert_weights.py`` is the same.) The readers and key tables live in
 :mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed.
@@ -11,15 +12,15 @@ from __future__ import annotations
 
 import argparse
 
-from .backbones import siglip, vpt
+from .backbones import idm, siglip, vpt
 from .backbones.checkpoints import save_converted, summary_line
 from .cli import run
 
 
 def convert(args: argparse.Namespace) -> int:
-    if args.family == "vpt":
-        config, params, summary = vpt.convert_checkpoint(args.model, args.weights)
-        kind = "vpt"
+    if args.family in ("vpt", "idm"):
+        config, params, summary = (vpt if args.family == "vpt" else idm).convert_checkpoint(args.model, args.weights)
+        kind = args.family
         source = {"model": str(args.model), "weights": str(args.weights)}
     else:
         kind, config, params, summary = siglip.convert_checkpoint(args.checkpoint)
@@ -40,6 +41,10 @@ def parser() -> argparse.ArgumentParser:
     p_vpt.add_argument("--model", required=True, help="e.g. foundation-model-1x.model")
     p_vpt.add_argument("--weights", required=True, help="e.g. foundation-model-1x.weights")
     p_vpt.add_argument("--out", required=True, help="output folder, e.g. weights/vpt-1x")
+    p_idm = sub.add_parser("idm", help="OpenAI VPT's inverse dynamics model: 4x_idm.model and 4x_idm.weights")
+    p_idm.add_argument("--model", required=True, help="e.g. 4x_idm.model")
+    p_idm.add_argument("--weights", required=True, help="e.g. 4x_idm.weights")
+    p_idm.add_argument("--out", required=True, help="output folder, e.g. weights/idm-4x")
     for name in ("siglip2", "siglip"):
         p_sig = sub.add_parser(name, help="a local Hugging Face SigLIP/SigLIP2 folder (save_pretrained layout)")
         p_sig.add_argument(
@@ -50,7 +55,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """``convert_weights.py vpt --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
+    """``convert_weights.py vpt|idm --model M --weights W --out DIR`` | ``convert_weights.py siglip2 --checkpoint DIR --out DIR``."""
     args = parser().parse_args(argv)
     return run(lambda: convert(args), resume_hint="nothing was written; run it again")
 

@@ -4,6 +4,8 @@ A backbone lives in a converted folder (``weights/NAME/``, written by ``convert_
 ``config.json`` names the kind, and :func:`load_backbone` hands the folder to that kind's class:
 
 * ``"vpt"``   -> :class:`jaxadapter.backbones.vpt.VPTBackbone`
+* ``"idm"`` is not a backbone: VPT's inverse dynamics model, :func:`load_idm` ->
+  :class:`jaxadapter.backbones.idm.InverseDynamicsModel` (it labels videos: ``python -m jaxadapter.label``)
 * ``"siglip"`` (FixRes: SigLIP 1 and fixed-resolution SigLIP2) and ``"siglip2"`` (NaFlex)
   -> :class:`jaxadapter.backbones.siglip.SiglipBackbone`
 
@@ -28,6 +30,7 @@ import jaxadapter.nn as nn
 
 from ..errors import CheckpointError
 from .checkpoints import load_converted, save_converted
+from .idm import InverseDynamicsModel
 from .siglip import SiglipBackbone
 from .vpt import VPTBackbone
 
@@ -52,7 +55,21 @@ def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
         return VPTBackbone.from_converted(config, params, source=source, path=str(path), precision=precision)
     if kind in ("siglip", "siglip2"):
         return SiglipBackbone.from_converted(kind, config, params, source=source, path=str(path), precision=precision)
+    if kind == "idm":
+        raise CheckpointError(
+            f"{path}: an inverse dynamics model (it labels videos with actions), not a backbone; "
+            f"label videos with it: python -m jaxadapter.label --idm {path} --videos DIR"
+        )
     raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
 
 
-__all__ = ["load_backbone", "save_converted", "PRECISIONS", "DEFAULT_PRECISION"]
+def load_idm(path: str | os.PathLike, precision: str = "fp32") -> InverseDynamicsModel:
+    """Load a converted inverse dynamics model folder (``convert_weights.py idm ...``)."""
+    nn.compute_dtype(precision)
+    kind, config, params, source = load_converted(path)
+    if kind != "idm":
+        raise CheckpointError(f"{path}: a {kind} backbone, not an inverse dynamics model (convert one with `convert_weights.py idm`)")
+    return InverseDynamicsModel.from_converted(config, params, source=source, path=str(path), precision=precision)
+
+
+__all__ = ["load_backbone", "load_idm", "save_converted", "PRECISIONS", "DEFAULT_PRECISION"]

@@ -220,6 +220,11 @@ def openai_inverse_action_net(repo: str, net_kwargs: dict, weights_path, tmp: st
     if root == tmp:
         archive = subprocess.run(["git", "--git-dir", repo, "archive", "HEAD", "lib"], capture_output=True, check=True)
         subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+    sys.path.insert(0, root)
+    for m in [m for m in sys.modules if m == "lib" or m.startswith("lib.")]:
+        del sys.modules[m]  # another checkout's lib/ (or an earlier stand-in)
+    import lib  # noqa: F401  the real package, so that only missing submodules get stand-ins
+
     for module, attrs in {"gym3.types": ("DictType", "Discrete", "Real", "TensorType", "ValType"),
                           "lib.action_head": ("make_action_head",),
                           "lib.action_mapping": ("CameraHierarchicalMapping",)}.items():
@@ -230,11 +235,8 @@ def openai_inverse_action_net(repo: str, net_kwargs: dict, weights_path, tmp: st
             for a in attrs:
                 setattr(stub, a, type(a, (), {}))
             sys.modules[module] = stub
-            sys.modules.setdefault(module.split(".")[0], types.ModuleType(module.split(".")[0]))
-    sys.path.insert(0, root)
-    for m in [m for m in sys.modules if m == "lib" or m.startswith("lib.")]:
-        if not isinstance(sys.modules[m], types.ModuleType) or getattr(sys.modules[m], "__file__", None):
-            del sys.modules[m]
+            if module.startswith("gym3"):
+                sys.modules.setdefault("gym3", types.ModuleType("gym3"))
     from lib.policy import InverseActionNet
 
     net = InverseActionNet(**copy.deepcopy(net_kwargs)).eval()
