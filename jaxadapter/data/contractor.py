@@ -82,6 +82,7 @@ MAX_SEGMENT_GAP_S = 360.0  # segments are at most 5 minutes; a larger gap betwee
 SEGMENT_NAME_RE = re.compile(r"^(?P<session>.+)-(?P<date>\d{8})-(?P<time>\d{6})$")
 
 _EXTRA_ENV = ("ESC", "pickItem", "swapHands")
+LABELS_SUFFIX = ".labels.json"  # NAME.labels.json beside NAME.jsonl: the actions were inferred (jaxadapter.label)
 
 
 @dataclass(frozen=True)
@@ -313,6 +314,13 @@ def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dic
         "mouse_xy": mouse_xy,
         "frame": np.arange(t, dtype=np.int64),
     }
+
+
+def labels_kind(ep: EpisodeFiles) -> str:
+    """``"recorded"`` (contractor actions), ``"inferred"`` (every segment labelled by ``python -m jaxadapter.label``,
+    which leaves ``NAME.labels.json`` beside ``NAME.jsonl``) or ``"mixed"``."""
+    inferred = [jsonl.with_suffix(LABELS_SUFFIX).is_file() for _, jsonl in ep.segments]
+    return "inferred" if all(inferred) else ("mixed" if any(inferred) else "recorded")
 
 
 def read_episode_actions(jsonl_path, options: ReaderOptions = ReaderOptions()) -> dict[str, np.ndarray]:

@@ -255,7 +255,8 @@ class _EpisodeJob:
             value = np.asarray(self.actions[key])
             if value.ndim >= 1 and len(value) == self.length:
                 self.writer.save(key, value)
-        return self.writer.commit({"length": self.length, "null_dropped": int(null_dropped), "sources": source_files})
+        return self.writer.commit({"length": self.length, "null_dropped": int(null_dropped), "sources": source_files,
+                                   "labels": contractor.labels_kind(self.ep)})
 
     def abort(self):
         self.writer.abort()

@@ -11,7 +11,9 @@ Layout of a cache folder::
       manifest.json              header (backbone identity, kind, feature_dim, input size, compute
                                  precision (fp32 / bf16), preprocessing, dtype, reader options; backbone path and data folder for information),
                                  episodes_found (every episode name in the data folder at the last run),
-                                 totals, one entry per finished episode ("episodes") and "failed"
+                                 totals, "labels" (recorded / inferred / mixed: whether the actions
+                                 are the recordings' or an IDM's), one entry per finished episode
+                                 ("episodes", each with its "labels") and "failed"
       .lock                      empty; flock'd while the manifest is created or rebuilt
       episodes/NAME/             one folder per finished episode, renamed into place when complete
         features.npy             [T, D] float16 or float32
@@ -282,6 +284,8 @@ class CacheWriter:
         out["num_episodes"] = len(episodes)
         out["num_frames"] = int(sum(e["length"] for e in episodes))
         out["null_frames_dropped"] = int(sum(e.get("null_dropped", 0) for e in episodes))
+        kinds = {e.get("labels", "recorded") for e in episodes}  # recorded actions, or a model's (jaxadapter.label)
+        out["labels"] = kinds.pop() if len(kinds) == 1 else ("mixed" if kinds else "recorded")
         out["episodes"] = episodes
         out["failed"] = failed
         return out

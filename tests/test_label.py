@@ -1,0 +1,118 @@
+"""``python -m jaxadapter.label``: IDM labels written in the contractor schema read back as the same actions,
+marked as inferred; resumable, bad videos named and skipped, exit codes as ``extract``'s."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from episodes import line, write_episode, write_video
+
+from jaxadapter.actions import N_BUTTONS, factored_to_classes
+from jaxadapter.backbones import idm, load_idm, save_converted
+from jaxadapter.data import contractor as C
+from jaxadapter.data.features import CacheWriter
+from jaxadapter.label import action_lines, main
+from tests.reference import idm_torch as R
+
+# A small IDM with the released key structure and 32-frame windows (labels need no 128-frame parity here).
+TINY = dict(R.KWARGS_4X, img_shape=[32, 32, 16], impala_width=1, hidsize=64, attention_heads=4,
+            attention_memory_size=32, timesteps=32, conv3d_params=dict(R.KWARGS_4X["conv3d_params"], outchan=16))
+
+
+@pytest.fixture(scope="module")
+def idm_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("idm")
+    mp, wp = R.write_released_files(d, "tiny", TINY, R.PI_HEAD_4X, seed=3)
+    cfg, params, _ = idm.convert_checkpoint(mp, wp)
+    return save_converted(d / "idm-tiny", "idm", cfg, params)
+
+
+def _read(jsonl, **options):
+    return C.read_episode_actions(jsonl, C.ReaderOptions(**options))
+
+
+@pytest.mark.parametrize("truncate", [True, False], ids=["truncated", "float-camera"])
+def test_action_lines_read_back_as_the_same_actions(tmp_path, truncate):
+    rng = np.random.default_rng(0)
+    t = 400
+    buttons = (rng.random((t, N_BUTTONS)) < 0.15).astype(np.uint8)
+    buttons[0, 0] = 1  # attack on the first line is not the recorder's stuck attack
+    bins = rng.integers(0, 11, (t, 2))
+    bins[::3] = 5
+    path = tmp_path / "x.jsonl"
+    path.write_text("".join(json.dumps(ln) + "\n" for ln in action_lines(buttons, bins)))
+    got = _read(path, truncate_camera=truncate)
+    np.testing.assert_array_equal(got["buttons"], buttons)
+    np.testing.assert_array_equal(got["camera_bins"], bins)
+    bc, cc = factored_to_classes(buttons, bins)
+    np.testing.assert_array_equal(got["button_class"], bc)
+    np.testing.assert_array_equal(got["camera_class"], cc)
+    assert not got["gui_open"].any() and not got["esc"].any()
+    assert json.loads(path.read_text().splitlines()[0])["labels"] == "inferred"
+
+
+def test_label_command(idm_dir, tmp_path, capsys):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    frames = np.random.default_rng(1).integers(0, 256, (70, 360, 640, 3), dtype=np.uint8)
+    write_video(videos / "play-a.mp4", 70, frames)
+    (videos / "sub").mkdir()
+    write_video(videos / "sub" / "play-b.mp4", 20)
+    rec = write_episode(videos, "recorded-0123456789ab-20220715-094908", [line(keys=["key.keyboard.w"])] * 5)
+    (videos / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 40)
+    out = tmp_path / "labelled"
+
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress"]) == 1
+    cap = capsys.readouterr()
+    assert "broken.mp4" in cap.err and "cannot open the video" in cap.err
+    assert "2 videos labelled, 0 labelled before, 1 recordings left alone, 1 failed" in cap.out
+    assert rec.segments[0][1].read_text().count("\n") == 5  # the recording is untouched
+    assert not (out / "broken.jsonl").exists()
+
+    # what the reader reads back is the IDM's argmax action of every frame
+    model = load_idm(idm_dir)
+    import cv2
+
+    decoded = []
+    cap_v = cv2.VideoCapture(str(videos / "play-a.mp4"))
+    while (ok_f := cap_v.read())[0]:
+        decoded.append(cv2.resize(ok_f[1], (32, 32), interpolation=cv2.INTER_LINEAR)[..., ::-1])
+    want = idm.predict(model.log_probs(np.stack(decoded)))
+    got = _read(out / "play-a.jsonl", drop_null=False)
+    np.testing.assert_array_equal(got["buttons"], want["buttons"])
+    np.testing.assert_array_equal(got["camera_bins"], want["camera_bins"])
+    side = json.loads((out / "play-a.labels.json").read_text())
+    assert side["labels"] == "inferred" and side["frames"] == 70 and side["idm"]["identity"] == model.identity
+    assert side["windows"] == {"size": 32, "tail": "overlap", "count": 3} and "isGuiOpen" in side["unknown"]
+
+    # the output folder is a dataset: videos linked beside their labels, read as inferred
+    eps, problems = C.find_episodes(out)
+    assert [e.name for e in eps] == ["play-a", "play-b"] and not problems
+    assert {C.labels_kind(e) for e in eps} == {"inferred"} and C.labels_kind(rec) == "recorded"
+    assert len(C.load_episode_actions(eps[1], C.ReaderOptions(drop_null=False))["buttons"]) == 20
+
+    # resumable: a rerun labels nothing again; without the bad video it exits 0
+    (videos / "broken.mp4").unlink()
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress"]) == 0
+    assert "0 videos labelled, 2 labelled before" in capsys.readouterr().out
+
+
+def test_label_errors(idm_dir, tmp_path, capsys):
+    assert main(["--idm", str(idm_dir), "--videos", str(tmp_path / "nope")]) == 2
+    assert "no such folder of videos" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["--idm", str(idm_dir), "--videos", str(tmp_path / "empty")]) == 2
+    assert "no unlabelled .mp4" in capsys.readouterr().err
+    (tmp_path / "v").mkdir()
+    write_video(tmp_path / "v" / "a.mp4", 3)
+    assert main(["--idm", str(tmp_path / "nope"), "--videos", str(tmp_path / "v")]) == 2
+    assert "no such backbone folder" in capsys.readouterr().err
+
+
+def test_cache_manifest_says_which_labels(tmp_path):
+    w = CacheWriter(tmp_path / "cache", {"format": 1})
+    assert w._manifest([{"length": 3, "labels": "inferred"}], [], [])["labels"] == "inferred"
+    assert w._manifest([{"length": 3}], [], [])["labels"] == "recorded"
+    assert w._manifest([{"length": 3}, {"length": 1, "labels": "inferred"}], [], [])["labels"] == "mixed"
