@@ -264,26 +264,35 @@ def conv3d(layer: dict, x_bthwc: jax.Array) -> jax.Array:
     return y + layer["bias"]
 
 
-def encode_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid, microbatch: int = CNN_MICROBATCH):
+def encode_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid, microbatch: int | None = CNN_MICROBATCH):
     """Preprocessing, the 3-D conv, the ImpalaCNN and ``img_process.linear`` of one window per batch row:
     uint8 ``[B, T, H, W, 3]`` -> ``[B, T, hidsize]``. Frames from ``n_valid`` on are padding: they are zeroed
     after scaling, so the real frames see the conv's zero padding exactly as a window of ``n_valid`` frames
-    would. The CNN runs ``microbatch`` frames at a time (``lax.map``), each with its ``kt - 1`` neighbours."""
+    would. The CNN runs ``microbatch`` frames at a time (``lax.map``), each with its ``kt - 1`` neighbours,
+    which keeps labelling's activations in cache; ``None`` runs every frame at once (training: XLA compiles
+    the gradient of a ``lax.map`` over the CNN very slowly)."""
     b, t = frames_bthwc.shape[:2]
     kt, pt = cfg.conv3d_kernel[0], cfg.conv3d_padding[0]
     x = vpt.preprocess(params, cfg.net, frames_bthwc)
     x = jnp.where((jnp.arange(t) < n_valid)[None, :, None, None, None], x, 0.0)
-    m = min(microbatch, t)
+    m = t if microbatch is None else min(microbatch, t)
     groups = -(-t // m)
     x = jnp.pad(x, ((0, 0), (pt, pt + groups * m - t), (0, 0), (0, 0), (0, 0)))
     proc = params["net"]["img_process"]
     conv_layer = params["net"]["conv3d_layer"]["layer"]
 
+    def frames_to_latent(xs_bthwc):  # [n, m + kt - 1, H, W, 3] -> [n * m, D]
+        y = jax.nn.relu(conv3d(conv_layer, xs_bthwc))
+        y = y.reshape(-1, *y.shape[2:])
+        return vpt._fan_in_dense_apply(proc["linear"], vpt.impala_cnn(proc["cnn"], cfg.net, y))
+
+    if microbatch is None:
+        return frames_to_latent(x).reshape(b, t, -1)
+
     def one(i):
         bi, gi = i // groups, i % groups
         xs = jax.lax.dynamic_slice_in_dim(jax.lax.dynamic_index_in_dim(x, bi, 0, keepdims=False), gi * m, m + kt - 1, axis=0)
-        y = jax.nn.relu(conv3d(conv_layer, xs[None]))[0]  # [m, H, W, C]
-        return vpt._fan_in_dense_apply(proc["linear"], vpt.impala_cnn(proc["cnn"], cfg.net, y))
+        return frames_to_latent(xs[None])
 
     y = jax.lax.map(one, jnp.arange(b * groups))  # [B * groups, m, D]
     return y.reshape(b, groups * m, -1)[:, :t]
@@ -327,11 +336,12 @@ def heads(params: dict, cfg: IDMConfig, latent_btd) -> dict:
     return out
 
 
-def forward_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid=None) -> tuple[jax.Array, dict]:
+def forward_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid=None, microbatch: int | None = CNN_MICROBATCH
+                   ) -> tuple[jax.Array, dict]:
     """One window per batch row, unjitted: uint8 ``[B, T, H, W, 3]`` -> (latent ``[B, T, D]``, :func:`heads`)."""
     t = frames_bthwc.shape[1]
     n_valid = t if n_valid is None else n_valid
-    latent = transformer(params, cfg, encode_window(params, cfg, frames_bthwc, n_valid), n_valid)
+    latent = transformer(params, cfg, encode_window(params, cfg, frames_bthwc, n_valid, microbatch), n_valid)
     return latent, heads(params, cfg, latent)
 
 
