@@ -55,7 +55,7 @@ class IDMTrainConfig:
 
 def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
     """A small IDM for CPUs: 64x64 frames, CNN width 1 (16, 32, 32 channels), a 16-channel 3-D conv,
-    hidsize 128, 2 blocks of 4 heads over ``window`` frames (~1.2M parameters, ~0.1 GFLOP a frame)."""
+    hidsize 128, 2 blocks of 4 heads over ``window`` frames (1.09M parameters, 0.08 GFLOP a frame)."""
     return I.small_config(hidsize=128, width=1, img=img, heads=4, window=window)
 
 
