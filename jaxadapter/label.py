@@ -129,25 +129,45 @@ def read_video(mp4: Path, size_hw: tuple[int, int]):
         cap.release()
 
 
+def stream_windows(frames, size: int, tail: str = "overlap"):
+    """The windows of :func:`jaxadapter.backbones.idm.windows` from a stream of frames, holding at most two
+    windows in memory: yields ``(window uint8 [t, H, W, 3], keep)`` -- label its last ``keep`` frames."""
+    buf, prev = [], None
+    for f in frames:
+        buf.append(f)
+        if len(buf) == size:
+            prev = np.stack(buf)
+            buf = []
+            yield prev, size
+    if buf:
+        rest = np.stack(buf)
+        if tail == "overlap" and prev is not None:
+            yield np.concatenate([prev[len(rest):], rest]), len(rest)
+        else:
+            yield rest, len(rest)
+
+
 def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress: bool = True) -> int:
-    """Label one video into ``target`` (``.jsonl``) and its sidecar, atomically; returns the frame count."""
-    video_frame_count(mp4)  # an EpisodeError naming the file when it cannot be opened
-    decoded = list(read_video(mp4, model.input_size))
-    if not decoded:
+    """Label one video into ``target`` (``.jsonl``) and its sidecar, atomically; returns the frame count.
+    The video is decoded window by window (memory stays at two windows, whatever its length)."""
+    total = video_frame_count(mp4)  # an EpisodeError naming the file when it cannot be opened
+    parts = {"buttons": [], "camera": []}
+    with progress_bar(total, desc=mp4.name, unit="frame", leave=False, disable=not progress) as bar:
+        for window, keep in stream_windows(read_video(mp4, model.input_size), model.window, tail):
+            for k, v in model.window_log_probs(window).items():
+                parts[k].append(v[len(window) - keep :])
+            bar.update(keep)
+    if not parts["buttons"]:
         raise EpisodeError(f"{mp4}: no frame could be decoded (corrupt or truncated video)")
-    frames = np.stack(decoded)
-    bar = progress_bar(len(frames), desc=mp4.name, unit="frame", leave=False, disable=not progress)
-    try:
-        out = predict(model.log_probs(frames, tail=tail, on_window=bar.update))
-    finally:
-        bar.close()
+    out = predict({k: np.concatenate(v) for k, v in parts.items()})
+    n = len(out["buttons"])
     lines = action_lines(out["buttons"], out["camera_bins"])
     target.parent.mkdir(parents=True, exist_ok=True)
     sidecar = {
-        "format": LABELS_FORMAT, "labels": "inferred", "by": "idm", "video": mp4.name, "frames": len(lines),
+        "format": LABELS_FORMAT, "labels": "inferred", "by": "idm", "video": mp4.name, "frames": n,
         "idm": {"path": str(model.path), "identity": model.identity, "precision": model.precision,
                 "source": model.source},
-        "windows": {"size": model.window, "tail": tail, "count": len(windows(len(frames), model.window, tail))},
+        "windows": {"size": model.window, "tail": tail, "count": len(windows(n, model.window, tail))},
         "unknown": list(UNKNOWN_FIELDS),
     }
     atomic_write_json(target.with_suffix(LABELS_SUFFIX), sidecar)
@@ -155,7 +175,7 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
     link = target.with_suffix(".mp4")
     if link.resolve() != mp4.resolve() and not link.exists():
         os.symlink(os.path.abspath(mp4), link)  # the output folder pairs video and labels like a recording
-    return len(lines)
+    return n
 
 
 def label_folder(idm_path, videos, out=None, precision: str = DEFAULT_PRECISION, tail: str = "overlap",

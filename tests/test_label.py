@@ -13,7 +13,7 @@ from jaxadapter.actions import N_BUTTONS, factored_to_classes
 from jaxadapter.backbones import idm, load_idm, save_converted
 from jaxadapter.data import contractor as C
 from jaxadapter.data.features import CacheWriter
-from jaxadapter.label import action_lines, main
+from jaxadapter.label import action_lines, main, stream_windows
 from tests.reference import idm_torch as R
 
 # A small IDM with the released key structure and 32-frame windows (labels need no 128-frame parity here).
@@ -116,3 +116,11 @@ def test_cache_manifest_says_which_labels(tmp_path):
     assert w._manifest([{"length": 3, "labels": "inferred"}], [], [])["labels"] == "inferred"
     assert w._manifest([{"length": 3}], [], [])["labels"] == "recorded"
     assert w._manifest([{"length": 3}, {"length": 1, "labels": "inferred"}], [], [])["labels"] == "mixed"
+
+
+@pytest.mark.parametrize("tail", ["overlap", "short"])
+def test_streamed_windows_are_the_models_windows(tail):
+    for n in (0, 5, 32, 40, 64, 70):
+        frames = [np.full((1,), i) for i in range(n)]
+        got = [(int(w[0, 0]), int(w[-1, 0]) + 1, int(w[-1, 0]) + 1 - k) for w, k in stream_windows(frames, 32, tail)]
+        assert got == idm.windows(n, 32, tail), n
