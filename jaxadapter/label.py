@@ -100,8 +100,8 @@ def find_unlabelled(videos: Path, out: Path) -> tuple[list[tuple[Path, Path]], i
     todo, recorded, done = [], 0, 0
     for mp4 in sorted(videos.rglob("*.mp4")):
         rel = mp4.relative_to(videos)
-        if any(part.startswith(".") for part in rel.parts):
-            continue
+        if any(part.startswith(".") for part in rel.parts) or (out != videos and out in mp4.parents):
+            continue  # hidden, or our own link in an output folder inside the videos folder
         target = (out / rel).with_suffix(".jsonl")
         beside = mp4.with_suffix(".jsonl")
         if beside.is_file() and not beside.with_suffix(LABELS_SUFFIX).is_file():
