@@ -98,9 +98,10 @@ def find_unlabelled(videos: Path, out: Path) -> tuple[list[tuple[Path, Path]], i
     """``[(mp4, jsonl to write)]`` for the videos to label, the count recorded (a ``.jsonl`` beside the video,
     not ours) and the count labelled before (our ``.jsonl`` in ``out``)."""
     todo, recorded, done = [], 0, 0
+    out_abs, same = Path(os.path.abspath(out)), os.path.abspath(out) == os.path.abspath(videos)
     for mp4 in sorted(videos.rglob("*.mp4")):
         rel = mp4.relative_to(videos)
-        if any(part.startswith(".") for part in rel.parts) or (out != videos and out in mp4.parents):
+        if any(part.startswith(".") for part in rel.parts) or (not same and out_abs in Path(os.path.abspath(mp4)).parents):
             continue  # hidden, or our own link in an output folder inside the videos folder
         target = (out / rel).with_suffix(".jsonl")
         beside = mp4.with_suffix(".jsonl")
