@@ -2,6 +2,7 @@
 
     python -m jaxadapter.convert vpt --model foundation-model-1x.model --weights foundation-model-1x.weights --out weights/vpt-1x
     python -m jaxadapter.convert siglip2 --checkpoint DIR --out weights/siglip2-b16
+    python -m jaxadapter.convert idm --model 4x_idm.model --weights 4x_idm.weights --out weights/idm-4x
 
 (``python convert_weights.py`` is the same.) The readers and key tables live in
 :mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed.
@@ -33,6 +34,11 @@ def parser(prog: str | None = None) -> argparse.ArgumentParser:
     p_vpt.add_argument("--model", type=Path, required=True, help="e.g. foundation-model-1x.model")
     p_vpt.add_argument("--weights", type=Path, required=True, help="e.g. foundation-model-1x.weights")
     p_vpt.add_argument("--out", type=Path, required=True, help="output folder, e.g. weights/vpt-1x")
+    p_idm = sub.add_parser("idm", help="OpenAI VPT's inverse dynamics model: 4x_idm.model and 4x_idm.weights",
+                           description="Convert OpenAI VPT's inverse dynamics model: 4x_idm.model and 4x_idm.weights")
+    p_idm.add_argument("--model", type=Path, required=True, help="e.g. 4x_idm.model")
+    p_idm.add_argument("--weights", type=Path, required=True, help="e.g. 4x_idm.weights")
+    p_idm.add_argument("--out", type=Path, required=True, help="output folder, e.g. weights/idm-4x")
     for name, text in SIGLIP_FAMILIES.items():
         p_sig = sub.add_parser(name, help=text, description=f"Convert {text}. The text tower is dropped.")
         p_sig.add_argument("--checkpoint", type=Path, required=True,
@@ -48,14 +54,14 @@ def _prog() -> str:
 
 start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax and torch are imported
 
-from .backbones import siglip, vpt  # noqa: E402
+from .backbones import idm, siglip, vpt  # noqa: E402
 from .backbones.checkpoints import save_converted, summary_line  # noqa: E402
 
 
 def convert(args: argparse.Namespace) -> int:
-    if args.family == "vpt":
-        config, params, summary = vpt.convert_checkpoint(args.model, args.weights)
-        kind = "vpt"
+    if args.family in ("vpt", "idm"):
+        config, params, summary = (vpt if args.family == "vpt" else idm).convert_checkpoint(args.model, args.weights)
+        kind = args.family
         source = {"model": str(args.model), "weights": str(args.weights)}
     else:
         kind, config, params, summary = siglip.convert_checkpoint(args.checkpoint)
