@@ -27,7 +27,7 @@ from jaxadapter.cli import run, start
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 12, 500, 0
-DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 0.5  # 1 x 300 keeps the demo's time; 0.5: README "Playing"
+DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 200, 0.5  # 1 x 200 keeps the demo short; 0.5: README "Playing"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,6 +11,7 @@ are evaluated on the same validation windows, and everything goes to ``runs/NAME
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import shutil
@@ -139,6 +140,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
         claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
     names_seen: dict[str, int] = {}
+    blind_runs: dict[str, dict] = {}  # history-only runs by configuration: the backbone cannot change them
     while loaded:
         bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
         backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
@@ -160,6 +162,14 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
             cfg = cfg if ablation == "none" else _ablated(cfg, ablation)
             base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
+            blind = json.dumps(cfg.to_dict(), sort_keys=True) if ablation == "history-only" else None
+            if blind in blind_runs:  # no frame reaches it: the same windows and configuration give the same run
+                twin = blind_runs[blind]
+                log(f"[{name}] the history-only ablation sees no frame: it is {twin['name']} (same windows and "
+                    f"configuration), not trained again")
+                summary["runs"].append({**twin, "backbone": label, "backbone_path": str(bb_path), "name": name,
+                                        "same_as": twin["name"]})
+                continue
             what = "" if ablation == "none" else f" ({ablation} ablation)"
             log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
             stage = staging_dir(spec.run_dir, name, spec.overwrite and write)
@@ -169,6 +179,8 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name,
                            "ablation": ablation, "run_dir": str(spec.run_dir / name)})
             summary["runs"].append(record)
+            if blind is not None:
+                blind_runs[blind] = record
         for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
         if write:
