@@ -12,8 +12,9 @@ and null actions (no button, camera still). Training never sees such windows (th
 position that leaves T steps), so the first T-1 actions of an episode are the least reliable.
 
 The logits get the run's prior correction (:meth:`jaxadapter.sampling.BalancedSampler.log_prior_ratio`)
-added, as in validation. Frames are resized to the backbone's input size with ``cv2.INTER_LINEAR``, the
-resize the feature cache was made with. ``predict``/``record`` split ``act`` in two, for callers that
+added, as in validation. Frames are resized as the feature cache's were: to the backbone's input size
+with ``cv2.INTER_LINEAR`` for VPT (its agent's ``resize_image``), not at all for SigLIP, whose ``encode``
+applies the checkpoint's own image processor. ``predict``/``record`` split ``act`` in two, for callers that
 want to feed the recorded actions back instead of the agent's own (``jaxadapter.predict``).
 """
 
@@ -28,7 +29,7 @@ import numpy as np
 
 import jaxadapter.actions as actions
 
-from .backbones import load_backbone
+from .backbones import load_backbone, reader_size
 from .errors import AgentError, TrainError
 from .training import adapters
 from .training import loop as training
@@ -102,9 +103,9 @@ class Agent:
         f = np.asarray(frame_rgb)
         if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
             raise AgentError(f"frame {self.steps}: expected uint8 RGB [H, W, 3], got {f.dtype} {tuple(f.shape)}")
-        h, w = (int(v) for v in self.backbone.input_size)
-        if f.shape[:2] != (h, w):
-            f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)
+        size = reader_size(self.backbone)  # None: the backbone resizes as its reference does (SigLIP)
+        if size is not None and f.shape[:2] != size:
+            f = cv2.resize(f, size[::-1], interpolation=cv2.INTER_LINEAR)
         return f
 
     def features(self, frame_rgb) -> np.ndarray:

@@ -17,6 +17,11 @@ class CheckpointError(JaxAdapterError):
     """A checkpoint or converted folder cannot be used; the message names the file and the place."""
 
 
+class UnsupportedPreprocessorError(CheckpointError):
+    """A checkpoint's image processor (``preprocessor_config.json``) does something this package cannot reproduce
+    exactly (a torchvision "Fast" processor, another family, a crop); the message names the type or the key."""
+
+
 class BackboneError(JaxAdapterError, NotImplementedError):
     """A backbone is asked for what only another kind has (VPT's action heads, asked of SigLIP)."""
 

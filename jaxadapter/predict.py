@@ -35,6 +35,7 @@ import numpy as np
 import jaxadapter.actions as actions
 
 from .agent import Agent, to_env
+from .backbones import reader_size
 from .cli import run as run_cli
 from .data import contractor
 from .errors import PredictError
@@ -48,14 +49,13 @@ def _video_frames(path: Path, size_hw, chunk: int = 64):
     if not cap.isOpened():
         why = contractor.video_problem(path) if path.suffix.lower() in (".mp4", ".m4v", ".mov") else "not a video OpenCV reads"
         raise PredictError(f"{path}: cannot open the video ({why})")
-    h, w = size_hw
     buf = []
     try:
         while True:
             ok, frame = cap.read()
             if not ok:
                 break
-            small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_LINEAR)
+            small = frame if size_hw is None else cv2.resize(frame, size_hw[::-1], interpolation=cv2.INTER_LINEAR)
             buf.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
             if len(buf) == chunk:
                 yield np.stack(buf)
@@ -77,7 +77,7 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
     if not video.is_file():
         raise PredictError(f"{video}: no such video")
     agent = Agent(backbone, run_dir, sample=sample, seed=seed)
-    size = tuple(int(v) for v in agent.backbone.input_size)
+    size = reader_size(agent.backbone)
     t = agent.window
     out = Path(out) if out else Path(run_dir) / "predictions" / f"{video.stem}.jsonl"
     lines: list[str] = []

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import rel_err
 
-from jaxadapter.backbones import load_backbone, siglip, vpt
+from jaxadapter.backbones import load_backbone, reader_size, siglip, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.data import contractor, synthetic
 from jaxadapter.data.extract import extract, parse_shard, shard_episodes
@@ -149,7 +149,7 @@ def test_siglip_float16_features_within_rounding(siglip_cache, siglip_bb, data_d
     cache = open_cache(out)
     assert cache.kind == "siglip" and cache.dtype == "float16"
     for ep, ce in zip(eps, cache.episodes):
-        want = siglip_bb.encode(reader_frames(ep, siglip_bb.input_size, options))
+        want = siglip_bb.encode(reader_frames(ep, reader_size(siglip_bb), options))  # as recorded: SigLIP resizes itself
         got = np.asarray(ce.features)
         assert got.dtype == np.float16
         # fp16 keeps 11 significant bits: |x - fp16(x)| <= 2^-11 |x| (normal range).

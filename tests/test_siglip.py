@@ -281,7 +281,7 @@ def test_naflex_size_and_patchify_match_hf_processor():
     image = np.random.default_rng(1).integers(0, 256, (13, 27, 3), dtype=np.uint8)
     patches, shapes, mask = S.preprocess_naflex(image, cfg, max_num_patches=40)
     th, tw = hf_size(13, 27, 4, 40)
-    resized = S.resize_frames(image, th, tw)[0]  # resizing is ours by design; the rest is HF's
+    resized = S.resize_frames(image, th, tw, "bilinear")[0]  # Pillow's, as HF's: tests/test_siglip_preprocess.py
     chw = (_t(resized).permute(2, 0, 1).float() * (1 / 255) - 0.5) / 0.5
     ref_patches, ref_mask = hf_pad(hf_patches(chw, 4), 40)
     assert patches.shape == (1, 40, 48) and tuple(shapes[0]) == (th // 4, tw // 4)
@@ -397,16 +397,6 @@ def test_random_demo_backbone():
     assert shapes == S.param_shapes(cfg)
 
 
-def test_fixres_resize_close_to_antialiased_bilinear():
-    """cv2.INTER_AREA (ours) vs the antialiased bilinear HF's processor uses, on a smooth synthetic frame."""
-    y, x = np.mgrid[0:360, 0:640].astype(np.float32)
-    frame = (127 + 60 * np.sin(x / 23) + 60 * np.cos(y / 17)).clip(0, 255).astype(np.uint8)[..., None].repeat(3, -1)
-    ours = S.resize_frames(frame, 224, 224)[0].astype(np.float32)
-    ref = F.interpolate(_t(frame).permute(2, 0, 1)[None].float(), size=(224, 224), mode="bilinear",
-                        antialias=True, align_corners=False)[0].permute(1, 2, 0).numpy()
-    assert np.abs(ours - ref).mean() < 1.0 and np.abs(ours - ref).max() < 6.0
-
-
 # --------------------------------------------------------------------------------------------- configs
 
 
@@ -425,7 +415,10 @@ def test_sparse_hub_configs_fill_defaults(tmp_path):
         {"architectures": ["SiglipModel"], "model_type": "siglip", "text_config": {"vocab_size": 64},
          "vision_config": {"num_hidden_layers": 1}}))
     kind, config, params, _ = S.convert_checkpoint(tmp_path / "full")
+    pre = config.pop("preprocessing")
+    assert config.pop("preprocessing_from").startswith("no preprocessor_config.json")
     assert kind == "siglip" and config == S.config_to_dict(S.SiglipVisionConfig(num_hidden_layers=1))
+    assert pre == S.default_preprocessing(S.SiglipVisionConfig()).to_dict()  # the class defaults
 
     hf2 = _hf_naflex(layers=1, seed=9)
     hf2.save_pretrained(tmp_path / "vision")

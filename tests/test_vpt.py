@@ -22,6 +22,7 @@ from jaxadapter.errors import CheckpointError
 from jaxadapter.utils import flatten
 from tests.conftest import rel_err
 from tests.reference import vpt_torch as R
+from tests.reference.game_frames import raw_frames
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -292,6 +293,12 @@ def test_converted_folder_backbone(small, tmp_path):
     big = np.random.default_rng(9).integers(0, 256, (5, 45, 61, 3), dtype=np.uint8)
     small_frames = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_LINEAR) for f in big])
     assert rel_err(bb.encode(big), bb.encode(small_frames)) == 0.0
+
+    # From raw 640x360 game frames, as OpenAI's agent does it: resize_image (cv2 INTER_LINEAR), then the policy.
+    for seed in (0, 1):
+        raw = raw_frames(seed)  # 5 frames, like `big`: the same compiled shapes
+        lat_r, *_ = R.run_frames(policy, np.stack([R.resize_image(f, (W, H)) for f in raw])[None], np.zeros((1, 5), bool))
+        assert rel_err(bb.encode(raw), lat_r[0]) <= 1e-4
 
     other = dict(params)
     other["net"] = {**params["net"], "final_ln": {"weight": params["net"]["final_ln"]["weight"] * 2, "bias": params["net"]["final_ln"]["bias"]}}

@@ -17,7 +17,10 @@ Every backbone class offers:
 * ``stream() -> stream`` whose ``stream.encode(frames [t, H, W, 3]) -> np.ndarray [t, D]`` continues the
   same episode chunk after chunk with bounded memory (VPT carries its transformer state between calls;
   SigLIP has none). ``encode`` equals concatenating ``stream().encode`` over any chunking;
-* ``precision: str``, ``"fp32"`` or ``"bf16"`` (see :func:`load_backbone`).
+* ``precision: str``, ``"fp32"`` or ``"bf16"`` (see :func:`load_backbone`);
+* optionally ``frame_size``: ``None`` when the backbone takes frames as recorded and resizes them itself (SigLIP:
+  its checkpoint's Hugging Face image processor); without it frames are resized to ``input_size`` with
+  ``cv2.INTER_LINEAR`` before ``encode`` (VPT's own pipeline). :func:`reader_size` says which.
 """
 
 from __future__ import annotations
@@ -38,6 +41,13 @@ PRECISIONS = tuple(nn.PRECISIONS)  # ("fp32", "bf16")
 DEFAULT_PRECISION = "fp32"
 
 
+def reader_size(backbone) -> tuple[int, int] | None:
+    """(H, W) to resize frames to (``cv2.INTER_LINEAR``) before ``backbone.encode``, or None: hand them over as
+    recorded (the backbone preprocesses them itself, exactly as its reference does)."""
+    size = getattr(backbone, "frame_size", backbone.input_size)
+    return None if size is None else (int(size[0]), int(size[1]))
+
+
 def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
     """Load a converted backbone folder (written by ``convert_weights.py`` or :func:`save_converted`).
 
@@ -55,4 +65,4 @@ def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
     raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
 
 
-__all__ = ["load_backbone", "save_converted", "PRECISIONS", "DEFAULT_PRECISION"]
+__all__ = ["load_backbone", "reader_size", "save_converted", "PRECISIONS", "DEFAULT_PRECISION"]

@@ -64,17 +64,18 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+import PIL.Image
 
 import jaxadapter.nn as nn
 
-from ..errors import BackboneError, CheckpointError, FrameError
+from ..errors import BackboneError, CheckpointError, FrameError, UnsupportedPreprocessorError
 from ..utils import flatten, params_digest, unflatten
 from .checkpoints import assign_strict, read_hf_state_dict
 
@@ -237,17 +238,29 @@ def read_hf_config(folder: str | os.PathLike) -> AnyConfig:
     return _read_hf_config(folder)[0]
 
 
-def _read_hf_config(folder: str | os.PathLike) -> tuple[AnyConfig, str]:
-    folder = Path(folder)
-    path = folder / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{folder}: no config.json (expected a Hugging Face folder saved with save_pretrained)")
+def read_hf_preprocessing(folder: str | os.PathLike) -> tuple[Preprocessing, bool]:
+    """The folder's image preprocessing and whether it came from its ``preprocessor_config.json`` (False: the
+    file is absent and the processor's transformers class defaults are used); see :func:`preprocessing_from_hf`."""
+    _, _, pre, from_file = _read_hf_config(folder)
+    return pre, from_file
+
+
+def _read_json_object(path: Path) -> dict:
     try:
         top = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(top, dict):
         raise CheckpointError(f"{path}: expected a JSON object at the top")
+    return top
+
+
+def _read_hf_config(folder: str | os.PathLike) -> tuple[AnyConfig, str, Preprocessing, bool]:
+    folder = Path(folder)
+    path = folder / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{folder}: no config.json (expected a Hugging Face folder saved with save_pretrained)")
+    top = _read_json_object(path)
     model_type = top.get("model_type")
     if model_type not in _MODEL_TYPES:
         raise CheckpointError(
@@ -260,17 +273,14 @@ def _read_hf_config(folder: str | os.PathLike) -> tuple[AnyConfig, str]:
     if full and not isinstance(vision, dict):
         raise CheckpointError(f"{path}: vision_config must be a JSON object, got {type(vision).__name__}")
     vision = dict(vision)
+    pre_path = folder / "preprocessor_config.json"
+    raw = _read_json_object(pre_path) if pre_path.is_file() else None
     if kind == "siglip2":
         vision.pop("max_num_patches", None)
-        pre = folder / "preprocessor_config.json"
-        if pre.is_file():
-            try:
-                mnp = json.loads(pre.read_text()).get("max_num_patches")
-            except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as e:
-                raise CheckpointError(f"{pre}: not a valid preprocessor config ({e})") from None
-            if mnp is not None:
-                vision["max_num_patches"] = mnp
-    return config_from_dict(kind, vision, where), model_type
+        if raw is not None and raw.get("max_num_patches") is not None:
+            vision["max_num_patches"] = raw["max_num_patches"]
+    cfg = config_from_dict(kind, vision, where)
+    return cfg, model_type, preprocessing_from_hf(raw, cfg, str(pre_path)), raw is not None
 
 
 # ----------------------------------------------------------------------------------------------- init
@@ -617,28 +627,281 @@ def _check_frames(frames) -> np.ndarray:
     return frames
 
 
-def resize_frames(frames_thwc: np.ndarray, height: int, width: int) -> np.ndarray:
-    """uint8 ``[T, H, W, 3] -> [T, height, width, 3]``: ``cv2.INTER_AREA`` to shrink, ``INTER_LINEAR`` to enlarge."""
+#: PIL's resampling filters by the codes HF's processors store in ``resample`` (``PILImageResampling``, which
+#: is ``PIL.Image.Resampling``); every one of them is accepted by the PIL processors, so every one is reproduced.
+RESAMPLE = {0: "nearest", 1: "lanczos", 2: "bilinear", 3: "bicubic", 4: "box", 5: "hamming"}
+_RESAMPLE_CODE = {name: code for code, name in RESAMPLE.items()}
+
+#: The image processors reproduced, by the ``image_processor_type`` a folder names, and the model kind each
+#: serves. transformers 5 saves its PIL backend (``SiglipImageProcessorPil``) under the name without ``Pil``,
+#: which is also what transformers 4's PIL processors wrote.
+PROCESSOR_KINDS = {
+    "SiglipImageProcessor": "siglip",
+    "SiglipImageProcessorPil": "siglip",
+    "Siglip2ImageProcessor": "siglip2",
+    "Siglip2ImageProcessorPil": "siglip2",
+}
+_PROCESSOR_OF = {"siglip": "SiglipImageProcessor", "siglip2": "Siglip2ImageProcessor"}
+# preprocessor_config.json keys that change no pixel of an RGB frame (names, the output format).
+_INERT_KEYS = {"image_processor_type", "processor_class", "feature_extractor_type", "return_tensors", "data_format",
+               "input_data_format", "device", "do_convert_rgb"}
+_COMMON_KEYS = {"do_resize", "resample", "do_rescale", "rescale_factor", "do_normalize", "image_mean", "image_std",
+                "do_center_crop", "do_pad"}
+_KIND_KEYS = {"siglip": {"size"}, "siglip2": {"max_num_patches", "patch_size"}}
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """What Hugging Face's PIL image processor does to a uint8 RGB frame before the tower (one per backbone).
+
+    ``processor`` is ``"SiglipImageProcessor"`` (FixRes: resize to ``size`` = (height, width), aspect ratio not
+    kept) or ``"Siglip2ImageProcessor"`` (NaFlex: resize to :func:`naflex_size` for ``patch_size`` and
+    ``max_num_patches``; ``size`` is None). Then, as ``transformers.image_transforms`` does it:
+    ``x = float32(float64(x) * rescale_factor)`` when ``do_rescale``, ``x = (x - mean) / std`` in float32 when
+    ``do_normalize``. The defaults are ``SiglipImageProcessorPil``'s class defaults (transformers 5).
+    """
+
+    processor: str = "SiglipImageProcessor"
+    do_resize: bool = True
+    size: tuple[int, int] | None = (224, 224)
+    resample: str = "bicubic"
+    do_rescale: bool = True
+    rescale_factor: float = 1 / 255
+    do_normalize: bool = True
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    do_convert_rgb: bool | None = True
+    max_num_patches: int | None = None
+    patch_size: int | None = None
+
+    def to_dict(self) -> dict:
+        """The JSON form (``config.json``'s ``preprocessing``, the feature-cache manifest)."""
+        d = dataclasses.asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str) -> Preprocessing:
+        """Inverse of :meth:`to_dict` (every field present; a converted folder's record)."""
+        if not isinstance(d, dict) or set(d) != {f.name for f in dataclasses.fields(cls)}:
+            raise CheckpointError(f"{where}: preprocessing must name exactly {', '.join(f.name for f in dataclasses.fields(cls))}")
+        d = dict(d)
+        for k in ("size", "image_mean", "image_std"):
+            if d[k] is not None:
+                d[k] = tuple(d[k])
+        pre = cls(**d)
+        _check_preprocessing(pre, where)
+        return pre
+
+    @property
+    def kind(self) -> str:
+        return PROCESSOR_KINDS[self.processor]
+
+    @property
+    def pil_filter(self) -> int:
+        return _RESAMPLE_CODE[self.resample]
+
+    def pixel_table(self) -> np.ndarray:
+        """float32 ``[256, 3]``: the processor's value for each uint8 level of each channel, computed with HF's
+        own operations and dtypes, so looking it up inside the jitted encoder gives HF's pixels bit for bit."""
+        x = np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, axis=1)
+        if self.do_rescale:  # image_transforms.rescale: upcast to float64, multiply, back to float32
+            x = (x.astype(np.float64) * self.rescale_factor).astype(np.float32)
+        if self.do_normalize:  # image_transforms.normalize: float32 image, float32 mean and std
+            x = x.astype(np.float32)
+            x = (x - np.array(self.image_mean, np.float32)) / np.array(self.image_std, np.float32)
+        return np.ascontiguousarray(x, np.float32)
+
+    def describe(self) -> str:
+        """One line for the converter's summary: ``SiglipImageProcessor: bicubic to 224x224, x/255, (x-0.5)/0.5``."""
+        if not self.do_resize:
+            what = "no resize"
+        elif self.size is not None:
+            what = f"{self.resample} to {self.size[0]}x{self.size[1]}"
+        else:
+            what = f"{self.resample}, aspect kept, <= {self.max_num_patches} patches of {self.patch_size}"
+        steps = [what]
+        if self.do_rescale:
+            steps.append("x/255" if self.rescale_factor == 1 / 255 else f"x*{self.rescale_factor:g}")
+        if self.do_normalize:
+            steps.append(f"(x-{_nums(self.image_mean)})/{_nums(self.image_std)}")
+        return f"{self.processor}: " + ", ".join(steps)
+
+
+def _nums(v) -> str:
+    return f"{v[0]:g}" if len(set(v)) == 1 else "[" + ",".join(f"{x:g}" for x in v) + "]"
+
+
+def default_preprocessing(cfg: AnyConfig) -> Preprocessing:
+    """The transformers class defaults of ``cfg``'s processor (``SiglipImageProcessorPil`` for FixRes,
+    ``Siglip2ImageProcessorPil`` for NaFlex), with the size (FixRes) or patch size and budget (NaFlex) of the
+    model itself, which is what a processor for that model must use."""
+    if isinstance(cfg, SiglipVisionConfig):
+        return Preprocessing(size=(cfg.image_size, cfg.image_size))
+    return Preprocessing(processor="Siglip2ImageProcessor", size=None, resample="bilinear", do_convert_rgb=None,
+                         max_num_patches=cfg.max_num_patches, patch_size=cfg.patch_size)
+
+
+def _check_preprocessing(pre: Preprocessing, where: str) -> None:
+    if pre.processor not in PROCESSOR_KINDS:
+        raise UnsupportedPreprocessorError(
+            f"{where}: image processor {pre.processor!r} cannot be reproduced (known: {', '.join(PROCESSOR_KINDS)})")
+    if pre.resample not in _RESAMPLE_CODE:
+        raise CheckpointError(f"{where}: resample {pre.resample!r} is not a PIL filter ({', '.join(_RESAMPLE_CODE)})")
+    if (pre.size is None) != (pre.kind == "siglip2"):
+        raise CheckpointError(f"{where}: {pre.processor} {'takes no' if pre.kind == 'siglip2' else 'needs a'} size")
+    if pre.kind == "siglip2" and not all(isinstance(v, int) and v > 0 for v in (pre.max_num_patches, pre.patch_size)):
+        raise CheckpointError(f"{where}: {pre.processor} needs positive integers max_num_patches and patch_size")
+    if pre.do_normalize and (len(pre.image_mean) != 3 or len(pre.image_std) != 3 or 0 in pre.image_std):
+        raise CheckpointError(f"{where}: image_mean and image_std must be 3 numbers each, std non-zero")
+
+
+def _flag(raw: dict, key: str, default, where: str):
+    """A ``do_*`` value as HF's processor uses it: absent -> class default, null -> off (a falsy flag)."""
+    if key not in raw:
+        return default
+    v = raw[key]
+    if v is not None and not isinstance(v, bool):
+        raise CheckpointError(f"{where}: {key} must be true, false or null, got {v!r}")
+    return bool(v)
+
+
+def _triple(raw: dict, key: str, default, where: str) -> tuple[float, float, float]:
+    v = raw.get(key, default)
+    v = [v] * 3 if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+    if not isinstance(v, (list, tuple)) or len(v) != 3 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise CheckpointError(f"{where}: {key} must be a number or 3 numbers, got {v!r}")
+    return tuple(float(x) for x in v)
+
+
+def preprocessing_from_hf(raw: dict | None, cfg: AnyConfig, where: str) -> Preprocessing:
+    """A ``preprocessor_config.json`` (parsed) for the model ``cfg`` -> :class:`Preprocessing`.
+
+    ``None`` (no file) gives :func:`default_preprocessing`. Keys it does not know are named in a warning; an
+    ``image_processor_type`` it cannot reproduce (a torchvision ``...Fast`` processor, another family) raises
+    :class:`~jaxadapter.errors.UnsupportedPreprocessorError`; values HF's processor would apply but that do
+    not fit the model (a size other than ``image_size``, another patch size, a center crop) raise
+    :class:`~jaxadapter.errors.CheckpointError` naming the key.
+    """
+    kind = KIND_OF[type(cfg)]
+    base = default_preprocessing(cfg)
+    if raw is None:
+        return base
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{where}: expected a JSON object at the top")
+    ptype = raw.get("image_processor_type", base.processor)
+    if ptype not in PROCESSOR_KINDS:
+        raise UnsupportedPreprocessorError(
+            f"{where}: image_processor_type {ptype!r} cannot be reproduced: jaxadapter reproduces transformers' PIL "
+            f"processors {', '.join(PROCESSOR_KINDS)} (a ...Fast processor resizes with torchvision, other pixels)")
+    if PROCESSOR_KINDS[ptype] != kind:
+        raise CheckpointError(f"{where}: image_processor_type {ptype} is for {PROCESSOR_KINDS[ptype]} models, "
+                              f"but config.json describes a {kind} model")
+    unknown = sorted(set(raw) - _INERT_KEYS - _COMMON_KEYS - _KIND_KEYS[kind])
+    if unknown:
+        warnings.warn(f"{where}: ignoring keys this converter does not know: {', '.join(unknown)}", stacklevel=3)
+    for key in ("do_center_crop", "do_pad"):
+        if raw.get(key):
+            raise UnsupportedPreprocessorError(f"{where}: {key} is true; {ptype} as reproduced here neither crops nor pads")
+    resample = raw.get("resample", base.pil_filter)
+    resample = _RESAMPLE_CODE["bilinear"] if resample is None else resample  # PilBackend.resize's fallback
+    if isinstance(resample, bool) or resample not in RESAMPLE:
+        raise CheckpointError(f"{where}: resample {resample!r} is not a PIL filter code "
+                              f"({', '.join(f'{c} {n}' for c, n in RESAMPLE.items())})")
+    values = dict(
+        processor=_PROCESSOR_OF[kind], resample=RESAMPLE[resample],
+        do_resize=_flag(raw, "do_resize", base.do_resize, where),
+        do_rescale=_flag(raw, "do_rescale", base.do_rescale, where),
+        do_normalize=_flag(raw, "do_normalize", base.do_normalize, where),
+        do_convert_rgb=raw.get("do_convert_rgb", base.do_convert_rgb),
+    )
+    scale = raw.get("rescale_factor", base.rescale_factor)
+    if values["do_rescale"] and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
+        raise CheckpointError(f"{where}: rescale_factor must be a number, got {scale!r}")
+    values["rescale_factor"] = float(scale) if isinstance(scale, (int, float)) else base.rescale_factor
+    for key in ("image_mean", "image_std"):
+        values[key] = _triple(raw, key, getattr(base, key), where) if values["do_normalize"] else getattr(base, key)
+    if kind == "siglip":
+        values["size"] = _hf_size(raw.get("size"), cfg, where) if values["do_resize"] else base.size
+    else:
+        for key in ("max_num_patches", "patch_size"):
+            v = raw.get(key, getattr(base, key))
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise CheckpointError(f"{where}: {key} must be a positive integer, got {v!r}")
+            values[key] = v
+        if values["patch_size"] != cfg.patch_size:
+            raise CheckpointError(f"{where}: patch_size {values['patch_size']} but the model's patch_size is "
+                                  f"{cfg.patch_size} (the patches would not fit its patch embedding)")
+    pre = dataclasses.replace(base, **values)
+    _check_preprocessing(pre, where)
+    return pre
+
+
+def _hf_size(size, cfg: SiglipVisionConfig, where: str) -> tuple[int, int]:
+    s = cfg.image_size
+    if size is None:
+        return (s, s)
+    if not isinstance(size, dict) or set(size) != {"height", "width"}:
+        raise UnsupportedPreprocessorError(
+            f"{where}: size {size!r}: only {{'height': H, 'width': W}} is reproduced (SiglipImageProcessor's form)")
+    if (size["height"], size["width"]) != (s, s):
+        raise CheckpointError(f"{where}: size {size['height']}x{size['width']} but the model's image_size is "
+                              f"{s} (its position embedding holds {cfg.grid}x{cfg.grid} patches)")
+    return (s, s)
+
+
+def resize_frames(frames_thwc: np.ndarray, height: int, width: int, resample: str = "bilinear") -> np.ndarray:
+    """uint8 ``[T, H, W, 3] -> [T, height, width, 3]`` with Pillow's ``resample`` filter (a name of
+    :data:`RESAMPLE`), exactly as HF's PIL image processors call it (``Image.resize``, ``reducing_gap=None``)."""
     frames_thwc = _check_frames(frames_thwc)
     t, h, w, _ = frames_thwc.shape
-    if (h, w) == (height, width):
+    if resample not in _RESAMPLE_CODE:
+        raise FrameError(f"resample {resample!r} is not a PIL filter ({', '.join(_RESAMPLE_CODE)})")
+    if (h, w) == (height, width):  # Pillow returns a copy then
         return frames_thwc
-    interp = cv2.INTER_AREA if height <= h and width <= w else cv2.INTER_LINEAR
     out = np.empty((t, height, width, 3), np.uint8)
     for i in range(t):
-        out[i] = cv2.resize(frames_thwc[i], (width, height), interpolation=interp)
+        img = PIL.Image.fromarray(frames_thwc[i])
+        out[i] = np.asarray(img.resize((width, height), resample=_RESAMPLE_CODE[resample], reducing_gap=None))
     return out
 
 
-def normalize(frames_u8):
-    """uint8 -> float32 in [-1, 1]: ``(x / 255 - 0.5) / 0.5`` (works on numpy and inside jit)."""
-    xp = jnp if isinstance(frames_u8, jax.Array) else np
-    return (frames_u8.astype(xp.float32) * (1.0 / 255.0) - 0.5) / 0.5
+def normalize(frames_u8, table=None):
+    """uint8 -> float32 pixels: ``table[x, c]`` (``[256, 3]``, :meth:`Preprocessing.pixel_table`), by default
+    SigLIP's ``(x / 255 - 0.5) / 0.5``; on numpy and inside jit. The last axis must end in whole RGB triples."""
+    xp = jnp if isinstance(frames_u8, jax.Array) or isinstance(table, jax.Array) else np
+    table = Preprocessing().pixel_table() if table is None else table
+    channel = xp.arange(frames_u8.shape[-1]) % 3  # (..., c) and NaFlex's (py, px, c) rows alike
+    return xp.asarray(table)[frames_u8.astype(xp.int32), channel]
 
 
-def preprocess_fixres(frames_thwc: np.ndarray, cfg: SiglipVisionConfig) -> np.ndarray:
-    """uint8 ``[T, H, W, 3]`` -> float32 ``[T, S, S, 3]`` in [-1, 1], ready for :func:`apply`."""
-    return normalize(resize_frames(frames_thwc, cfg.image_size, cfg.image_size))
+def _resize_for(frames_thwc: np.ndarray, cfg: AnyConfig, pre: Preprocessing) -> np.ndarray:
+    """The processor's resize of same-sized frames (none when ``do_resize`` is off: the sizes must fit then)."""
+    t, h, w, _ = frames_thwc.shape
+    if isinstance(cfg, SiglipVisionConfig):
+        th, tw = pre.size if pre.do_resize else (cfg.image_size, cfg.image_size)
+    elif pre.do_resize:
+        th, tw = naflex_size(h, w, cfg.patch_size, cfg.max_num_patches)
+    else:
+        p = cfg.patch_size
+        th, tw = h, w
+        if h % p or w % p or (h // p) * (w // p) > cfg.max_num_patches:
+            raise FrameError(f"frames of {h}x{w}: this processor does not resize (do_resize false), so they must be "
+                             f"multiples of {p} with at most {cfg.max_num_patches} patches")
+    if not pre.do_resize:
+        if (h, w) != (th, tw):
+            raise FrameError(f"frames of {h}x{w}: this processor does not resize (do_resize false); give {th}x{tw}")
+        return frames_thwc
+    return resize_frames(frames_thwc, th, tw, pre.resample)
+
+
+def preprocess_fixres(frames_thwc: np.ndarray, cfg: SiglipVisionConfig, preprocessing: Preprocessing | None = None):
+    """uint8 ``[T, H, W, 3]`` -> float32 ``[T, S, S, 3]``, HF's ``pixel_values`` (channels last), for :func:`apply`.
+
+    ``preprocessing`` defaults to :func:`default_preprocessing` (``SiglipImageProcessorPil``'s defaults).
+    """
+    pre = default_preprocessing(cfg) if preprocessing is None else preprocessing
+    return normalize(_resize_for(_check_frames(frames_thwc), cfg, pre), pre.pixel_table())
 
 
 def naflex_size(height: int, width: int, patch_size: int, max_num_patches: int, eps: float = 1e-5) -> tuple[int, int]:
@@ -660,24 +923,30 @@ def naflex_size(height: int, width: int, patch_size: int, max_num_patches: int, 
     return side(lo, height), side(lo, width)
 
 
+def _patches(x_thwc: np.ndarray, p: int) -> np.ndarray:
+    t, h, w, c = x_thwc.shape
+    return x_thwc.reshape(t, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5).reshape(t, (h // p) * (w // p), p * p * c)
+
+
 def preprocess_naflex(
-    frames_thwc: np.ndarray, cfg: Siglip2VisionConfig, max_num_patches: int | None = None, pad: bool = True
+    frames_thwc: np.ndarray, cfg: Siglip2VisionConfig, max_num_patches: int | None = None, pad: bool = True,
+    preprocessing: Preprocessing | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """uint8 ``[T, H, W, 3]`` (one size) -> ``(patches [T, N, p*p*3], spatial_shapes [T, 2], mask [T, N])``.
 
-    Like HF's ``Siglip2ImageProcessor``: resize to :func:`naflex_size`, normalise, patchify in ``(py, px, c)``
-    order, and (``pad=True``) zero-pad to ``N = max_num_patches`` with mask 0; ``pad=False`` gives
-    ``N = h*w``. For images of different sizes, call once per image and stack.
+    Like HF's ``Siglip2ImageProcessorPil``: resize to :func:`naflex_size` with the processor's filter, rescale
+    and normalise, patchify in ``(py, px, c)`` order, and (``pad=True``) zero-pad to ``N = max_num_patches``
+    with mask 0; ``pad=False`` gives ``N = h*w``. For images of different sizes, call once per image and stack.
     """
     frames_thwc = _check_frames(frames_thwc)
-    mnp = cfg.max_num_patches if max_num_patches is None else max_num_patches
-    p = cfg.patch_size
-    t, h, w, _ = frames_thwc.shape
-    th, tw = naflex_size(h, w, p, mnp)
-    x = normalize(resize_frames(frames_thwc, th, tw))
-    gh, gw = th // p, tw // p
-    patches = x.reshape(t, gh, p, gw, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(t, gh * gw, p * p * 3)
-    n = mnp if pad else gh * gw
+    pre = default_preprocessing(cfg) if preprocessing is None else preprocessing
+    if max_num_patches is not None:
+        cfg = dataclasses.replace(cfg, max_num_patches=max_num_patches)
+    p, t = cfg.patch_size, len(frames_thwc)
+    x = _resize_for(frames_thwc, cfg, pre)
+    gh, gw = x.shape[1] // p, x.shape[2] // p
+    patches = normalize(_patches(x, p), pre.pixel_table())
+    n = cfg.max_num_patches if pad else gh * gw
     out = np.zeros((t, n, p * p * 3), np.float32)
     out[:, : gh * gw] = patches
     mask = np.zeros((t, n), np.int32)
@@ -750,17 +1019,25 @@ def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, di
     """Convert a HF SigLIP / SigLIP2 folder (``config.json`` + weights) into this module's layout.
 
     Returns ``(kind, config_json, params, summary)``: ``kind`` is ``"siglip"`` (FixRes) or ``"siglip2"``
-    (NaFlex); ``config_json`` is :func:`config_to_dict` of the vision config; ``params`` is the tree of numpy
-    float32 arrays; ``summary`` counts tensors and parameters and lists the ignored keys. Raises
-    :class:`~jaxadapter.errors.CheckpointError` naming the file and key on any mismatch.
+    (NaFlex); ``config_json`` is :func:`config_to_dict` of the vision config plus ``"preprocessing"`` (the
+    folder's image processor as :meth:`Preprocessing.to_dict`, from its ``preprocessor_config.json`` or, without
+    one, the processor's transformers class defaults) and ``"preprocessing_from"`` (which of the two);
+    ``params`` is the tree of numpy float32 arrays; ``summary`` counts tensors and parameters, lists the
+    ignored keys and says where the preprocessing came from (``summary["preprocessing"]``). Raises
+    :class:`~jaxadapter.errors.CheckpointError` naming the file and key on any mismatch, and its subclass
+    :class:`~jaxadapter.errors.UnsupportedPreprocessorError` for an image processor it cannot reproduce.
     """
     folder = Path(folder)
-    cfg, model_type = _read_hf_config(folder)
+    cfg, model_type, pre, from_file = _read_hf_config(folder)
     kind = KIND_OF[type(cfg)]
     source, described = read_hf_state_dict(folder)
     flat, summary = assign_strict(source, param_shapes(cfg), _rule_for(kind), _ignored, described)
-    summary = dict(summary, kind=kind, model_type=model_type, read=described)
-    return kind, config_to_dict(cfg), unflatten(flat), summary
+    origin = ("preprocessor_config.json" if from_file else
+              f"no preprocessor_config.json: the transformers class defaults of {pre.processor}Pil")
+    summary = dict(summary, kind=kind, model_type=model_type, read=described,
+                   preprocessing=f"preprocessing ({origin}) {pre.describe()}")
+    config = dict(config_to_dict(cfg), preprocessing=pre.to_dict(), preprocessing_from=origin)
+    return kind, config, unflatten(flat), summary
 
 
 # -------------------------------------------------------------------------------------------- backbone
@@ -776,14 +1053,15 @@ def _features(last_bnd, pooled_bd, hidden: bool):
     return pooled_bd if pooled_bd is not None else jnp.mean(last_bnd, axis=1)
 
 
-def _encode_fixres_u8(prepared, cfg, frames_u8, hidden):
-    """uint8 ``[B, S, S, 3]`` -> pooled ``[B, D]`` (or last hidden states ``[B, N, D]`` when ``hidden``)."""
-    return _features(*_tower(prepared, cfg, embed_fixres(prepared, cfg, normalize(frames_u8)), None), hidden)
+def _encode_fixres_u8(prepared, cfg, frames_u8, table, hidden):
+    """uint8 ``[B, S, S, 3]`` -> pooled ``[B, D]`` (or last hidden states ``[B, N, D]`` when ``hidden``);
+    ``table`` is the processor's :meth:`Preprocessing.pixel_table`."""
+    return _features(*_tower(prepared, cfg, embed_fixres(prepared, cfg, normalize(frames_u8, table)), None), hidden)
 
 
-def _encode_naflex_u8(prepared, cfg, patches_u8, pos_weights_bnk, hidden):
+def _encode_naflex_u8(prepared, cfg, patches_u8, table, pos_weights_bnk, hidden):
     """uint8 patches ``[B, N, p*p*3]`` (no padding) -> pooled ``[B, D]`` (or ``[B, N, D]`` when ``hidden``)."""
-    x_bnd = embed_naflex(prepared, cfg, normalize(patches_u8), pos_weights_bnk)
+    x_bnd = embed_naflex(prepared, cfg, normalize(patches_u8, table), pos_weights_bnk)
     return _features(*_tower(prepared, cfg, x_bnd, None), hidden)
 
 
@@ -792,9 +1070,20 @@ def _encoders(compiler_options: tuple) -> tuple:
     """The jitted encoders for one set of XLA compiler options (kept per process, shared by backbones)."""
     opts = dict(compiler_options) or None
     return (
-        jax.jit(_encode_fixres_u8, static_argnums=(1, 3), compiler_options=opts),
-        jax.jit(_encode_naflex_u8, static_argnums=(1, 4), compiler_options=opts),
+        jax.jit(_encode_fixres_u8, static_argnums=(1, 4), compiler_options=opts),
+        jax.jit(_encode_naflex_u8, static_argnums=(1, 5), compiler_options=opts),
     )
+
+
+def _check_fits(pre: Preprocessing, cfg: AnyConfig, where: str) -> None:
+    """A recorded preprocessing must be the one for this model: its kind, size, patch size and patch budget."""
+    want = default_preprocessing(cfg)
+    if pre.kind != KIND_OF[type(cfg)]:
+        raise CheckpointError(f"{where}: preprocessing {pre.processor} is not for a {KIND_OF[type(cfg)]} model")
+    for key in ("max_num_patches", "patch_size") + (("size",) if pre.do_resize else ()):
+        if getattr(pre, key) != getattr(want, key):
+            raise CheckpointError(f"{where}: preprocessing {key} {getattr(pre, key)} does not fit the model "
+                                  f"(which needs {getattr(want, key)})")
 
 
 def _default_batch(cfg: AnyConfig) -> int:
@@ -806,7 +1095,9 @@ def _default_batch(cfg: AnyConfig) -> int:
 class SiglipBackbone:
     """A frozen SigLIP (FixRes) or SigLIP2 (NaFlex) vision tower behind :mod:`jaxadapter.backbone`'s protocol.
 
-    ``encode`` resizes uint8 RGB frames (see the module docstring), runs the jitted tower in batches of at
+    ``encode`` takes uint8 RGB frames as recorded (any size; ``frame_size`` is None: nobody resizes them
+    before the backbone) and preprocesses them exactly as the checkpoint's HF image processor does
+    (``preprocessing``, a :class:`Preprocessing`; see the module docstring), runs the jitted tower in batches of at
     most ``batch_size`` frames (default: a power of two near 2048 tokens per batch, i.e. 8 frames for B/16-224,
     the fastest on 2 CPU cores; the last batch is padded to a power of two so only a few shapes compile) and
     returns the pooled embedding per frame. ``input_size`` is ``(image_size, image_size)`` for FixRes; for
@@ -820,11 +1111,18 @@ class SiglipBackbone:
     #: XLA options for the jitted encoder (per function: no global ``XLA_FLAGS``); see benchmarks/bench_siglip.py.
     compiler_options: dict = {}
 
+    #: Frames go to ``encode`` as recorded: the backbone does its processor's resize itself (VPT's is (128, 128)).
+    frame_size = None
+
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int | None = None, precision: str = "fp32"):
+                 batch_size: int | None = None, precision: str = "fp32", preprocessing: Preprocessing | None = None):
         where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
             raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
+        pre = default_preprocessing(config) if preprocessing is None else preprocessing
+        _check_fits(pre, config, f"{path}/config.json" if path else "preprocessing")
+        self.preprocessing = pre
+        self._table = jnp.asarray(pre.pixel_table())
         self.kind = kind
         self.config = config
         self.source = source or {}
@@ -850,15 +1148,24 @@ class SiglipBackbone:
         self.num_params = int(sum(math.prod(s) for s in want.values()))
         if kind == "siglip":
             self.input_size = (config.image_size, config.image_size)
-        else:
+        elif pre.do_resize:
             self.input_size = naflex_size(360, 640, config.patch_size, config.max_num_patches)
+        else:
+            self.input_size = (360, 640)
 
     @classmethod
     def from_converted(cls, kind: str, config: dict, params: Params, source: dict | None = None, path: str | None = None,
                        precision: str = "fp32"):
-        """Build from what :func:`jaxadapter.convert.load_converted` returns."""
+        """Build from what :func:`jaxadapter.convert.load_converted` returns.
+
+        ``config["preprocessing"]`` is the image processor the converter recorded; a folder converted before it
+        was recorded (or written by hand, like the demo's) gets :func:`default_preprocessing`.
+        """
         where = f"{path}/config.json" if path else "config"
-        return cls(kind, config_from_dict(kind, config, where), params, source=source, path=path, precision=precision)
+        cfg = config_from_dict(kind, config, where)
+        pre = config.get("preprocessing") if isinstance(config, dict) else None
+        pre = None if pre is None else Preprocessing.from_dict(pre, f"{where} (preprocessing)")
+        return cls(kind, cfg, params, source=source, path=path, precision=precision, preprocessing=pre)
 
     @classmethod
     def random(cls, cfg: AnyConfig | None = None, seed: int = 0, precision: str = "fp32"):
@@ -887,30 +1194,22 @@ class SiglipBackbone:
     def _batches(self, frames, hidden: bool):
         """Run the tower over ``frames`` in batches; yields ``(features, n_real)``."""
         frames = _check_frames(frames)
-        t, h, w, _ = frames.shape
-        cfg = self.config
+        cfg, p = self.config, self.config.patch_size
         fixres_fn, naflex_fn = _encoders(tuple(sorted(self.compiler_options.items())))
-        if self.kind == "siglip2":
-            th, tw = naflex_size(h, w, cfg.patch_size, cfg.max_num_patches)
-            p = cfg.patch_size
-            gh, gw = th // p, tw // p
-            pos = _resize_matrix(gh, gw, cfg.grid, gh * gw)
-        for start in range(0, t, self.batch_size):
-            chunk = frames[start : start + self.batch_size]
-            n = len(chunk)
-            if self.kind == "siglip":
-                x = resize_frames(chunk, cfg.image_size, cfg.image_size)
-            else:
-                x = resize_frames(chunk, th, tw)
-                x = x.reshape(n, gh, p, gw, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(n, gh * gw, p * p * 3)
+        for start in range(0, len(frames), self.batch_size):
+            x = _resize_for(frames[start : start + self.batch_size], cfg, self.preprocessing)  # uint8, on the host
+            n = len(x)
+            if self.kind == "siglip2":
+                gh, gw = x.shape[1] // p, x.shape[2] // p
+                x = _patches(x, p)
             b = min(self.batch_size, _next_pow2(n))
             if b != n:
                 x = np.concatenate([x, np.zeros((b - n, *x.shape[1:]), np.uint8)])
             if self.kind == "siglip":
-                yield fixres_fn(self.prepared, cfg, jnp.asarray(x), hidden), n
+                yield fixres_fn(self.prepared, cfg, jnp.asarray(x), self._table, hidden), n
             else:
-                pos_b = np.broadcast_to(pos, (b, *pos.shape))
-                yield naflex_fn(self.prepared, cfg, jnp.asarray(x), jnp.asarray(pos_b), hidden), n
+                pos_b = np.broadcast_to(_resize_matrix(gh, gw, cfg.grid, gh * gw), (b, gh * gw, cfg.grid**2))
+                yield naflex_fn(self.prepared, cfg, jnp.asarray(x), self._table, jnp.asarray(pos_b), hidden), n
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory)."""
@@ -978,6 +1277,12 @@ __all__ = [
     "map_head",
     "position_resize_weights",
     "naflex_size",
+    "Preprocessing",
+    "RESAMPLE",
+    "PROCESSOR_KINDS",
+    "default_preprocessing",
+    "preprocessing_from_hf",
+    "read_hf_preprocessing",
     "resize_frames",
     "normalize",
     "preprocess_fixres",

@@ -477,18 +477,18 @@ def draw_cursor(frame_hw3: np.ndarray, mouse_x: float, mouse_y: float) -> None:
 
 
 def iter_episode_frames(
-    ep: EpisodeFiles, size: tuple[int, int], options: ReaderOptions = ReaderOptions(), chunk: int = 64
+    ep: EpisodeFiles, size: tuple[int, int] | None, options: ReaderOptions = ReaderOptions(), chunk: int = 64
 ) -> Iterator[np.ndarray]:
     """Decode an episode into ``uint8 RGB [t, H, W, 3]`` chunks aligned 1:1 with :func:`load_episode_actions`.
 
-    ``size`` is ``(H, W)``. Chunks hold ``chunk`` frames (the last one fewer) and run across segment
+    ``size`` is ``(H, W)``, or None for the frames as recorded (cursor drawn, RGB, not resized). Chunks hold ``chunk`` frames (the last one fewer) and run across segment
     boundaries. Raises :class:`EpisodeError` naming the file and frame when a video cannot be opened or
     decoded, or when its frame count differs from its line count (beyond ``options.frame_slack``).
     """
     import cv2
 
-    out_h, out_w = int(size[0]), int(size[1])
-    if out_h <= 0 or out_w <= 0 or chunk <= 0:
+    out_h, out_w = (0, 0) if size is None else (int(size[0]), int(size[1]))
+    if (size is not None and (out_h <= 0 or out_w <= 0)) or chunk <= 0:
         raise ValueError(f"size must be positive (H, W) and chunk > 0, got size={size}, chunk={chunk}")
     buf: list[np.ndarray] = []
     for si, (mp4, jsonl) in enumerate(ep.segments):
@@ -517,7 +517,7 @@ def iter_episode_frames(
                     continue
                 if rows["gui_open"][i]:
                     draw_cursor(frame, rows["mouse_xy"][i, 0], rows["mouse_xy"][i, 1])
-                small = cv2.resize(frame, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+                small = frame if size is None else cv2.resize(frame, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
                 buf.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
                 if len(buf) == chunk:
                     yield np.stack(buf)

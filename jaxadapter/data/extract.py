@@ -37,7 +37,7 @@ import numpy as np
 import jaxadapter.actions as actions
 import jaxadapter.distributed as distributed
 
-from ..backbones import load_backbone, vpt
+from ..backbones import load_backbone, reader_size, vpt
 from ..errors import ExtractError
 from ..utils import progress_bar, put_until_stopped
 from . import contractor
@@ -111,15 +111,20 @@ def _estimate_frames(ep) -> int:
     return n
 
 
-def _preprocessing(size: tuple[int, int]) -> dict:
-    """What the frames went through before the backbone (stored in, and compared by, the manifest)."""
-    return {
-        "reader": "jaxadapter.contractor.iter_episode_frames",
-        "cursor": "drawn while isGuiOpen",
-        "resize": "cv2.INTER_LINEAR",
-        "color": "RGB",
-        "size": [int(size[0]), int(size[1])],
-    }
+def _preprocessing(bb) -> dict:
+    """What the frames went through before the tower (stored in, and compared by, the manifest).
+
+    VPT: the reader resizes them with ``cv2.INTER_LINEAR``. SigLIP: the reader hands them over as recorded and
+    the backbone applies its checkpoint's image processor, recorded in full under ``image_processor``; a cache
+    made before that (resized by the reader) differs in ``resize`` and is refused as made otherwise.
+    """
+    size = reader_size(bb)
+    out = {"reader": "jaxadapter.contractor.iter_episode_frames", "cursor": "drawn while isGuiOpen", "color": "RGB"}
+    if size is not None:
+        return dict(out, resize="cv2.INTER_LINEAR", size=list(size))
+    pre = bb.preprocessing
+    return dict(out, resize=f"in the backbone: PIL {pre.resample} ({pre.processor})",
+                size=[int(s) for s in bb.input_size], image_processor=pre.to_dict())
 
 
 class _Producer(threading.Thread):
@@ -322,7 +327,7 @@ def plan(bb, data_dir, cache_dir, options, dtype: str, shard: tuple[int, int], l
         dup = next(n for i, n in enumerate(names) if i and names[i - 1] == n)
         raise ExtractError(f"{data_dir}: two episodes are both named {dup!r}")
     mine = shard_episodes(episodes, shard)
-    header = F.make_header(bb, options, dtype, _preprocessing(tuple(bb.input_size)))
+    header = F.make_header(bb, options, dtype, _preprocessing(bb))
     header["data_dir"] = os.path.abspath(data_dir)
     cache = F.CacheWriter(cache_dir, header, sources=names)
     cache.clean_stale([e.name for e in mine])
@@ -483,7 +488,7 @@ def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: i
 def _encode_in_turn(plan_: Plan, episodes, bb, options, dtype, chunk, prefetch, tally, stop=None) -> None:
     """Decode ``episodes`` in a background thread and encode them one after the other on ``bb``'s device,
     refreshing the manifest at most every 30 s."""
-    producer = _Producer(contractor, episodes, options, tuple(bb.input_size), chunk, prefetch)
+    producer = _Producer(contractor, episodes, options, reader_size(bb), chunk, prefetch)
     producer.start()
     last_manifest = time.monotonic()
     try:

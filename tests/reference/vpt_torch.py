@@ -418,6 +418,14 @@ def load_policy(model_path, weights_path) -> Policy:
     return policy.eval()
 
 
+def resize_image(img: np.ndarray, target_resolution: tuple[int, int]) -> np.ndarray:
+    """OpenAI's ``agent.py`` ``resize_image``: the one resize its agent applies to a MineRL frame before the
+    policy (``cv2.resize`` with ``INTER_LINEAR``; ``target_resolution`` is OpenCV's ``(width, height)``)."""
+    import cv2
+
+    return cv2.resize(img, target_resolution, interpolation=cv2.INTER_LINEAR)
+
+
 def run_frames(policy: Policy, frames_bthwc: np.ndarray, first_bt: np.ndarray, chunk: int | None = None, state=None):
     """Run in chunks of ``chunk`` frames (None: all at once); returns numpy latent, buttons, camera, value, state."""
     b, t = first_bt.shape
