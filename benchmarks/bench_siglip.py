@@ -19,11 +19,17 @@ Each side runs at its own best batch size on 2 cores (JAX 8, PyTorch 16; both bo
 ``--xnn`` compiles the JAX encoder with XLA:CPU's XNNPACK dot kernels
 (``xla_cpu_experimental_xnn_fusion_type``, per function, see ``SiglipBackbone.compiler_options``).
 ``--demo`` times ``siglip.demo_config()`` (JAX only, includes resizing 640x360 frames).
+``--preprocess`` times the image preprocessing of raw 640x360 frames (Pillow's resize as HF's PIL processor does
+it, the same call transformers' ``Siglip*ImageProcessorPil`` makes, timed beside it) against encoding, per frame:
+FixRes B/16-224 (bicubic, bilinear) and NaFlex B/16 at 256 patches (bilinear), ``--layers`` deep (JAX only):
+
+    python benchmarks/bench_siglip.py --preprocess [--layers 12] [--frames 32]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -61,6 +67,54 @@ def bench_demo(frames_n: int) -> int:
     return 0
 
 
+def bench_preprocess(frames_n: int, layers: int, batch: int) -> int:
+    """Per frame: preprocessing alone, HF's PIL processor on the same frames, and encode from raw frames."""
+    import jax
+
+    from jaxadapter.backbones import siglip
+
+    try:
+        import transformers
+    except ImportError:
+        transformers = None
+    print(f"load average before: {load()}")
+    frames = np.random.default_rng(0).integers(0, 256, (frames_n, 360, 640, 3), dtype=np.uint8)
+    cases = [
+        ("FixRes B/16-224, bicubic", siglip.SiglipVisionConfig(num_hidden_layers=layers), {}),
+        ("FixRes B/16-224, bilinear", siglip.SiglipVisionConfig(num_hidden_layers=layers), {"resample": "bilinear"}),
+        ("NaFlex B/16, 256 patches, bilinear", siglip.Siglip2VisionConfig(num_hidden_layers=layers), {}),
+        ("demo_config() 96x96, bicubic", siglip.demo_config(), {}),
+    ]
+    for name, cfg, change in cases:
+        pre = dataclasses.replace(siglip.default_preprocessing(cfg), **change)
+        bb = siglip.SiglipBackbone(siglip.KIND_OF[type(cfg)], cfg, siglip.init(jax.random.PRNGKey(0), cfg),
+                                   batch_size=batch, preprocessing=pre)
+        bb.encode(frames[:batch])  # compile
+        t = time.perf_counter()
+        resized = siglip._resize_for(frames, cfg, pre)
+        pre_s = (time.perf_counter() - t) / frames_n
+        hf_s = float("nan")
+        if transformers is not None:
+            cls = getattr(transformers, pre.processor + "Pil", None) or getattr(transformers, pre.processor)
+            kw = {"size": {"height": pre.size[0], "width": pre.size[1]}} if pre.size else {"max_num_patches": pre.max_num_patches}
+            proc = cls(resample=pre.pil_filter, **kw)
+            t = time.perf_counter()
+            proc(images=list(frames), return_tensors="np")
+            hf_s = (time.perf_counter() - t) / frames_n
+        t = time.perf_counter()
+        bb.encode(frames)
+        enc_s = (time.perf_counter() - t) / frames_n
+        t = time.perf_counter()
+        bb.encode(resized)
+        tower_s = (time.perf_counter() - t) / frames_n
+        print(f"  {name} ({layers if cfg.num_hidden_layers == layers else cfg.num_hidden_layers} layers): preprocess "
+              f"{pre_s * 1e3:.2f} ms/frame (HF's PIL processor {hf_s * 1e3:.2f}); encode from raw 640x360 "
+              f"{enc_s * 1e3:.1f} ms/frame, from resized frames {tower_s * 1e3:.1f}; preprocessing "
+              f"{pre_s / enc_s:.1%} of encode")
+    print(f"load average after: {load()}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=48, help="frames per timed run (default 48)")
@@ -70,9 +124,12 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads (default: all cores)")
     ap.add_argument("--xnn", action="store_true", help="JAX with XNNPACK dot kernels")
     ap.add_argument("--demo", action="store_true", help="time demo_config() instead")
+    ap.add_argument("--preprocess", action="store_true", help="time preprocessing of raw frames beside encoding")
     args = ap.parse_args(argv)
     if args.demo:
         return bench_demo(args.frames * 4)
+    if args.preprocess:
+        return bench_preprocess(args.frames, args.layers, args.batch)
 
     import jax
     import torch

@@ -4,7 +4,9 @@
     python -m jaxadapter.convert siglip2 --checkpoint DIR --out weights/siglip2-b16
 
 (``python convert_weights.py`` is the same.) The readers and key tables live in
-:mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed.
+:mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed. For SigLIP the folder's
+``preprocessor_config.json`` (its Hugging Face image processor) is recorded in the output's ``config.json``;
+the summary line says whether it came from that file or, without one, from the transformers class defaults.
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ def convert(args: argparse.Namespace) -> int:
         kind, config, params, summary = siglip.convert_checkpoint(args.checkpoint)
         source = {"checkpoint": str(args.checkpoint)}
     save_converted(args.out, kind, config, params, source=source)
-    print(f"{kind}: {summary_line(summary)} -> {args.out}")
+    # SigLIP: the image preprocessing recorded, and whether it is the folder's own or the class defaults
+    pre = f"; {summary['preprocessing']}" if "preprocessing" in summary else ""
+    print(f"{kind}: {summary_line(summary)}{pre} -> {args.out}")
     return 0
 
 

@@ -33,23 +33,29 @@ The encoder fuses q/k/v into one matmul. On the checkpoint-shaped tree its layer
 encoder runs as one ``jax.lax.scan`` (compile time flat in depth, no per-call weight copies). Attention runs
 in ``[B, H, T, K]`` layout, where XLA:CPU's batched matmuls are fastest.
 
-Preprocessing (numpy + OpenCV) and how it differs from HF's processors:
+Preprocessing is the checkpoint's own, reproduced exactly: the converter reads the HF folder's
+``preprocessor_config.json`` (``resample``, ``size``, ``rescale_factor``, ``image_mean`` / ``image_std``, the
+``do_*`` flags, NaFlex's ``max_num_patches`` and ``patch_size``; without the file, the transformers class
+defaults of the processor) into a :class:`Preprocessing` kept in the converted ``config.json``, and ``encode``
+does to raw uint8 RGB frames what transformers 5's PIL processors (``SiglipImageProcessorPil``,
+``Siglip2ImageProcessorPil`` in ``image_processing_pil_siglip*.py``; transformers 4's slow processors did the
+same) do:
 
-* FixRes: frames are resized to ``image_size x image_size`` (aspect ratio not kept, like HF's
-  ``SiglipImageProcessor``), then ``x / 255``, then ``(x - 0.5) / 0.5``. HF resizes with PIL / torchvision
-  bilinear *with antialiasing* when downscaling (a triangle filter as wide as twice the scale factor). We use
-  ``cv2.INTER_AREA`` when shrinking (a box filter over each output pixel's footprint: the closest cheap
-  OpenCV match, slightly sharper) and ``cv2.INTER_LINEAR`` when enlarging (no antialiasing is involved then,
-  so it matches HF's bilinear up to rounding). Measured against torch's antialiased bilinear (the kernel
-  torchvision uses; PIL's is the same filter) for 640x360 -> 224x224: mean |difference| 0.3 grey levels (of
-  255) on smooth content, 3.1 on a Minecraft-like texture of 8-pixel blocks (up to 45 at block edges), 7.8 on
-  pure noise; plain ``INTER_LINEAR`` would be 0.3 / 8.7 / 29 (aliasing). The model itself is exact; only
-  this resize differs from HF's pipeline.
-* NaFlex: the target size follows HF's ``get_image_size_for_max_num_patches`` (same binary search on the
-  scale, sides rounded up to multiples of the patch size), resized with the same OpenCV rule, rescaled and
-  normalised as above, cut into patches in ``(py, px, c)`` order. :func:`preprocess_naflex` pads to
-  ``max_num_patches`` with a mask exactly like HF; the backbone's ``encode`` skips the padding (all frames of
-  an episode share one size, and masked padding does not change the output).
+* resize with Pillow, ``Image.resize((w, h), resample, reducing_gap=None)`` as ``image_transforms.resize``
+  calls it, with the file's filter (SigLIP's class default is bicubic; released SigLIP2 checkpoints say
+  bilinear): FixRes to ``size`` (the model's ``image_size`` square, aspect not kept); NaFlex to HF's
+  ``get_image_size_for_max_num_patches`` (:func:`naflex_size`: a binary search on the scale, sides rounded up
+  to multiples of the patch size), aspect kept, then patches in ``(py, px, c)`` order;
+* rescale and normalise with HF's operations and dtypes (``float32(float64(x) * rescale_factor)``, then
+  ``(x - mean) / std`` in float32). Each output pixel depends only on its uint8 level and channel, so the two
+  steps are a ``[256, 3]`` table (:meth:`Preprocessing.pixel_table`) looked up inside the jitted encoder: the
+  frames travel as uint8 and the pixels are HF's bit for bit.
+
+:func:`preprocess_fixres` / :func:`preprocess_naflex` give HF's ``pixel_values`` (NaFlex padded to
+``max_num_patches`` with a mask, exactly like HF); the backbone's ``encode`` skips NaFlex's padding (all frames
+of an episode share one size, and masked padding does not change the output). ``tests/test_siglip_preprocess.py``
+checks pixels (equal) and pooled embeddings (<= 1e-4) against HF's processor and model from raw 640x360
+frames, for every ``resample``. The torchvision ("Fast") processors resize differently and are refused.
 
 :class:`SiglipBackbone` wraps either variant behind :mod:`jaxadapter.backbone`'s protocol; its feature is
 the MAP head's pooled embedding (``pooler_output``), or the mean of the last hidden states for a checkpoint
