@@ -4,7 +4,8 @@ a per-frame comparison and metrics.
     python -m jaxadapter.predict --run runs/NAME --video X.mp4 [--jsonl X.jsonl] [--out P.jsonl]
                                  [--backbone DIR] [--sample] [--seed N]
 
-Without ``--jsonl`` every frame of the video is used (BGR -> RGB, resized with ``cv2.INTER_LINEAR``) and the
+Without ``--jsonl`` every frame of the video is used (BGR -> RGB, resized with ``cv2.INTER_LINEAR`` for VPT,
+as recorded for SigLIP, which applies its own image processor) and the
 agent feeds its own predictions back as the action history, exactly as :class:`jaxadapter.agent.Agent`
 does online. With ``--jsonl`` the frames and actions are read as the feature cache read them (the run's
 reader options: null lines dropped, the GUI cursor drawn) and the action history is the *recorded* one,

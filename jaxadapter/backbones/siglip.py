@@ -1219,14 +1219,16 @@ class SiglipBackbone:
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory)."""
-        outs = [np.asarray(f)[:n] for f, n in self._batches(frames, hidden=False)]
+        # JAX dispatches asynchronously: holding the results unread lets the host resize the next batch while
+        # the tower runs on this one.
+        outs = [np.asarray(f)[:n] for f, n in list(self._batches(frames, hidden=False))]
         if not outs:
             return np.zeros((0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
 
     def hidden_states(self, frames: np.ndarray) -> np.ndarray:
         """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, N, D]`` last hidden states (after the post-LN)."""
-        outs = [np.asarray(f)[:n] for f, n in self._batches(frames, hidden=True)]
+        outs = [np.asarray(f)[:n] for f, n in list(self._batches(frames, hidden=True))]
         if not outs:
             return np.zeros((0, 0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
