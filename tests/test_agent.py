@@ -53,11 +53,9 @@ def test_act_returns_env_actions_and_matches_a_direct_computation(trained):
     got = [agent.act(f) for f in frames]
     assert all(sorted(a) == sorted(actions.ENV_KEYS) for a in got)
     assert all(np.shape(a["camera"]) == (2,) for a in got)
-    # replay by hand: the backbone on the resized frames, padded windows, the agent's own actions as history
-    import cv2
-
-    small = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_LINEAR) for f in frames])
-    feats = bb.encode(small)
+    # replay by hand: the backbone on the raw frames (SigLIP applies its own image processor), padded windows,
+    # the agent's own actions as history
+    feats = bb.encode(frames)
     run = training.load_run(root / "run")
     acfg, params, (rb, rc) = run["config"].adapter, run["params"], run["ratio"]
     t = acfg.window
