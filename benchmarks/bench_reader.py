@@ -4,8 +4,8 @@
 For each backbone (the demo VPT and demo SigLIP by default; ``--backbone weights/NAME`` for real ones;
 ``--full`` adds randomly initialised full-size VPT 1x and SigLIP2 B/16-224):
 
-* ``reader``  : ``contractor.load_episode_actions`` + ``iter_episode_frames`` at the backbone's input
-  size, one thread (what extraction's decoder thread does): mp4 decode, BGR->RGB, cursor, resize;
+* ``reader``  : ``contractor.load_episode_actions`` + ``iter_episode_frames`` at the size the backbone
+  wants (VPT: its input size; SigLIP: as recorded, its encode resizes), one thread (what extraction's decoder thread does): mp4 decode, BGR->RGB, cursor, resize;
 * ``encode``  : ``backbone.stream().encode`` over the already decoded chunks (compilation excluded);
 * ``extract`` : the whole job (decoder thread + encode + cache writes) into a fresh cache, after a
   first run that compiles every shape;
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
 
     import jax
 
-    from jaxadapter.backbones import load_backbone
+    from jaxadapter.backbones import load_backbone, reader_size
     from jaxadapter.data import contractor, synthetic
     from jaxadapter.extract import extract
 
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
         print("-" * len(HEAD), flush=True)
         for name, path in backbones:
             bb = load_backbone(path)
-            size = tuple(bb.input_size)
+            size = reader_size(bb)  # None: the frames as recorded (SigLIP resizes them itself, in encode)
             read_fps, chunks = bench_reader(contractor, episodes, size, options, args.chunk)
             enc_fps = bench_encode(bb, chunks)
             del chunks
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
             summary = extract(bb, data, cache, options=options, progress=False, log=quiet, chunk=args.chunk)
             ext_fps = summary["frames"] / summary["seconds"]
             win_s, win_mb = bench_windows(cache)
-            print(f"{name:<24}{bb.kind:<8}{'x'.join(map(str, size)):>9}{bb.feature_dim:>6}{read_fps:>12.1f}{enc_fps:>12.1f}"
+            print(f"{name:<24}{bb.kind:<8}{'x'.join(map(str, size)) if size else 'raw':>9}{bb.feature_dim:>6}{read_fps:>12.1f}{enc_fps:>12.1f}"
                   f"{ext_fps:>13.1f}{read_fps / enc_fps:>11.1f}x{win_s:>11.0f}{win_mb:>8.0f}", flush=True)
         print("(reader/enc > 1: decoding keeps up with encoding; windows: 128-step random reads of the memmapped cache)")
     return 0
