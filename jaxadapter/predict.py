@@ -4,7 +4,8 @@ a per-frame comparison and metrics.
     python -m jaxadapter.predict --run runs/NAME --video X.mp4 [--jsonl X.jsonl] [--out P.jsonl]
                                  [--backbone DIR] [--sample] [--seed N]
 
-Without ``--jsonl`` every frame of the video is used (BGR -> RGB, resized with ``cv2.INTER_LINEAR``) and the
+Without ``--jsonl`` every frame of the video is used (BGR -> RGB, resized with ``cv2.INTER_LINEAR`` for VPT,
+as recorded for SigLIP, which applies its own image processor) and the
 agent feeds its own predictions back as the action history, exactly as :class:`jaxadapter.agent.Agent`
 does online. With ``--jsonl`` the frames and actions are read as the feature cache read them (the run's
 reader options: null lines dropped, the GUI cursor drawn) and the action history is the *recorded* one,
@@ -55,6 +56,7 @@ import numpy as np  # noqa: E402
 import jaxadapter.actions as actions  # noqa: E402
 
 from .agent import Agent, to_env  # noqa: E402
+from .backbones import reader_size  # noqa: E402
 from .data import contractor  # noqa: E402
 from .errors import PredictError  # noqa: E402
 from .utils import atomic_write_bytes, atomic_write_json  # noqa: E402
@@ -67,14 +69,13 @@ def _video_frames(path: Path, size_hw, chunk: int = 64):
     if not cap.isOpened():
         why = contractor.video_problem(path) if path.suffix.lower() in (".mp4", ".m4v", ".mov") else "not a video OpenCV reads"
         raise PredictError(f"{path}: cannot open the video ({why})")
-    h, w = size_hw
     buf = []
     try:
         while True:
             ok, frame = cap.read()
             if not ok:
                 break
-            small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_LINEAR)
+            small = frame if size_hw is None else cv2.resize(frame, size_hw[::-1], interpolation=cv2.INTER_LINEAR)
             buf.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
             if len(buf) == chunk:
                 yield np.stack(buf)
@@ -96,7 +97,7 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
     if not video.is_file():
         raise PredictError(f"{video}: no such video")
     agent = Agent(backbone, run_dir, sample=sample, seed=seed)
-    size = tuple(int(v) for v in agent.backbone.input_size)
+    size = reader_size(agent.backbone)
     t = agent.window
     out = Path(out) if out else Path(run_dir) / "predictions" / f"{video.stem}.jsonl"
     lines: list[str] = []

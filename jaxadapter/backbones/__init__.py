@@ -19,7 +19,10 @@ Every backbone class offers:
 * ``stream() -> stream`` whose ``stream.encode(frames [t, H, W, 3]) -> np.ndarray [t, D]`` continues the
   same episode chunk after chunk with bounded memory (VPT carries its transformer state between calls;
   SigLIP has none). ``encode`` equals concatenating ``stream().encode`` over any chunking;
-* ``precision: str``, ``"fp32"`` or ``"bf16"`` (see :func:`load_backbone`).
+* ``precision: str``, ``"fp32"`` or ``"bf16"`` (see :func:`load_backbone`);
+* optionally ``frame_size``: ``None`` when the backbone takes frames as recorded and resizes them itself (SigLIP:
+  its checkpoint's Hugging Face image processor); without it frames are resized to ``input_size`` with
+  ``cv2.INTER_LINEAR`` before ``encode`` (VPT's own pipeline). :func:`reader_size` says which.
 """
 
 from __future__ import annotations
@@ -90,6 +93,13 @@ def resolve_precision(precision: str) -> tuple[str, str]:
     return precision, "as asked"
 
 
+def reader_size(backbone) -> tuple[int, int] | None:
+    """(H, W) to resize frames to (``cv2.INTER_LINEAR``) before ``backbone.encode``, or None: hand them over as
+    recorded (the backbone preprocesses them itself, exactly as its reference does)."""
+    size = getattr(backbone, "frame_size", backbone.input_size)
+    return None if size is None else (int(size[0]), int(size[1]))
+
+
 def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
     """Load a converted backbone folder (written by ``convert_weights.py`` or :func:`save_converted`).
 
@@ -121,5 +131,5 @@ def load_idm(path: str | os.PathLike, precision: str = "fp32") -> InverseDynamic
     return InverseDynamicsModel.from_converted(config, params, source=source, path=str(path), precision=precision)
 
 
-__all__ = ["load_backbone", "load_idm", "save_converted", "PRECISIONS", "DEFAULT_PRECISION", "auto_precision",
+__all__ = ["load_backbone", "load_idm", "reader_size", "save_converted", "PRECISIONS", "DEFAULT_PRECISION", "auto_precision",
            "resolve_precision"]
