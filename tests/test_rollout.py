@@ -72,8 +72,8 @@ def test_summary_shape_and_the_trained_agent_beats_random_and_null(trained, play
     assert null["blocks_broken"] == null["distance"] == null["gui_fraction"] == 0.0
     assert scripted["blocks_broken"] >= 1 and scripted["distance"] > 10
     # measured (3 worlds x 300 steps, temperature 0.5), with this adapter's seed 2 (and seeds 0, 1): blocks broken
-    # agent 0.33 (0, 0.33), random and null 0; button-class agreement agent 0.249 (0.406, 0.209), random 0.142,
-    # null 0.046; camera-class agreement agent 0.148 (0.099, 0.082), random 0.051, null 0.072 (the scripted
+    # agent 0.33 (0, 0.33), random and null 0; button-class agreement agent 0.249 (0.406, 0.209), random 0.150
+    # (0.142, -), null 0.046; camera-class agreement agent 0.148 (0.099, 0.082), random 0.054 (0.051, -), null 0.072 (the scripted
     # player mostly holds the camera still or turns towards a target). Seed 2 since the backbone gets frames as
     # recorded and resizes them as HF's processor does (seed 0 broke 2 blocks with the old OpenCV resize, none now).
     assert agent["blocks_broken"] > max(rand["blocks_broken"], null["blocks_broken"])
