@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 BUILD = "import sys; from setuptools import build_meta; print(build_meta.build_editable(sys.argv[1]))"
 # what the .pth does at start-up, then the command as `python -m jaxadapter.predict --help` runs it
-RUN = ("import runpy, site, sys; site.addsitedir(sys.argv[1]); import jaxadapter; print('from', jaxadapter.__file__); "
+RUN = ("import runpy, site, sys; site.addsitedir(sys.argv[1]); import jaxadapter.data; "
+       "print('from', jaxadapter.__file__, jaxadapter.data.__file__); "
        "sys.argv = ['predict', '--help']; runpy.run_module('jaxadapter.predict', run_name='__main__', alter_sys=True)")
 
 
@@ -42,5 +43,6 @@ def test_a_clone_named_jaxadapter_works_from_the_folder_above(tmp_path):
     p = subprocess.run([sys.executable, "-c", RUN, str(site_dir)], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.splitlines()[0] == f"from {clone / 'jaxadapter' / '__init__.py'}"
+    pkg = clone / "jaxadapter"  # not the clone's root, nor its data/ folder
+    assert p.stdout.splitlines()[0] == f"from {pkg / '__init__.py'} {pkg / 'data' / '__init__.py'}"
     assert "usage: python -m jaxadapter.predict" in p.stdout and p.stderr == ""
