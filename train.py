@@ -26,7 +26,7 @@ from jaxadapter.cli import run, start
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
-DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 16, 600, 0
+DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 12, 500, 0
 DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 300, 0.5  # 1 x 300 keeps the demo's time; 0.5: README "Playing"
 
 
@@ -66,6 +66,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where XLA keeps compiled train steps between runs ('' to turn off)")
     p.add_argument("--rollouts", type=A.nonneg_int, metavar="N", help="after training, play every run's agent N episodes "
                    f"in the synthetic world (python -m jaxadapter.rollout; demo default {DEMO_ROLLOUTS}, else off)")
+    c = p.add_argument_group("against copying the previous action (README \"Does the adapter see?\")")
+    c.add_argument("--history-dropout", type=A.probability, metavar="P",
+                   help="withhold a training window's whole action history with probability P (default 0)")
+    c.add_argument("--change-weight", type=A.positive_float, metavar="W",
+                   help="loss weight of the windows whose target differs from the previous action (default 2)")
+    c.add_argument("--copy-residual", action="store_true", default=None,
+                   help="add a learned per-class 'stay' logit for the previous action's class to the heads (off by default)")
+    c.add_argument("--no-ablations", action="store_true",
+                   help="with --compare and in the demo: skip the transformer adapter's history-only and vision-only ablations")
     A.add_reader_arguments(p)
     A.add_distributed_arguments(p)
     return p
@@ -123,10 +132,13 @@ def train_config_factory(args, precision: str | None = None):
         return dataclasses.replace(
             recorded,
             adapter=dataclasses.replace(recorded.adapter, feature_dim=feature_dim,
-                                        **given(window=args.window, precision=step_precision)),
+                                        **given(window=args.window, precision=step_precision,
+                                                copy_residual=args.copy_residual)),
             data=dataclasses.replace(recorded.data, **given(batch=args.batch, stride=args.stride,
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
+            anti_copy=dataclasses.replace(recorded.anti_copy, **given(history_dropout=args.history_dropout,
+                                                                      change_weight=args.change_weight)),
             **given(epochs=args.epochs, seed=args.seed),
         )
 
@@ -209,7 +221,8 @@ def _train(args) -> int:
     if not episodes:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
-                               args.overwrite, options, precision=args.precision)
+                               args.overwrite, options, precision=args.precision,
+                               ablations=(demo or args.compare) and not args.no_ablations)
     summary = experiment.run_grid(spec, train_config_factory(args, resolve_precision(args.precision)[0]))
     print()
     print(experiment.format_table(summary))
