@@ -1,6 +1,6 @@
 """Command line of the labeller: VPT's inverse dynamics model writes the actions of unlabelled gameplay videos.
 
-    python -m jaxadapter.label --idm weights/idm-4x --videos DIR [--out DIR] [--precision fp32|bf16]
+    python -m jaxadapter.label --idm weights/idm-4x --videos DIR [--out DIR] [--precision auto|fp32|bf16]
         [--tail overlap|short] [--no-progress]
 
 For every ``NAME.mp4`` under ``--videos`` (recursively, hidden entries skipped) that has no ``NAME.jsonl`` beside
@@ -33,15 +33,34 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
+from .args import PRECISION_CHOICES, HelpFormatter, describe
+from .cli import run, start
 
-from .actions import BUTTONS, CAMERA_NULL_BIN, N_CAMERA_BINS, bins_to_camera, camera_to_bins
-from .backbones import DEFAULT_PRECISION, PRECISIONS, load_idm
-from .backbones.idm import predict, windows
-from .cli import run
-from .data.contractor import CAMERA_SCALER, KEYBOARD_BUTTON_MAPPING, LABELS_SUFFIX, video_frame_count
-from .errors import EpisodeError, JaxAdapterError
-from .utils import atomic_write_bytes, atomic_write_json, progress_bar
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.label", description=describe(__doc__),
+                                 formatter_class=HelpFormatter)
+    ap.add_argument("--idm", required=True, help="converted IDM folder (convert_weights.py idm ... --out weights/idm-4x)")
+    ap.add_argument("--videos", required=True, help="folder of .mp4 videos (searched recursively)")
+    ap.add_argument("--out", default=None, help="where NAME.jsonl go (default: beside each video)")
+    ap.add_argument("--precision", default="auto", choices=PRECISION_CHOICES,
+                    help="IDM compute precision; auto: bf16 where the machine has bfloat16 units, else fp32")
+    ap.add_argument("--tail", default="overlap", choices=("overlap", "short"),
+                    help="the last frames: the video's last full window (overlap) or a short window (OpenAI's demo)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+import numpy as np  # noqa: E402
+
+from .actions import BUTTONS, CAMERA_NULL_BIN, N_CAMERA_BINS, bins_to_camera, camera_to_bins  # noqa: E402
+from .backbones import load_idm, resolve_precision  # noqa: E402
+from .backbones.idm import predict, windows  # noqa: E402
+from .data.contractor import CAMERA_SCALER, KEYBOARD_BUTTON_MAPPING, LABELS_SUFFIX, video_frame_count  # noqa: E402
+from .errors import EpisodeError, JaxAdapterError  # noqa: E402
+from .utils import atomic_write_bytes, atomic_write_json, progress_bar  # noqa: E402
 
 EXIT_INCOMPLETE = 1
 LABELS_FORMAT = 1
@@ -179,7 +198,7 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
     return n
 
 
-def label_folder(idm_path, videos, out=None, precision: str = DEFAULT_PRECISION, tail: str = "overlap",
+def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str = "overlap",
                  progress: bool = True, log=print) -> dict:
     """Label every unlabelled video of a folder; returns ``{"labelled", "before", "recorded", "failed": [...], "ok"}``."""
     videos = Path(videos)
@@ -189,7 +208,7 @@ def label_folder(idm_path, videos, out=None, precision: str = DEFAULT_PRECISION,
     todo, recorded, done = find_unlabelled(videos, out)
     if not todo and not done:
         raise EpisodeError(f"{videos}: no unlabelled .mp4 video in it" + (f" ({recorded} are recordings)" if recorded else ""))
-    model = load_idm(idm_path, precision) if todo else None
+    model = load_idm(idm_path, resolve_precision(precision)[0]) if todo else None
     labelled, failed = 0, []
     for mp4, target in todo:
         try:
@@ -206,18 +225,13 @@ def label_folder(idm_path, videos, out=None, precision: str = DEFAULT_PRECISION,
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.label", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--idm", required=True, help="converted IDM folder (convert_weights.py idm ... --out weights/idm-4x)")
-    ap.add_argument("--videos", required=True, help="folder of .mp4 videos (searched recursively)")
-    ap.add_argument("--out", default=None, help="where NAME.jsonl go (default: beside each video)")
-    ap.add_argument("--precision", default=DEFAULT_PRECISION, choices=PRECISIONS, help="IDM compute precision")
-    ap.add_argument("--tail", default="overlap", choices=("overlap", "short"),
-                    help="the last frames: the video's last full window (default) or a short window (OpenAI's demo)")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
 
     def go() -> int:
-        summary = label_folder(args.idm, args.videos, args.out, args.precision, args.tail, not args.no_progress)
+        precision, why = resolve_precision(args.precision)
+        if args.precision == "auto":
+            print(f"label: precision {precision} ({why})", file=sys.stderr)
+        summary = label_folder(args.idm, args.videos, args.out, precision, args.tail, not args.no_progress)
         return 0 if summary["ok"] else EXIT_INCOMPLETE
 
     return run(go)

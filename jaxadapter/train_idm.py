@@ -13,23 +13,36 @@ from __future__ import annotations
 
 import argparse
 
-from .cli import run
-from .training import idm as T
+from .args import HelpFormatter, describe, nonneg_int, positive_float, positive_int
+from .cli import run, start
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m jaxadapter.train_idm", description=__doc__.split("\n\n")[0])
+def parser() -> argparse.ArgumentParser:
+    """The defaults are :class:`jaxadapter.training.idm.IDMTrainConfig`'s (tests/test_cli.py checks them)."""
+    ap = argparse.ArgumentParser(prog="python -m jaxadapter.train_idm", description=describe(__doc__),
+                                 formatter_class=HelpFormatter)
     ap.add_argument("--data", required=True, help="folder of labelled recordings (NAME.mp4 + NAME.jsonl)")
     ap.add_argument("--out", required=True, help="output IDM folder")
     ap.add_argument("--init", default=None, help="a converted IDM to start from (fine-tuning)")
-    d = T.IDMTrainConfig()
-    for name in ("epochs", "window", "stride", "batch", "seed"):
-        ap.add_argument(f"--{name}", type=int, default=getattr(d, name))
-    ap.add_argument("--lr", type=float, default=d.lr)
-    ap.add_argument("--size", type=int, default=64, help="frame size of a new IDM (pixels, square)")
-    ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    ap.add_argument("--epochs", type=positive_int, default=4, help="passes over the training windows")
+    ap.add_argument("--window", type=positive_int, default=32, help="frames per window (the model's attention span)")
+    ap.add_argument("--stride", type=positive_int, default=16, help="a window every STRIDE frames")
+    ap.add_argument("--batch", type=positive_int, default=4, help="windows per step")
+    ap.add_argument("--seed", type=nonneg_int, default=0, help="seed of the initialisation, split and order")
+    ap.add_argument("--lr", type=positive_float, default=1e-3, help="peak learning rate")
+    ap.add_argument("--size", type=positive_int, default=64, help="frame size of a new IDM (pixels, square)")
+    ap.add_argument("--resume", action="store_true", help="continue after the last finished epoch")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return ap
+
+
+start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
+
+from .training import idm as T  # noqa: E402
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     tc = T.IDMTrainConfig(window=args.window, stride=args.stride, batch=args.batch, epochs=args.epochs, lr=args.lr,
                           seed=args.seed)
     cfg = None if args.init else T.cpu_config(img=args.size, window=args.window)

@@ -250,9 +250,12 @@ BAD_FLAGS = [
     ("jaxadapter.rollout", ["--run", "r", "--temperature", "0"], "argument --temperature: must be a number > 0"),
     ("jaxadapter.rollout", ["--run", "r", "--seed", "-1"], "argument --seed: must be an integer >= 0"),
     ("jaxadapter.convert", ["vpt", "--model", "m"], "the following arguments are required: --weights, --out"),
+    ("jaxadapter.label", ["--idm", "i", "--videos", "v", "--precision", "fp16"], "argument --precision: invalid choice"),
+    ("jaxadapter.train_idm", ["--data", "d", "--out", "o", "--window", "0"], "argument --window: must be an integer >= 1"),
+    ("jaxadapter.train_idm", ["--data", "d", "--out", "o", "--lr", "0"], "argument --lr: must be a number > 0"),
 ]
 HELPS = ["train.py", "jaxadapter.extract", "jaxadapter.contractor", "jaxadapter.synthetic", "jaxadapter.predict",
-         "jaxadapter.rollout", "jaxadapter.convert", "convert_weights.py"]
+         "jaxadapter.rollout", "jaxadapter.convert", "convert_weights.py", "jaxadapter.label", "jaxadapter.train_idm"]
 
 # Every command as `python -m` / `python train.py` runs it, one after the other in one process (each exits in
 # argparse), with stderr caught per command; at the end, whether anything imported jax.
@@ -314,6 +317,15 @@ def test_help_answers_before_jax_is_imported(parsed):
         m = re.search(rf"{flag} [A-Z_]+ ((?:(?! --).)*?)\(default ([0-9.e-]+)\)", train_help)
         assert m and float(m.group(2)) == value, (flag, value, m and m.group(0))
     assert not parsed["jax"]
+
+
+def test_the_idm_trainers_defaults_are_its_configs():
+    from jaxadapter import train_idm
+    from jaxadapter.training.idm import IDMTrainConfig
+
+    args, d = train_idm.parser().parse_args(["--data", "d", "--out", "o"]), IDMTrainConfig()
+    assert [getattr(args, k) for k in ("epochs", "window", "stride", "batch", "seed", "lr")] == \
+        [d.epochs, d.window, d.stride, d.batch, d.seed, d.lr]
 
 
 def test_the_parsers_choices_are_the_librarys():
