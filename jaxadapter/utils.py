@@ -141,4 +141,4 @@ def restart_clock(bar, postfix: str = "") -> None:
     n = bar.n
     bar.reset()
     bar.initial = bar.n = bar.last_print_n = n
-    bar.set_postfix_str(postfix, refresh=True)
+    bar.set_postfix_str(postfix)

@@ -305,9 +305,8 @@ def test_cli_errors_are_one_line_exit_2(work, vpt_cache, siglip_bb, data_dir, ca
         ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--out", str(data_dir)],
         ["--backbone", str(work / "siglip-demo"), "--data", str(empty), "--out", str(work / "x")],
         ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--out", str(vpt_cache[0])],
-        ["--backbone", str(work / "siglip-demo"), "--data", str(data_dir), "--shard", "3/2"],
-    ]
-    wants = [str(not_bb), "not a feature cache", str(empty), "was made by backbone", "--shard"]
+    ]  # a bad --shard is argparse's, at parse time (tests/test_cli.py)
+    wants = [str(not_bb), "not a feature cache", str(empty), "was made by backbone"]
     for argv, want in zip(cases, wants):
         assert main(argv + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip()

@@ -394,7 +394,7 @@ class Tally:
     def start_bar(self, progress: bool) -> None:
         if progress and self.plan.pending:
             self.bar = progress_bar(sum(self.plan.rows.values()), "extract", unit="rows")
-            self.bar.set_postfix_str("compiling the encoder", refresh=True)
+            self.bar.set_postfix_str("compiling the encoder")
 
     def encoded(self, ep, n: int) -> None:
         """``n`` more frames of ``ep`` are in the cache."""

@@ -574,7 +574,7 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
         log = _LossLog(run, state, plan, cfg, epoch, bar)
         compiling = not compiled_yet(train_step)
         if compiling:  # the first step waits for XLA; the bar says so, and counts its rate after it
-            bar.set_postfix_str("compiling the train step", refresh=True)
+            bar.set_postfix_str("compiling the train step")
         it = iter(batches)
         while True:
             tw = time.perf_counter()
