@@ -196,7 +196,10 @@ def test_mismatched_cache_is_refused(vpt_cache, siglip_bb, vpt_bb, data_dir):
         extract(siglip_bb, data_dir, out, dtype="float32", options=KEEP_NULL, progress=False, log=quiet)
     msg = str(e.value)
     assert f"was made by backbone {vpt_bb.identity[:8]}… (vpt), not {siglip_bb.identity[:8]}… (siglip)" in msg
-    assert f"holds {vpt_bb.feature_dim}-d features, not {siglip_bb.feature_dim}-d" in msg
+    if vpt_bb.feature_dim != siglip_bb.feature_dim:  # the demo backbones share a width (192) since 67141b1
+        assert f"holds {vpt_bb.feature_dim}-d features, not {siglip_bb.feature_dim}-d" in msg
+    else:
+        assert "-d features" not in msg
     with pytest.raises(CacheError, match="stores features as float32, not float16"):
         extract(vpt_bb, data_dir, out, dtype="float16", options=KEEP_NULL, progress=False, log=quiet)
     with pytest.raises(CacheError, match="drop_null=False, not drop_null=True"):
