@@ -311,9 +311,9 @@ def test_converted_folder_backbone(small, tmp_path):
 
 def test_demo_config_backbone():
     cfg = vpt.demo_config()
-    assert cfg.img_shape == (128, 128, 3)
+    assert cfg.img_shape == (64, 64, 3) and cfg.hidsize == 192  # the demo SigLIP2 tower's width: shared steps
     bb = vpt.VPTBackbone.random(cfg, seed=0)
-    out = bb.encode(np.random.default_rng(0).integers(0, 256, (3, 128, 128, 3), dtype=np.uint8))
+    out = bb.encode(np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8))
     assert out.shape == (3, cfg.hidsize) and np.isfinite(out).all() and out.std() > 0.1
     keys = set(flatten(bb.params))
     assert "net/recurrent_layer/blocks/1/r/orc_block/b_nd" in keys and "net/img_process/cnn/stacks/2/n/weight" in keys
