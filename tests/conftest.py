@@ -25,6 +25,19 @@ def rel_err(a, b) -> float:
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny reference models run many small calls, which torch's thread pool only slows on a 2-core machine:
+    a module that asks for this (``pytestmark = pytest.mark.usefixtures("one_torch_thread")``) runs torch on
+    one thread."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -26,12 +26,7 @@ SMALL = dict(R.KWARGS_4X, img_shape=[32, 32, 16], impala_width=1, hidsize=64, at
 N_FRAMES = 300  # two full windows and a short one, as OpenAI's demo cuts a 300-frame video
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _files(d, seed):

@@ -38,13 +38,7 @@ RESAMPLES = sorted(S.RESAMPLE)  # PIL's six filters: what the PIL processors acc
 TINY = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=2, patch_size=16)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """Tiny models: torch's thread pool only adds overhead on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _randomise(model: torch.nn.Module, seed: int) -> torch.nn.Module:

@@ -24,14 +24,7 @@ from tests.conftest import rel_err
 from tests.reference import vpt_torch as R
 from tests.reference.game_frames import raw_frames
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """The reference runs many tiny frame-by-frame calls, which threads only slow down on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # A reduced policy with the released key structure: 32x32 frames, width 1, hidsize 64, maxlen 16.

@@ -219,6 +219,20 @@ def assign_strict(
     return out, summary
 
 
+def check_tree_shapes(want: dict[str, tuple], params, where: str, what: str = "the configuration") -> None:
+    """Every tensor of a converted folder's tree ``params`` is the one ``want`` (flat key -> shape) names:
+    none missing, none of another shape, none extra; else :class:`CheckpointError` naming the first."""
+    have = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
+    for k in sorted(want):
+        if k not in have:
+            raise CheckpointError(f"{where}: missing tensor {k} {tuple(want[k])}")
+        if have[k] != tuple(want[k]):
+            raise CheckpointError(f"{where}: tensor {k} has shape {have[k]} but {what} needs {tuple(want[k])}")
+    extra = sorted(set(have) - set(want))
+    if extra:
+        raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {have[extra[0]]} (not in {what})")
+
+
 def summary_line(summary: dict) -> str:
     ign = summary["ignored"]
     shown = ", ".join(ign[:4]) + (" ..." if len(ign) > 4 else "")

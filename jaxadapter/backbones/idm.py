@@ -52,7 +52,7 @@ from ..actions import N_BUTTONS, N_CAMERA_BINS, bins_to_camera
 from ..errors import CheckpointError
 from ..utils import flatten, params_digest, unflatten
 from . import vpt
-from .checkpoints import assign_strict, read_model_pickle, read_torch_state_dict
+from .checkpoints import assign_strict, check_tree_shapes, read_model_pickle, read_torch_state_dict
 
 WINDOW = 128  # frames per call: OpenAI's demo (``--n-frames``) and the released model's ``timesteps``
 CNN_MICROBATCH = vpt.CNN_MICROBATCH
@@ -415,17 +415,7 @@ class InverseDynamicsModel:
     def from_converted(cls, config: dict, params: dict, source: dict | None = None, path: str = "<memory>",
                        precision: str = "fp32") -> InverseDynamicsModel:
         cfg = IDMConfig.from_json(config, f"{path}/config.json")
-        want = param_shapes(cfg)
-        have = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
-        where = f"{path}/params.safetensors"
-        for k in sorted(want):
-            if k not in have:
-                raise CheckpointError(f"{where}: missing tensor {k} {want[k]}")
-            if have[k] != want[k]:
-                raise CheckpointError(f"{where}: tensor {k} has shape {have[k]} but config.json needs {want[k]}")
-        extra = sorted(set(have) - set(want))
-        if extra:
-            raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {have[extra[0]]} (not in this IDM configuration)")
+        check_tree_shapes(param_shapes(cfg), params, f"{path}/params.safetensors", "this IDM configuration")
         return cls(cfg, params, source=source, path=path, precision=precision)
 
     @classmethod

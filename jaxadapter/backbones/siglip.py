@@ -83,7 +83,7 @@ import jaxadapter.nn as nn
 
 from ..errors import BackboneError, CheckpointError, FrameError, UnsupportedPreprocessorError
 from ..utils import flatten, params_digest, unflatten
-from .checkpoints import assign_strict, read_hf_state_dict
+from .checkpoints import assign_strict, check_tree_shapes, read_hf_state_dict
 
 Params = dict
 
@@ -1135,15 +1135,7 @@ class SiglipBackbone:
         self.path = path
         self.batch_size = int(batch_size) if batch_size else _default_batch(config)
         want = param_shapes(config)
-        got = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
-        for k, shape in want.items():
-            if k not in got:
-                raise CheckpointError(f"{where}: missing tensor {k} {shape}")
-            if got[k] != shape:
-                raise CheckpointError(f"{where}: tensor {k} has shape {got[k]} but the configuration needs {shape}")
-        extra = sorted(set(got) - set(want))
-        if extra:
-            raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {got[extra[0]]}")
+        check_tree_shapes(want, params, where)
         self.precision = precision
         host = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
         if nn.compute_dtype(precision) != jnp.float32:  # the float32 weights are gone after the cast

@@ -65,7 +65,7 @@ import jaxadapter.nn as nn
 from ..actions import N_BUTTON_CLASSES, N_CAMERA_CLASSES
 from ..errors import CheckpointError
 from ..utils import flatten, params_digest, unflatten
-from .checkpoints import assign_strict, read_model_pickle, read_torch_state_dict
+from .checkpoints import assign_strict, check_tree_shapes, read_model_pickle, read_torch_state_dict
 
 N_BASIS = 10  # relative-attention basis functions (xf.AttentionLayerBase)
 CNN_OUTSIZE = 256  # ImgObsProcess(cnn_outsize=256)
@@ -909,17 +909,7 @@ class VPTBackbone:
                        precision: str = "fp32") -> VPTBackbone:
         """Build from a converted folder's ``config.json`` ``config`` entry and its parameter tree."""
         cfg = VPTConfig.from_json(config, f"{path}/config.json")
-        want = param_shapes(cfg)
-        have = {k: tuple(np.shape(v)) for k, v in flatten(params).items()}
-        where = f"{path}/params.safetensors"
-        for k in sorted(want):
-            if k not in have:
-                raise CheckpointError(f"{where}: missing tensor {k} {want[k]}")
-            if have[k] != want[k]:
-                raise CheckpointError(f"{where}: tensor {k} has shape {have[k]} but config.json needs {want[k]}")
-        extra = sorted(set(have) - set(want))
-        if extra:
-            raise CheckpointError(f"{where}: unexpected tensor {extra[0]} {have[extra[0]]} (not in this VPT configuration)")
+        check_tree_shapes(param_shapes(cfg), params, f"{path}/params.safetensors", "this VPT configuration")
         return cls(cfg, params, source=source, path=path, precision=precision)
 
     @classmethod
