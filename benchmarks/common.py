@@ -88,4 +88,7 @@ def random_batch(rng, b, t, d):
         "prev": (rng.random((b, t - 1, 42)) < 0.2).astype(np.float32),
         "button": rng.integers(0, 8641, b).astype(np.int32),
         "camera": rng.integers(0, 121, b).astype(np.int32),
+        "prev_button": rng.integers(0, 8641, b).astype(np.int32),
+        "prev_camera": rng.integers(0, 121, b).astype(np.int32),
+        "weight": np.where(rng.random(b) < 0.2, 2.0, 1.0).astype(np.float32),  # change steps weigh 2 (the default)
     }
