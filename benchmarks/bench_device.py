@@ -93,6 +93,9 @@ def main() -> None:
             "prev": jax.device_put((rng.random((base.batch, base.window - 1, 42)) < 0.2).astype(np.float32)),
             "button": jax.device_put(rng.integers(0, 8641, base.batch).astype(np.int32)),
             "camera": jax.device_put(rng.integers(0, 121, base.batch).astype(np.int32)),
+            "prev_button": jax.device_put(rng.integers(0, 8641, base.batch).astype(np.int32)),
+            "prev_camera": jax.device_put(rng.integers(0, 121, base.batch).astype(np.int32)),
+            "weight": jax.device_put(np.ones(base.batch, np.float32)),
         }
         steps = {}
         for p in ("fp32", "bf16"):
