@@ -44,7 +44,7 @@ def _points(xs, ys) -> tuple[list, list]:
     return [p[0] for p in pairs], [p[1] for p in pairs]
 
 
-def _style(ax, title: str, ylabel: str, last_epoch: float) -> None:
+def _style(ax, title: str, ylabel: str, last_epoch: float, legend: bool = True) -> None:
     ax.set_title(title, fontsize=11)
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
@@ -55,6 +55,8 @@ def _style(ax, title: str, ylabel: str, last_epoch: float) -> None:
     ax.grid(True, color="0.9", linewidth=0.8)
     ax.set_axisbelow(True)
     handles, labels = ax.get_legend_handles_labels()
+    if not legend:
+        return
     if handles:
         ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(len(handles), 3),
                   frameon=False, fontsize=9)
@@ -134,8 +136,10 @@ def comparison(path, summary: dict, title: str = "") -> Path:
         color = colors.setdefault(run["backbone"], PALETTE[len(colors) % len(PALETTE)])
         ep = [e["epoch"] for e in run["epochs"]]
         last = max([last] + ep)
-        ablated = run.get("ablation", "none") != "none"
-        style = ("^:" if ablated else "o-") if run["adapter"] == "transformer" else "s--"
+        ablation = run.get("ablation", "none")
+        ablated = ablation != "none"
+        style = {"none": "o-", "history-only": "^:", "vision-only": "v-."}.get(ablation, "^:") \
+            if run["adapter"] == "transformer" else "s--"
         label = run.get("name", f"{run['backbone']}-{run['adapter']}")
         for ax, (key, _, _) in zip(axes, panels):
             x, y = _points(ep, [e.get(key) for e in run["epochs"]])
@@ -145,7 +149,9 @@ def comparison(path, summary: dict, title: str = "") -> Path:
         for ax, (key, _, _) in zip(axes, panels):
             _prior_line(ax, b.get(key), label, style)
     for ax, (_, head, ylabel) in zip(axes, panels):
-        _style(ax, head, ylabel, last)
+        _style(ax, head, ylabel, last, legend=False)
+    handles, labels = axes[0].get_legend_handles_labels()  # every panel draws the same lines: one legend
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, frameon=False, fontsize=9)
     return _write(fig, path)
 
 
