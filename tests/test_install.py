@@ -16,7 +16,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 BUILD = "import sys; from setuptools import build_meta; print(build_meta.build_editable(sys.argv[1]))"
 # what the .pth does at start-up, then the command as `python -m jaxadapter.predict --help` runs it
-RUN = ("import runpy, site, sys; site.addsitedir(sys.argv[1]); import jaxadapter.data; "
+# (the checkout under test leaves sys.path first: where it is installed editable as a .pth path, it would be found
+# before the copy's)
+RUN = ("import os, runpy, site, sys; real = os.path.realpath(sys.argv[2]); "
+       "sys.path[:] = [p for p in sys.path if not p or os.path.realpath(p) != real]; "
+       "site.addsitedir(sys.argv[1]); import jaxadapter.data; "
        "print('from', jaxadapter.__file__, jaxadapter.data.__file__); "
        "sys.argv = ['predict', '--help']; runpy.run_module('jaxadapter.predict', run_name='__main__', alter_sys=True)")
 
@@ -40,7 +44,7 @@ def test_a_clone_named_jaxadapter_works_from_the_folder_above(tmp_path):
         site_dir = tmp_path / "site"
         site_dir.mkdir()
         z.extract(pth[0], site_dir)
-    p = subprocess.run([sys.executable, "-c", RUN, str(site_dir)], cwd=tmp_path, env=env, capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-c", RUN, str(site_dir), str(ROOT)], cwd=tmp_path, env=env, capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 0, p.stderr
     pkg = clone / "jaxadapter"  # not the clone's root, nor its data/ folder
