@@ -17,7 +17,6 @@ from __future__ import annotations
 import copy
 import math
 import os
-import pickle
 import subprocess
 import sys
 import types
@@ -190,22 +189,11 @@ def build_policy(net_kwargs: dict, pi_head_opts: dict | None, seed: int) -> Poli
 
 def write_released_files(dirpath, name: str, net_kwargs: dict, pi_head_opts: dict | None, seed: int) -> tuple[Path, Path]:
     """``NAME.model`` (a plain pickle of the kwargs, as ``4x_idm.model``) and ``NAME.weights`` (a state dict)."""
-    dirpath = Path(dirpath)
-    dirpath.mkdir(parents=True, exist_ok=True)
-    model_path, weights_path = dirpath / f"{name}.model", dirpath / f"{name}.weights"
-    model = {"model": {"args": {"net": {"args": copy.deepcopy(net_kwargs)}, "pi_head_opts": dict(pi_head_opts or {})}}}
-    with open(model_path, "wb") as f:
-        pickle.dump(model, f)
-    torch.save(build_policy(net_kwargs, pi_head_opts, seed).state_dict(), weights_path)
-    return model_path, weights_path
+    return V.write_released_files(dirpath, name, net_kwargs, pi_head_opts, seed, build=build_policy)
 
 
 def load_policy(model_path, weights_path) -> Policy:
-    with open(model_path, "rb") as f:
-        args = pickle.load(f)["model"]["args"]
-    policy = Policy(args["net"]["args"], args.get("pi_head_opts"))
-    policy.load_state_dict(torch.load(weights_path, weights_only=True), strict=True)
-    return policy.eval()
+    return V.load_policy(model_path, weights_path, policy_class=Policy)
 
 
 # ------------------------------------------------------------------------------------ OpenAI's own code

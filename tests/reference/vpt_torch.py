@@ -397,23 +397,27 @@ def build_policy(net_kwargs: dict, pi_head_opts: dict | None, seed: int) -> Poli
     return randomize_(policy, seed).eval()
 
 
-def write_released_files(dirpath, name: str, net_kwargs: dict, pi_head_opts: dict | None, seed: int) -> tuple[Path, Path]:
-    """Write ``NAME.model`` (plain pickle of the kwargs) and ``NAME.weights`` (``torch.save(state_dict())``)."""
+def write_released_files(dirpath, name: str, net_kwargs: dict, pi_head_opts: dict | None, seed: int,
+                         build=None) -> tuple[Path, Path]:
+    """Write ``NAME.model`` (plain pickle of the kwargs) and ``NAME.weights`` (``torch.save(state_dict())``) of
+    the policy ``build(net_kwargs, pi_head_opts, seed)`` makes (default :func:`build_policy`)."""
+    build = build or build_policy
     dirpath = Path(dirpath)
     dirpath.mkdir(parents=True, exist_ok=True)
     model_path, weights_path = dirpath / f"{name}.model", dirpath / f"{name}.weights"
     model = {"model": {"args": {"net": {"args": copy.deepcopy(net_kwargs)}, "pi_head_opts": dict(pi_head_opts or {})}}}
     with open(model_path, "wb") as f:
         pickle.dump(model, f)
-    torch.save(build_policy(net_kwargs, pi_head_opts, seed).state_dict(), weights_path)
+    torch.save(build(net_kwargs, pi_head_opts, seed).state_dict(), weights_path)
     return model_path, weights_path
 
 
-def load_policy(model_path, weights_path) -> Policy:
-    """The reference policy from a written pair (strict: every key must match)."""
+def load_policy(model_path, weights_path, policy_class=None):
+    """The reference policy (``policy_class``, default :class:`Policy`) from a written pair (strict: every key
+    must match)."""
     with open(model_path, "rb") as f:
         args = pickle.load(f)["model"]["args"]
-    policy = Policy(args["net"]["args"], args.get("pi_head_opts"))
+    policy = (policy_class or Policy)(args["net"]["args"], args.get("pi_head_opts"))
     policy.load_state_dict(torch.load(weights_path, weights_only=True), strict=True)
     return policy.eval()
 
