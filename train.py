@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import shlex
 import sys
 import time
@@ -26,8 +27,8 @@ from jaxadapter.cli import run, start
 
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
-DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 12, 500, 0
-DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 200, 0.5  # 1 x 200 keeps the demo short; 0.5: README "Playing"
+DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 8, 400, 0
+DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 100, 0.5  # 1 x 100 keeps the demo short; 0.5: README "Playing"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -149,7 +150,7 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
                  frames: int = DEMO_FRAMES, log=print) -> tuple[Path, tuple[Path, Path]]:
     """Synthetic episodes and two random small backbones, made once and reused."""
     log(f"demo: synthetic world, {episodes} episodes x {frames} frames in {data_dir} (made once)")
-    synthetic.write_dataset(data_dir, episodes, frames, DEMO_SEED)
+    synthetic.write_dataset(data_dir, episodes, frames, DEMO_SEED, workers=os.cpu_count() or 1)
     paths = []
     makers = (
         ("demo-vpt", "vpt", vpt.demo_config(), vpt.init, lambda c: c.to_json()),

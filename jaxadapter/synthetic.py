@@ -8,6 +8,7 @@ The world itself is :mod:`jaxadapter.data.synthetic`.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from .args import HelpFormatter, describe, nonneg_int, positive_int
@@ -23,6 +24,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=nonneg_int, default=0, help="the world's seed (the same seed, the same files)")
     ap.add_argument("--segment-frames", type=positive_int, default=None,
                     help="split episodes into segments of this many frames")
+    ap.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
+                    help="episodes written at a time, each by a process of its own (default: the CPU count)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
@@ -41,7 +44,8 @@ def main(argv=None) -> int:
 def _write(args) -> int:
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise JaxAdapterError(f"{args.out}: is a file; --out names the folder to write the recordings into")
-    eps = write_dataset(args.out, args.episodes, args.frames, args.seed, not args.no_progress, args.segment_frames)
+    eps = write_dataset(args.out, args.episodes, args.frames, args.seed, not args.no_progress, args.segment_frames,
+                        args.workers)
     print(f"{len(eps)} episode(s) of {args.frames} frames in {args.out}")
     return 0
 

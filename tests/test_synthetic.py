@@ -77,6 +77,18 @@ def test_deterministic_by_seed(small, tmp_path):
     assert other[0].name != eps[0].name and digest(other[0].segments[0][1]) != digest(eps[0].segments[0][1])
 
 
+def test_writers_side_by_side_write_the_same_bytes(small, tmp_path, capsys):
+    out, eps = small
+    two = S.write_dataset(tmp_path / "a", episodes=2, frames=60, seed=3, progress=True, workers=2)
+    assert files_digest(two) == files_digest(eps)
+    assert "120/120" in capsys.readouterr().err  # the bar counts every episode's frames, written elsewhere
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(p.name for e in eps for p in e.segments[0])
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / ".partial").write_text("a file where the writers want a folder")
+    with pytest.raises(OSError, match=r"writing the synthetic episodes failed: .*\.partial"):
+        S.write_dataset(tmp_path / "b", episodes=2, frames=10, seed=3, progress=False, workers=2)
+
+
 def test_idempotent_and_rewrites_half_written(tmp_path):
     eps = S.write_dataset(tmp_path, episodes=2, frames=30, seed=1, progress=False)
     before = files_digest(eps)

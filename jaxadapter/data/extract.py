@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import inspect
 import json
 import os
 import queue
@@ -234,7 +235,8 @@ class _EpisodeJob:
         self.length = int(len(actions["button_class"]))
         self.pos = 0
         self.vpt = bb.kind == "vpt"
-        self.stream = bb.stream()
+        # episodes end in chunks of every length: one compiled shape, not one per power of two
+        self.stream = _stream(bb)
         self.writer = cache.begin(ep.name)
         self.writer.stream("features", dtype, (self.length, int(bb.feature_dim)))
         if self.vpt:
@@ -271,12 +273,11 @@ class _EpisodeJob:
         """VPT: features and the zero-shot arrays of one chunk, the head's state carried by the stream."""
         t = len(frames)
         if hasattr(self.stream, "latents"):  # the latent stays on the device; only [t, 44] come back
-            latent_td = self.stream.latents(frames)[0]
-            n = max(self.chunk, t)  # pad the tail chunk: one compiled shape per job
-            cls = np.zeros((2, n), np.int32)
+            latent_td = self.stream.latents(frames)[0]  # padded to the stream's chunk (pad_full): one shape
+            cls = np.zeros((2, len(latent_td)), np.int32)
             cls[0, :t], cls[1, :t] = bcls, ccls
-            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, jnp.pad(latent_td, ((0, n - t), (0, 0))), cls)
-            return np.asarray(latent_td), tuple(np.asarray(a)[:t] for a in zs)
+            zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, latent_td, cls)
+            return np.asarray(latent_td)[:t], tuple(np.asarray(a)[:t] for a in zs)
         if hasattr(self.stream, "encode_with_log_probs"):
             feats, logp = self.stream.encode_with_log_probs(frames)
             return feats, _zero_shot_host(logp, bcls, ccls)
@@ -297,6 +298,13 @@ class _EpisodeJob:
 
     def abort(self):
         self.writer.abort()
+
+
+def _stream(bb):
+    """``bb.stream(pad_full=True)`` where the backbone offers it (the project's VPT and SigLIP), else its stream."""
+    if "pad_full" in inspect.signature(bb.stream).parameters:
+        return bb.stream(pad_full=True)
+    return bb.stream()
 
 
 class _Mismatch(Exception):

@@ -1130,7 +1130,7 @@ def write_episode(out_dir, seed: int, index: int, frames: int, segment_frames: i
         if bar is not None:
             bar.update(frames)
         return ep
-    tmp_dir = out_dir / ".partial"
+    tmp_dir = out_dir / ".partial" / names[0]  # one folder per episode: writers side by side never share one
     tmp_dir.mkdir(parents=True, exist_ok=True)
     tmps = [(tmp_dir / m.name, tmp_dir / j.name) for m, j in final]
     sim = simulate_episode(seed, index, frames)
@@ -1154,25 +1154,31 @@ def write_episode(out_dir, seed: int, index: int, frames: int, segment_frames: i
         for tm, tj in tmps:
             tm.unlink(missing_ok=True)
             tj.unlink(missing_ok=True)
-        try:
-            tmp_dir.rmdir()
-        except OSError:
-            pass
+        for d in (tmp_dir, tmp_dir.parent):  # .partial itself stays while another writer uses it
+            try:
+                d.rmdir()
+            except OSError:
+                pass
     return ep
 
 
-def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool = True, segment_frames: int | None = None) -> list[EpisodeFiles]:
+def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool = True, segment_frames: int | None = None,
+                  workers: int = 1) -> list[EpisodeFiles]:
     """Write ``episodes`` synthetic recordings of ``frames`` frames into ``out_dir``; returns their files.
 
     Idempotent: an episode whose files are complete (line and frame counts right) is skipped, a missing or
     half-written one is (re)written through ``out_dir/.partial`` and renamed into place. With
     ``segment_frames`` each episode is split into consecutive segments of one session, like the 5-minute
-    files of the real data (read them back with ``ReaderOptions(join_segments=True)``).
+    files of the real data (read them back with ``ReaderOptions(join_segments=True)``). ``workers`` > 1
+    writes that many episodes at a time, each in a process of its own (one episode is one core's work:
+    rendering and the mp4 encoder); the files are the same bytes as one writer's.
     """
     if episodes < 0 or frames <= 0:
         raise ValueError(f"episodes must be >= 0 and frames > 0, got {episodes} and {frames}")
     if segment_frames is not None and segment_frames <= 0:
         raise ValueError(f"segment_frames must be > 0, got {segment_frames}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     seg = segment_frames or frames
@@ -1189,8 +1195,75 @@ def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool
         if todo:
             bar = progress_bar(len(todo) * frames, "synthetic", unit="frames")
     try:
+        if workers > 1 and len(todo) > 1:
+            _write_side_by_side(out_dir, seed, frames, segment_frames, todo, min(workers, len(todo)), bar)
+            todo = []
         return [write_episode(out_dir, seed, i, frames, segment_frames, bar if i in todo else None)
                 for i in range(episodes)]
     finally:
         if bar is not None:
             bar.close()
+
+
+def _write_side_by_side(out_dir: Path, seed: int, frames: int, segment_frames: int | None, todo: list[int],
+                        workers: int, bar) -> None:
+    """Episodes ``todo`` written by ``workers`` child processes (``python -c`` running :func:`_worker_main`:
+    a fresh interpreter that imports numpy and OpenCV only, never the caller's ``__main__`` or jax), each
+    taking every ``workers``-th episode. A child says each episode it finished on its stdout (the bar moves
+    an episode at a time); a failed child's last stderr line is raised here; on an interruption the children
+    are stopped (each removes its half-written files, as :func:`write_episode` does)."""
+    import queue
+    import subprocess
+    import tempfile
+    import threading
+
+    package_root = str(Path(__file__).resolve().parents[2])  # the folder holding jaxadapter/
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")])))
+    code = "import sys; from jaxadapter.data.synthetic import _worker_main; _worker_main(sys.argv[1:])"
+    done: queue.Queue = queue.Queue()
+    children, said = [], []  # said: each child's stderr, a file (a pipe nobody reads could fill and stall it)
+    for k in range(workers):
+        args = json.dumps({"out_dir": str(out_dir), "seed": seed, "frames": frames, "segment_frames": segment_frames,
+                           "indices": todo[k::workers]})
+        said.append(tempfile.TemporaryFile("w+"))
+        children.append(subprocess.Popen([sys.executable, "-c", code, args], stdout=subprocess.PIPE, stderr=said[-1],
+                                         text=True, env=env))
+
+    def follow(child):
+        for _ in child.stdout:
+            done.put(child)
+        done.put(None)
+
+    for child in children:
+        threading.Thread(target=follow, args=(child,), daemon=True).start()
+    try:
+        finished = 0
+        while finished < workers:
+            if done.get() is None:
+                finished += 1
+            elif bar is not None:
+                bar.update(frames)
+        for child, err in zip(children, said):
+            if child.wait() != 0:
+                err.seek(0)
+                lines = err.read().strip().splitlines()
+                why = lines[-1] if lines else f"a writer process exited with code {child.returncode}"
+                raise OSError(f"{out_dir}: writing the synthetic episodes failed: {why}")
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.terminate()
+            child.wait()
+        for err in said:
+            err.close()
+
+
+def _worker_main(argv: list[str]) -> None:
+    """A child of :func:`_write_side_by_side`: write the episodes it was given, a line on stdout after each."""
+    a = json.loads(argv[0])
+    try:
+        for i in a["indices"]:
+            write_episode(a["out_dir"], a["seed"], i, a["frames"], a["segment_frames"])
+            print(i, flush=True)
+    except KeyboardInterrupt:
+        sys.exit(130)

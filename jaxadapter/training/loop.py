@@ -7,7 +7,8 @@
       checkpoint.safetensors    after every epoch, atomically (jaxadapter.training.checkpoint): params,
                                 optimiser state, step, epoch, the prior correction, the configuration
       metrics.jsonl             {"kind": "train", ...} every ``log_every`` steps, {"kind": "epoch", ...}
-      curves.png                train / val CE and val MAE against epoch (jaxadapter.training.plots)
+      curves.png                train / val CE and val MAE against epoch (jaxadapter.training.plots), drawn
+                                after the last epoch and after any epoch that ends 30 s after the last drawing
 
 It reads as its steps: :func:`plan_run` (split, windows, sampler, batch and step counts),
 :func:`_init_or_resume` (fresh parameters, or the last checkpoint's), then per epoch :func:`_train_epoch`
@@ -63,6 +64,7 @@ CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
+CURVES_EVERY_S = 30.0  # curves.png is redrawn after an epoch when the last drawing is this old, and at the end
 RUN_FORMAT = "jaxadapter.run/2"
 CHANGE_METRICS = ("ce_change", "mae_change", "acc_buttons_change", "acc_camera_change")
 
@@ -440,6 +442,7 @@ class RunState:
     epoch: int = 0
     epochs: list = field(default_factory=list)  # public per-epoch records
     train_points: list = field(default_factory=list)  # (fractional epoch, train loss) as logged
+    curves_drawn_at: float = 0.0  # time.perf_counter() of the last curves.png (0: none in this process)
 
 
 def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
@@ -603,8 +606,11 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
         checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
                         epoch=rec["epoch"], ratio=plan.ratio)
         _append_metrics(run.metrics, [rec])
-        title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
-        training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
+        # a figure costs about a second: drawn for the last epoch, and between only where epochs are long
+        if rec["epoch"] == cfg.epochs or time.perf_counter() - state.curves_drawn_at >= CURVES_EVERY_S:
+            title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
+            training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
+            state.curves_drawn_at = time.perf_counter()
     log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
         f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
         f"acc buttons {_f(rec['val_acc_buttons'])} camera {_f(rec['val_acc_camera'])} (on change steps "
