@@ -136,8 +136,10 @@ def _train(cache, tmp_path, name, cfg):
 
 
 def test_history_only_matches_the_full_adapter_when_the_history_says_everything(tmp_path):
-    cache = _constant_action_cache()
-    cfg = dataclasses.replace(CFG, epochs=3)
+    # 40 x 50 steps over 4 epochs: the 180 steps of the next test, whose compiled train step this one shares
+    # (a schedule's length is compiled in)
+    cache = _constant_action_cache(n_episodes=40, length=50)
+    cfg = dataclasses.replace(CFG, epochs=4)
     full = _train(cache, tmp_path, "full", cfg)
     hist = _train(cache, tmp_path, "hist", dataclasses.replace(cfg, anti_copy=AntiCopyConfig(ablation="history-only")))
     assert full["val_acc_buttons"] == hist["val_acc_buttons"] == 1.0

@@ -136,7 +136,9 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
     common = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2])]
-    argv = common + ["--epochs", "1", "--runs", str(runs), "--name", "r"]
+    # the grid's options on the grid's cache: its compiled steps serve every run here (the schedule's length is
+    # compiled in, so another --epochs or --lr would compile them again); --seed is not
+    argv = common + ["--epochs", "2", "--runs", str(runs), "--name", "r"]
     assert train.main(argv) == 0
     capsys.readouterr()
     first = json.loads((runs / "r" / "summary.json").read_text())
@@ -148,17 +150,19 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     assert "--resume" in err and "--overwrite" in err and "--name" in err
     assert (runs / "r" / "stale.txt").is_file()
 
-    # the recorded configuration (1 epoch) is resumed without repeating the options; finished: the same numbers
+    # the recorded configuration (2 epochs) is resumed without repeating the options; finished: the same numbers
     assert train.main(common + ["--runs", str(runs), "--name", "r", "--resume"]) == 0
     capsys.readouterr()
     resumed = json.loads((runs / "r" / "summary.json").read_text())
     assert resumed["runs"][0]["epochs"] == first["runs"][0]["epochs"]
 
-    assert train.main(argv + ["--overwrite", "--epochs", "2"]) == 0
+    assert train.main(argv + ["--overwrite", "--seed", "1"]) == 0  # trained again, with the option given
     capsys.readouterr()
     assert not (runs / "r" / "stale.txt").exists()
     again = json.loads((runs / "r" / "summary.json").read_text())
     assert [e["epoch"] for e in again["runs"][0]["epochs"]] == [1, 2]
+    assert json.loads((runs / "r" / again["runs"][0]["name"] / "run.json").read_text())["train_config"]["seed"] == 1
+    assert again["runs"][0]["epochs"][-1]["val_ce"] != first["runs"][0]["epochs"][-1]["val_ce"]
 
     (runs / "mine").mkdir()
     (runs / "mine" / "notes.txt").write_text("not a run")
@@ -176,8 +180,8 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     train, root, data, (vpt_bb, siglip_bb) = demo
     shutil.copytree(root / "runs" / "grid", tmp_path / "grid")
     before = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir() if p.is_dir()}
-    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", "--epochs", "1",
-            "--runs", str(tmp_path), "--name", "grid", "--rollouts", "0", "--overwrite"]
+    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", "--epochs", "2",
+            "--seed", "1", "--runs", str(tmp_path), "--name", "grid", "--rollouts", "0", "--overwrite"]  # the grid's steps
     real, trained = train.experiment.training.train, []
 
     def interrupted_second(cache, run_dir, cfg, **kw):
@@ -196,7 +200,7 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
              if p.is_dir() and not p.name.startswith(".")}
     assert trained == ["vpt-transformer"] and set(after) == set(before)
     epochs = [r["epoch"] for r in map(json.loads, after["vpt-transformer"].splitlines()) if r["kind"] == "epoch"]
-    assert epochs == [1]  # the new one (the grid's had 2)
+    assert epochs == [1, 2] and after["vpt-transformer"] != before["vpt-transformer"]  # the new one (seed 1)
     assert {k: v for k, v in after.items() if k != "vpt-transformer"} == {k: v for k, v in before.items()
                                                                           if k != "vpt-transformer"}
 
