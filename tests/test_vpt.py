@@ -180,13 +180,16 @@ def test_transformer_block_parity_with_state(small):
     state_t = block_t.r.initial_state(2, cfg.hidsize)
     state_j = vpt.initial_state(cfg, 2)
     cache = state_j["blocks"][0]
+    # jitted as in vpt.forward: one compile each instead of one per primitive run eagerly
+    masks = jax.jit(vpt.attention_masks, static_argnums=(0, 3))
+    block = jax.jit(vpt.recurrent_block, static_argnums=(1, 5))
     firsts = [np.array([[True] + [False] * 5] * 2), np.array([[False] * 6, [True] + [False] * 5]), np.zeros((2, 6), bool)]
     for step, first in enumerate(firsts):  # three chunks: fresh, one reset, a window sliding past the cache
         x = rng.standard_normal((2, 6, cfg.hidsize)).astype(np.float32)
         with torch.no_grad():
             want, state_t = block_t(torch.from_numpy(x), torch.from_numpy(first), state_t)
-        allowed, valid = vpt.attention_masks(cfg, jnp.asarray(first), state_j["valid"], 6)
-        got, cache = vpt.recurrent_block(block_j, cfg, jnp.asarray(x), allowed, cache, 6)
+        allowed, valid = masks(cfg, jnp.asarray(first), state_j["valid"], 6)
+        got, cache = block(block_j, cfg, jnp.asarray(x), allowed, cache, 6)
         state_j = {"valid": valid, "blocks": [cache]}
         assert rel_err(got, want.numpy()) <= 1e-5, step
         assert rel_err(cache["k"], state_t[1][0].numpy()) <= 1e-5
@@ -218,14 +221,16 @@ def test_whole_policy_parity(tmp_path, seed, kwargs):
 
 def test_chunk_lengths_equal_frame_by_frame(small):
     _, _, cfg, params, policy = small
-    t = 300
+    # Shapes are what costs here (each (batch, padded chunk) is one XLA compile): batch 1 at padded lengths
+    # 1, 8 and 64 only, the ones test_converted_folder_backbone compiles too. 133 = 19 x 7 = 64 + 64 + 5.
+    t, piece = 133, 64
     frames = _frames(3, 1, t)
     first = np.zeros((1, t), bool)
     lat_r, *_ = R.run_frames(policy, frames, first, chunk=1)
     one, state_one = _run_jax(params, cfg, frames, first, chunk=1)
     assert rel_err(one, lat_r) <= 1e-4
-    # 128 runs as one piece (16x maxlen, 8x timesteps); 300 is split internally into 128 + 128 + 44
-    for chunk, max_chunk in [(7, vpt.DEFAULT_CHUNK), (128, vpt.DEFAULT_CHUNK), (300, vpt.DEFAULT_CHUNK)]:
+    # 64 runs as one piece (4x maxlen, 8x timesteps); 133 is split internally into 64 + 64 + 5
+    for chunk, max_chunk in [(7, vpt.DEFAULT_CHUNK), (piece, piece), (t, piece)]:
         lat, state = _run_jax(params, cfg, frames, first, chunk=chunk, max_chunk=max_chunk)
         assert rel_err(lat, one) <= 1e-5, (chunk, max_chunk)
         assert rel_err(state["blocks"][1]["v"], state_one["blocks"][1]["v"]) <= 1e-5
@@ -233,29 +238,32 @@ def test_chunk_lengths_equal_frame_by_frame(small):
     assert np.asarray(state_one["valid"]).all()
     # the window really slides: each block looks maxlen - 1 frames back, so the stack sees L * (maxlen - 1)
     other = frames.copy()
-    other[:, :100] = _frames(4, 1, 100)
-    late, _ = _run_jax(params, cfg, other, first, chunk=128)
-    horizon = 100 + cfg.n_recurrence_layers * (cfg.maxlen - 1)
+    changed = 40
+    other[:, :changed] = _frames(4, 1, changed)
+    late, _ = _run_jax(params, cfg, other, first, chunk=piece, max_chunk=piece)
+    horizon = changed + cfg.n_recurrence_layers * (cfg.maxlen - 1)
+    assert t - horizon >= 2 * cfg.maxlen
     assert rel_err(late[:, horizon:], one[:, horizon:]) <= 1e-5
     assert rel_err(late[:, horizon - 1], one[:, horizon - 1]) > 1e-4
-    assert rel_err(late[:, 100 : 100 + cfg.maxlen - 1], one[:, 100 : 100 + cfg.maxlen - 1]) > 1e-3
+    assert rel_err(late[:, changed : changed + cfg.maxlen - 1], one[:, changed : changed + cfg.maxlen - 1]) > 1e-3
 
 
 def test_first_resets_in_the_middle_of_a_chunk(small):
     _, _, cfg, params, policy = small
-    t = 64
+    # chunk of cfg.timesteps frames at batch 2: the shape test_whole_policy_parity compiles (batch 1 at 8 for fresh)
+    t = cfg.timesteps
     frames = _frames(6, 2, t)
     first = np.zeros((2, t), bool)
-    first[0, 21] = first[1, 40] = first[1, 41] = True
+    first[0, 3] = first[1, 5] = first[1, 6] = True
     lat_r, *_ = R.run_frames(policy, frames, first, chunk=1)  # the original honours every flag frame by frame
     lat, _ = _run_jax(params, cfg, frames, first, chunk=t)
     assert rel_err(lat, lat_r) <= 1e-4
-    fresh, _ = _run_jax(params, cfg, frames[:1, 21:], first[:1, 21:], chunk=t)
-    assert rel_err(lat[:1, 21:], fresh) <= 1e-5  # after a reset, nothing of the past is visible
+    fresh, _ = _run_jax(params, cfg, frames[:1, 3:], first[:1, 3:], chunk=t)
+    assert rel_err(lat[:1, 3:], fresh) <= 1e-5  # after a reset, nothing of the past is visible
     no_reset, _ = _run_jax(params, cfg, frames, np.zeros_like(first), chunk=t)
-    assert rel_err(lat[:1, 21:], no_reset[:1, 21:]) > 1e-3
+    assert rel_err(lat[:1, 3:], no_reset[:1, 3:]) > 1e-3
     # the original's own chunked semantics (flag at a chunk start) agree as well
-    lat_r2, *_ = R.run_frames(policy, frames[:1], first[:1], chunk=21)
+    lat_r2, *_ = R.run_frames(policy, frames[:1], first[:1], chunk=3)
     assert rel_err(lat[:1], lat_r2) <= 1e-4
 
 
