@@ -59,6 +59,13 @@ def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
     return I.small_config(hidsize=128, width=1, img=img, heads=4, window=window)
 
 
+def tiny_config(img: int = 32, window: int = 16) -> I.IDMConfig:
+    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames, CNN width 1 (16, 32, 32 channels), a
+    16-channel 3-D conv, hidsize 64, 2 blocks of 4 heads over ``window`` frames, head temperature 1 (it is
+    trained from scratch; 4 is the released model's). 362,030 parameters, 0.020 GFLOP a frame."""
+    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, temperature=1.0)
+
+
 def load_labelled(data_dir, size: tuple[int, int], options: C.ReaderOptions = ALL_FRAMES):
     """``[(name, frames uint8 [T, H, W, 3], buttons uint8 [T, 20], camera_bins [T, 2])]`` of a folder."""
     eps, problems = C.find_episodes(data_dir, options)
@@ -218,5 +225,5 @@ def fit(data_dir, out_dir, cfg: I.IDMConfig | None = None, tc: IDMTrainConfig = 
     return metrics
 
 
-__all__ = ["IDMTrainConfig", "cpu_config", "load_labelled", "split", "loss_fn", "make_step", "epoch_windows",
+__all__ = ["IDMTrainConfig", "cpu_config", "tiny_config", "load_labelled", "split", "loss_fn", "make_step", "epoch_windows",
            "head_accuracy", "evaluate", "fit"]

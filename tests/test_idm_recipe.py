@@ -1,0 +1,76 @@
+"""jaxadapter.recipe: VPT's recipe in the synthetic world. The two adapter folders share their validation episodes
+with the true labels; at a tiny size the IDM's labels beat the all-null labelling on change steps and the adapter
+trained on them lands within a stated margin of the one trained on the true labels, on the same validation."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from jaxadapter import recipe
+from jaxadapter.data import contractor as C
+from jaxadapter.data import sampling
+from jaxadapter.data.synthetic import write_dataset
+from jaxadapter.errors import TrainError
+from jaxadapter.training import idm as T
+
+
+def test_adapter_folders_validate_on_the_true_labels(tmp_path):
+    held = write_dataset(tmp_path / "world", episodes=5, frames=20, seed=3, progress=False)
+    labelled = tmp_path / "labelled"
+    labelled.mkdir()
+    for ep in held:  # stand-in IDM labels: files of our own beside the true ones
+        (_, jsonl), = ep.segments
+        (labelled / jsonl.name).write_text("ours\n")
+        (labelled / jsonl.with_suffix(C.LABELS_SUFFIX).name).write_text("{}")
+    truth, idm, val = recipe.adapter_folders(tmp_path, held, labelled, 0.4, seed=1)
+    names = [ep.name for ep in held]
+    assert val == sampling.split_episodes(names, 0.4, 1)[1] and len(val) == 2
+    for folder in (truth, idm):  # the loop's split of either folder is the same: the names are the same
+        found, problems = C.find_episodes(folder, T.ALL_FRAMES)
+        assert problems == [] and sorted(e.name for e in found) == sorted(names)
+    for ep in held:
+        (mp4, jsonl), = ep.segments
+        assert os.path.realpath(truth / jsonl.name) == os.path.realpath(jsonl)
+        want = jsonl if ep.name in val else labelled / jsonl.name
+        assert os.path.realpath(idm / jsonl.name) == os.path.realpath(want)
+        assert (idm / jsonl.with_suffix(C.LABELS_SUFFIX).name).exists() == (ep.name not in val)
+        assert os.path.realpath(idm / mp4.name) == os.path.realpath(mp4)
+
+
+def test_bad_sizes_are_refused():
+    with pytest.raises(TrainError, match="held-out"):
+        recipe.RecipeConfig(held_out=1)
+
+
+# The tiny run: 32x32 frames, windows of 8; measured numbers in the asserts' comments.
+TINY = recipe.RecipeConfig(train=6, held_out=4, frames=160, idm_img=32, adapter_epochs=2, adapter_window=8,
+                           val_fraction=0.25,
+                           idm=T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=3, lr=3e-3, val_fraction=0.0))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("recipe")
+    return out, recipe.run(out, TINY, log=lambda s: None)
+
+
+@pytest.mark.slow  # an IDM's gradient compiles slowly on XLA:CPU
+def test_tiny_recipe(tiny):
+    out, r = tiny
+    assert json.loads((out / "recipe.json").read_text())["val_ce_gap"] == pytest.approx(r["val_ce_gap"])
+    idm, null = r["idm"], r["all_null"]
+    assert idm["frames"] == null["frames"] == TINY.held_out * TINY.frames
+    # the IDM reads actions off the frames: better than the all-null labelling on the change steps
+    assert idm["buttons_change"] > null["buttons_change"] + 0.005
+    assert idm["exact"] > null["exact"] + 0.05
+    truth, ours = r["adapter"]["true_labels"], r["adapter"]["idm_labels"]
+    assert np.isfinite(truth["val_ce"]) and np.isfinite(ours["val_ce"])
+    # the same validation windows (true labels): the baselines are scored on them, and the IDM-labelled run
+    # is within the margin of the true-labelled one
+    assert r["val_ce_gap"] == pytest.approx(ours["val_ce"] / truth["val_ce"] - 1)
+    assert r["val_ce_gap"] < 0.5
+    assert truth["val_ce"] < r["baselines"]["prior"]["val_ce"]
