@@ -2,7 +2,7 @@
 transformer adapter trained on its labels is compared with one trained on the true labels.
 
     python benchmarks/idm_recipe.py --out /tmp/recipe [--train 12] [--held-out 12] [--frames 400]
-        [--idm-epochs 4] [--adapter-epochs 4] [--seed 0]
+        [--idm-epochs 8] [--adapter-epochs 4] [--seed 0]
 
 What it does and writes is :mod:`jaxadapter.recipe`'s: ``OUT/idm`` (the IDM), ``OUT/labelled`` (its labels),
 ``OUT/runs/{truth,idm}`` (the two adapter runs, validated on the same episodes with their true labels) and
@@ -29,7 +29,7 @@ def main() -> int:
     ap.add_argument("--train", type=positive_int, default=12, help="labelled episodes the IDM is trained on")
     ap.add_argument("--held-out", type=int_at_least(2), default=12, help="unlabelled episodes it labels")
     ap.add_argument("--frames", type=positive_int, default=400, help="frames per episode")
-    ap.add_argument("--idm-epochs", type=positive_int, default=4)
+    ap.add_argument("--idm-epochs", type=positive_int, default=8)
     ap.add_argument("--adapter-epochs", type=positive_int, default=4)
     ap.add_argument("--val-fraction", type=probability, default=0.25,
                     help="of the held-out episodes (by name) that validate both adapter runs")

@@ -54,7 +54,7 @@ class RecipeConfig:
     train: int = 12
     held_out: int = 12
     frames: int = 400
-    idm: T.IDMTrainConfig = T.IDMTrainConfig(window=16, stride=8, batch=4, epochs=4, lr=3e-3, val_fraction=0.0)
+    idm: T.IDMTrainConfig = T.IDMTrainConfig(window=16, stride=8, batch=4, epochs=8, lr=3e-3, val_fraction=0.0)
     idm_img: int = 32
     adapter_epochs: int = 4
     adapter_window: int = 16

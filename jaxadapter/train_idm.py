@@ -1,11 +1,14 @@
 """Command line of IDM training: fit VPT's inverse dynamics model to labelled recordings (or fine-tune one).
 
     python -m jaxadapter.train_idm --data DIR --out weights/idm-mine [--init weights/idm-4x] [--epochs 4]
-        [--window 32] [--stride 16] [--batch 4] [--lr 1e-3] [--size 64] [--seed 0] [--resume] [--no-progress]
+        [--model cpu|tiny] [--window 32] [--stride 16] [--batch 4] [--lr 1e-3] [--size PIXELS] [--seed 0] [--resume]
+        [--no-progress]
 
 ``OUT`` becomes a converted IDM folder after every epoch (``python -m jaxadapter.label --idm OUT`` reads it),
 with ``OUT/train/`` holding the checkpoint and ``metrics.jsonl`` (:mod:`jaxadapter.training.idm`). Without
-``--init`` the model is :func:`jaxadapter.training.idm.cpu_config` at ``--size`` pixels and ``--window`` frames.
+``--init`` the model is :func:`jaxadapter.training.idm.cpu_config` (``--model cpu``, 64x64 frames) or
+:func:`~jaxadapter.training.idm.tiny_config` (``--model tiny``, 32x32: the recipe's), at ``--size`` pixels when
+given, over ``--window`` frames.
 Exit status: 0 done, 2 an ``error:`` line, 130 interrupted (``--resume`` continues after the last epoch).
 """
 
@@ -15,6 +18,8 @@ import argparse
 
 from .args import HelpFormatter, describe, nonneg_int, positive_float, positive_int
 from .cli import run, start
+
+MODELS = ("cpu", "tiny")  # jaxadapter.training.idm.cpu_config, tiny_config
 
 
 def parser() -> argparse.ArgumentParser:
@@ -30,7 +35,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch", type=positive_int, default=4, help="windows per step")
     ap.add_argument("--seed", type=nonneg_int, default=0, help="seed of the initialisation, split and order")
     ap.add_argument("--lr", type=positive_float, default=1e-3, help="peak learning rate")
-    ap.add_argument("--size", type=positive_int, default=64, help="frame size of a new IDM (pixels, square)")
+    ap.add_argument("--model", choices=sorted(MODELS), default="cpu",
+                    help="a new IDM's size: cpu (64x64 frames, hidsize 128) or tiny (32x32, hidsize 64)")
+    ap.add_argument("--size", type=positive_int, default=None, help="frame size of a new IDM (pixels, square; "
+                    "default the model's)")
     ap.add_argument("--resume", action="store_true", help="continue after the last finished epoch")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     return ap
@@ -45,7 +53,8 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     tc = T.IDMTrainConfig(window=args.window, stride=args.stride, batch=args.batch, epochs=args.epochs, lr=args.lr,
                           seed=args.seed)
-    cfg = None if args.init else T.cpu_config(img=args.size, window=args.window)
+    make = {"cpu": T.cpu_config, "tiny": T.tiny_config}[args.model]
+    cfg = None if args.init else make(**({"img": args.size} if args.size else {}), window=args.window)
     return run(lambda: T.fit(args.data, args.out, cfg, tc, init=args.init, resume=args.resume,
                              progress=not args.no_progress) and 0, resume_hint="run it again with --resume to continue")
 

@@ -198,13 +198,12 @@ def released_4x_kwargs() -> tuple[dict, dict]:
 
 
 def small_config(hidsize: int = 64, width: int = 1, img: int = 32, heads: int = 4, window: int = 16,
-                 temperature: float | None = None) -> IDMConfig:
-    """A small IDM with the released key structure (for tests, demos and CPU training); ``temperature``: the
-    heads' (default the released model's, 4)."""
+                 chans: tuple[int, ...] = (16, 32, 32)) -> IDMConfig:
+    """A small IDM with the released key structure (for tests, demos and CPU training); ``chans``: the ImpalaCNN's
+    stacks (before ``width``; the released model's three by default)."""
     net, head = released_4x_kwargs()
-    if temperature is not None:
-        head = dict(head, temperature=temperature)
-    net = dict(net, hidsize=hidsize, impala_width=width, img_shape=[img, img, 16], attention_heads=heads,
+    net = dict(net, hidsize=hidsize, impala_width=width, impala_chans=list(chans), img_shape=[img, img, 16],
+               attention_heads=heads,
                attention_memory_size=window, timesteps=window,
                conv3d_params=dict(net["conv3d_params"], outchan=16))
     return IDMConfig.from_model_dict({"model": {"args": {"net": {"args": net}, "pi_head_opts": head}}}, "<small IDM>")

@@ -60,10 +60,11 @@ def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
 
 
 def tiny_config(img: int = 32, window: int = 16) -> I.IDMConfig:
-    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames, CNN width 1 (16, 32, 32 channels), a
-    16-channel 3-D conv, hidsize 64, 2 blocks of 4 heads over ``window`` frames, head temperature 1 (it is
-    trained from scratch; 4 is the released model's). 362,030 parameters, 0.020 GFLOP a frame."""
-    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, temperature=1.0)
+    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames, an ImpalaCNN of two stacks (16, 32 channels), a
+    16-channel 3-D conv, hidsize 64, 2 blocks of 4 heads over ``window`` frames (711,854 parameters, most of
+    them the CNN's dense layer from 32x8x8; 0.018 GFLOP a frame; the heads at the released temperature, 4).
+    How it was chosen, and what it learns of the synthetic world: README, "Labelling video"."""
+    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, chans=(16, 32))
 
 
 def load_labelled(data_dir, size: tuple[int, int], options: C.ReaderOptions = ALL_FRAMES):
