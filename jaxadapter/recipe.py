@@ -33,6 +33,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .actions import CAMERA_NULL_BIN
 from .backbones import save_converted, siglip
 from .data import contractor as C
 from .data import sampling
@@ -97,7 +98,7 @@ def idm_scores(held: list, labelled: Path) -> dict:
         pred.append(C.read_episode_actions(labelled / jsonl.name, T.ALL_FRAMES))
     b, c = (np.concatenate([t[k] for t in truth]) for k in ("buttons", "camera_bins"))
     guess = {k: np.concatenate([p[k] for p in pred]) for k in ("buttons", "camera_bins")}
-    null = {"buttons": np.zeros_like(b), "camera_bins": np.full_like(c, 5)}
+    null = {"buttons": np.zeros_like(b), "camera_bins": np.full_like(c, CAMERA_NULL_BIN)}
     return {"idm": T.head_accuracy(guess, b, c), "all_null": T.head_accuracy(null, b, c)}
 
 
