@@ -59,6 +59,14 @@ def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
     return I.small_config(hidsize=128, width=1, img=img, heads=4, window=window)
 
 
+def tiny_config(img: int = 32, window: int = 16) -> I.IDMConfig:
+    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames, an ImpalaCNN of two stacks (16, 32 channels), a
+    16-channel 3-D conv, hidsize 64, 2 blocks of 4 heads over ``window`` frames (711,854 parameters, most of
+    them the CNN's dense layer from 32x8x8; 0.018 GFLOP a frame; the heads at the released temperature, 4).
+    How it was chosen, and what it learns of the synthetic world: README, "Labelling video"."""
+    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, chans=(16, 32))
+
+
 def load_labelled(data_dir, size: tuple[int, int], options: C.ReaderOptions = ALL_FRAMES):
     """``[(name, frames uint8 [T, H, W, 3], buttons uint8 [T, 20], camera_bins [T, 2])]`` of a folder."""
     eps, problems = C.find_episodes(data_dir, options)
@@ -218,5 +226,5 @@ def fit(data_dir, out_dir, cfg: I.IDMConfig | None = None, tc: IDMTrainConfig = 
     return metrics
 
 
-__all__ = ["IDMTrainConfig", "cpu_config", "load_labelled", "split", "loss_fn", "make_step", "epoch_windows",
+__all__ = ["IDMTrainConfig", "cpu_config", "tiny_config", "load_labelled", "split", "loss_fn", "make_step", "epoch_windows",
            "head_accuracy", "evaluate", "fit"]
