@@ -30,7 +30,7 @@ def test_vpt_padded_chunks_carry_the_same_state(seed):
     frames = np.random.default_rng(seed).integers(0, 256, (21, 32, 32, 3), dtype=np.uint8)
     lengths = [8, 3, 8, 2]  # full chunks and short ones in the middle and at the end: the state must skip the padding
     want = np.concatenate([bb.stream().encode(c) for c in [frames]])
-    plain, padded = bb.stream(), bb.stream(pad_full=True)
+    plain, padded = bb.stream(), bb.stream(pad_to=8)
     got_plain = np.concatenate([plain.encode(c) for c in _chunks(frames, lengths)])
     latents = [padded.latents(c) for c in _chunks(frames, lengths)]
     assert [lat.shape[1] for lat in latents] == [8, 8, 8, 8]  # one shape for every call
@@ -47,6 +47,6 @@ def test_siglip_padded_batches_give_the_same_embeddings(seed):
     bb.batch_size = 8
     frames = np.random.default_rng(seed).integers(0, 256, (11, 36, 64, 3), dtype=np.uint8)
     want = bb.encode(frames)
-    got = bb.stream(pad_full=True).encode(frames)
+    got = bb.stream(pad_to=8).encode(frames)
     assert got.shape == want.shape == (11, 16)
     assert rel_err(got, want) <= 1e-5

@@ -1189,9 +1189,10 @@ class SiglipBackbone:
 
     # -- encoding
 
-    def _batches(self, frames, hidden: bool, pad_full: bool = False):
+    def _batches(self, frames, hidden: bool, pad_to: int | None = None):
         """Run the tower over ``frames`` in batches; yields ``(features, n_real)``. A short last batch is padded
-        to a power of two (few shapes compiled), or with ``pad_full`` to ``batch_size`` (one shape)."""
+        to a power of two (few shapes compiled), or with ``pad_to`` (a caller's frames per call) to the shape
+        of a full call's batch (one shape)."""
         frames = _check_frames(frames)
         cfg, p = self.config, self.config.patch_size
         fixres_fn, naflex_fn = _encoders(tuple(sorted(self.compiler_options.items())))
@@ -1201,7 +1202,7 @@ class SiglipBackbone:
             if self.kind == "siglip2":
                 gh, gw = x.shape[1] // p, x.shape[2] // p
                 x = _patches(x, p)
-            b = self.batch_size if pad_full else min(self.batch_size, _next_pow2(n))
+            b = min(self.batch_size, _next_pow2(max(n, pad_to or 0)))
             if b != n:
                 x = np.concatenate([x, np.zeros((b - n, *x.shape[1:]), np.uint8)])
             if self.kind == "siglip":
@@ -1210,12 +1211,12 @@ class SiglipBackbone:
                 pos_b = np.broadcast_to(_resize_matrix(gh, gw, cfg.grid, gh * gw), (b, gh * gw, cfg.grid**2))
                 yield naflex_fn(self.prepared, cfg, jnp.asarray(x), self._table, jnp.asarray(pos_b), hidden), n
 
-    def encode(self, frames: np.ndarray, pad_full: bool = False) -> np.ndarray:
-        """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory); ``pad_full``:
-        every batch compiled at one shape (:meth:`_batches`)."""
+    def encode(self, frames: np.ndarray, pad_to: int | None = None) -> np.ndarray:
+        """uint8 RGB ``[T, H, W, 3]`` -> float32 ``[T, D]`` pooled embeddings (bounded memory); ``pad_to``:
+        short batches compiled at a full call's shape (:meth:`_batches`)."""
         # JAX dispatches asynchronously: holding the results unread lets the host resize the next batch while
         # the tower runs on this one.
-        outs = [np.asarray(f)[:n] for f, n in list(self._batches(frames, hidden=False, pad_full=pad_full))]
+        outs = [np.asarray(f)[:n] for f, n in list(self._batches(frames, hidden=False, pad_to=pad_to))]
         if not outs:
             return np.zeros((0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
@@ -1227,10 +1228,10 @@ class SiglipBackbone:
             return np.zeros((0, 0, self.feature_dim), np.float32)
         return np.concatenate(outs).astype(np.float32, copy=False)
 
-    def stream(self, pad_full: bool = False) -> SiglipStream:
-        """A stream for chunked encoding; SigLIP is per-frame, so it carries no state. ``pad_full``: every batch
-        compiled at one shape (:meth:`_batches`; an extractor's choice)."""
-        return SiglipStream(self, pad_full)
+    def stream(self, pad_to: int | None = None) -> SiglipStream:
+        """A stream for chunked encoding; SigLIP is per-frame, so it carries no state. ``pad_to``: calls of at
+        most that many frames, short ones compiled at a full one's shape (:meth:`_batches`; an extractor's)."""
+        return SiglipStream(self, pad_to)
 
     def action_log_probs(self, frames) -> dict[str, np.ndarray]:
         """Not for SigLIP: zero-shot action heads exist only for VPT backbones (a SigLIP tower has none)."""
@@ -1247,11 +1248,11 @@ class SiglipBackbone:
 class SiglipStream:
     """Chunk-by-chunk encoding; stateless (each frame is encoded on its own)."""
 
-    def __init__(self, backbone: SiglipBackbone, pad_full: bool = False):
-        self.backbone, self.pad_full = backbone, pad_full
+    def __init__(self, backbone: SiglipBackbone, pad_to: int | None = None):
+        self.backbone, self.pad_to = backbone, pad_to
 
     def encode(self, frames: np.ndarray) -> np.ndarray:
-        return self.backbone.encode(frames, self.pad_full)
+        return self.backbone.encode(frames, self.pad_to)
 
 
 __all__ = [

@@ -678,17 +678,17 @@ def _bucket(t: int, cap: int) -> int:
 
 
 def forward(params: dict, cfg: VPTConfig, frames_bthwc_uint8, first_bt, state, max_chunk: int = DEFAULT_CHUNK,
-            pad_full: bool = False):
+            pad_to: int | None = None):
     """The policy network from frames to the latent after ``final_ln``, carrying the transformer state.
 
     ``frames_bthwc_uint8``: uint8 ``[B, T, H, W, C]`` at ``cfg.img_shape`` (numpy or jax); ``first_bt``: bool
     ``[B, T]`` (True where an episode starts); ``state``: from :func:`initial_state` or a previous call.
     Returns ``(latent_btd [B, T, hidsize], new_state)``. Any T: the frames go through the jitted chunk
     function ``max_chunk`` at a time (only that piece is moved to the device), each piece padded to a power
-    of two so few shapes are ever compiled. ``pad_full``: every piece padded to ``max_chunk`` (one shape
-    compiled: an extractor's choice, whose episodes end in pieces of every length) and the latent returned
-    padded, ``[B, ceil(T / max_chunk) * max_chunk, hidsize]``, the T real frames first (the padding never
-    reaches the state).
+    of two so few shapes are ever compiled. ``pad_to``: a caller that feeds ``pad_to`` frames a call (an
+    extractor, whose episodes end in pieces of every length) has its shorter calls padded to the shape of a
+    full one, so one shape is compiled, and gets the latent padded, ``[B, T', hidsize]`` with the T real
+    frames first (the padding never reaches the state).
     """
     xp = jnp if isinstance(frames_bthwc_uint8, jax.Array) else np
     frames = xp.asarray(frames_bthwc_uint8)
@@ -701,13 +701,13 @@ def forward(params: dict, cfg: VPTConfig, frames_bthwc_uint8, first_bt, state, m
     outs = []
     for start in range(0, t, max_chunk):
         n = min(max_chunk, t - start)
-        size = max_chunk if pad_full else _bucket(n, max_chunk)
+        size = _bucket(max(n, pad_to or 0), max_chunk)
         f, fl = frames[:, start : start + n], first[:, start : start + n]
         if size > n:  # pad at the end with copies of the last frame (causal: earlier outputs unaffected)
             f = xp.concatenate([f, xp.broadcast_to(f[:, -1:], (b, size - n, *f.shape[2:]))], axis=1)
             fl = xp.concatenate([fl, xp.zeros((b, size - n), bool)], axis=1)
         latent, state = _forward_chunk_jit()(params, cfg, jnp.asarray(f), jnp.asarray(fl), state, jnp.int32(n))
-        outs.append(latent if pad_full else latent[:, :n])
+        outs.append(latent if pad_to else latent[:, :n])
     if not outs:
         return jnp.zeros((b, 0, cfg.hidsize), jnp.float32), state
     return (outs[0] if len(outs) == 1 else jnp.concatenate(outs, axis=1)), state
@@ -872,18 +872,18 @@ def _resize(frames_thwc: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
 class VPTStream:
     """One episode encoded chunk after chunk; ``encode`` carries the transformer state between calls."""
 
-    def __init__(self, backbone: VPTBackbone, pad_full: bool = False):
+    def __init__(self, backbone: VPTBackbone, pad_to: int | None = None):
         self._bb = backbone
         self.state = initial_state(backbone.config, 1)
-        self.pad_full = pad_full
+        self.pad_to = pad_to
 
     def latents(self, frames) -> jax.Array:
-        """uint8 ``[t, H, W, 3]`` -> latent ``[1, t, D]`` (jax), continuing the episode; with ``pad_full``
-        (:func:`forward`) ``[1, t', D]``, t' the next multiple of the backbone's chunk, the t frames first."""
+        """uint8 ``[t, H, W, 3]`` -> latent ``[1, t, D]`` (jax), continuing the episode; with ``pad_to``
+        (:func:`forward`) ``[1, t', D]``, padded to a full call's shape, the t frames first."""
         frames = self._bb._prepare(frames)
         first = np.zeros((1, frames.shape[0]), bool)
         latent, self.state = forward(self._bb.params, self._bb.config, frames[None], first, self.state, self._bb.chunk,
-                                     self.pad_full)
+                                     self.pad_to)
         return latent
 
     def encode(self, frames) -> np.ndarray:
@@ -933,9 +933,10 @@ class VPTBackbone:
             raise ValueError(f"VPT frames must be uint8, got {frames.dtype}")
         return _resize(frames, self.input_size)
 
-    def stream(self, pad_full: bool = False) -> VPTStream:
-        """A causal stream over one episode; ``pad_full``: every call compiled at one shape (:func:`forward`)."""
-        return VPTStream(self, pad_full)
+    def stream(self, pad_to: int | None = None) -> VPTStream:
+        """A causal stream over one episode; ``pad_to``: calls of at most that many frames, all compiled at the
+        shape of a full one (:func:`forward`)."""
+        return VPTStream(self, pad_to)
 
     def encode(self, frames) -> np.ndarray:
         """uint8 ``[T, H, W, 3]`` -> float32 ``[T, hidsize]``, causally from a fresh state."""

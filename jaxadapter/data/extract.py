@@ -236,7 +236,7 @@ class _EpisodeJob:
         self.pos = 0
         self.vpt = bb.kind == "vpt"
         # episodes end in chunks of every length: one compiled shape, not one per power of two
-        self.stream = _stream(bb)
+        self.stream = _stream(bb, chunk)
         self.writer = cache.begin(ep.name)
         self.writer.stream("features", dtype, (self.length, int(bb.feature_dim)))
         if self.vpt:
@@ -273,7 +273,7 @@ class _EpisodeJob:
         """VPT: features and the zero-shot arrays of one chunk, the head's state carried by the stream."""
         t = len(frames)
         if hasattr(self.stream, "latents"):  # the latent stays on the device; only [t, 44] come back
-            latent_td = self.stream.latents(frames)[0]  # padded to the stream's chunk (pad_full): one shape
+            latent_td = self.stream.latents(frames)[0]  # padded to a full chunk's shape (pad_to): one shape
             cls = np.zeros((2, len(latent_td)), np.int32)
             cls[0, :t], cls[1, :t] = bcls, ccls
             zs = _zero_shot(vpt.heads, self.bb.params, self.bb.config, latent_td, cls)
@@ -300,10 +300,10 @@ class _EpisodeJob:
         self.writer.abort()
 
 
-def _stream(bb):
-    """``bb.stream(pad_full=True)`` where the backbone offers it (the project's VPT and SigLIP), else its stream."""
-    if "pad_full" in inspect.signature(bb.stream).parameters:
-        return bb.stream(pad_full=True)
+def _stream(bb, chunk: int):
+    """``bb.stream(pad_to=chunk)`` where the backbone offers it (the project's VPT and SigLIP), else its stream."""
+    if "pad_to" in inspect.signature(bb.stream).parameters:
+        return bb.stream(pad_to=chunk)
     return bb.stream()
 
 

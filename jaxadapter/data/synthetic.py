@@ -1131,10 +1131,10 @@ def write_episode(out_dir, seed: int, index: int, frames: int, segment_frames: i
             bar.update(frames)
         return ep
     tmp_dir = out_dir / ".partial" / names[0]  # one folder per episode: writers side by side never share one
-    tmp_dir.mkdir(parents=True, exist_ok=True)
     tmps = [(tmp_dir / m.name, tmp_dir / j.name) for m, j in final]
-    sim = simulate_episode(seed, index, frames)
     try:
+        tmp_dir.mkdir(parents=True, exist_ok=True)
+        sim = simulate_episode(seed, index, frames)
         for (tm, tj), c in zip(tmps, counts):
             vw = cv2.VideoWriter(str(tm), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (WIDTH, HEIGHT))
             if not vw.isOpened():
@@ -1213,6 +1213,8 @@ def _write_side_by_side(out_dir: Path, seed: int, frames: int, segment_frames: i
     an episode at a time); a failed child's last stderr line is raised here; on an interruption the children
     are stopped (each removes its half-written files, as :func:`write_episode` does)."""
     import queue
+    import shutil
+    import signal
     import subprocess
     import tempfile
     import threading
@@ -1249,11 +1251,22 @@ def _write_side_by_side(out_dir: Path, seed: int, frames: int, segment_frames: i
                 lines = err.read().strip().splitlines()
                 why = lines[-1] if lines else f"a writer process exited with code {child.returncode}"
                 raise OSError(f"{out_dir}: writing the synthetic episodes failed: {why}")
-    finally:
+    finally:  # interrupted or failed: a child still writing is asked as Ctrl-C asks (it removes its partial files)
         for child in children:
             if child.poll() is None:
-                child.terminate()
-            child.wait()
+                child.send_signal(signal.SIGINT)
+        for child in children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        for i in todo:  # what a child killed outright left behind
+            shutil.rmtree(out_dir / ".partial" / segment_names(seed, i, frames, segment_frames)[0], ignore_errors=True)
+        try:
+            (out_dir / ".partial").rmdir()
+        except OSError:
+            pass
         for err in said:
             err.close()
 
