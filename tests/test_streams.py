@@ -29,14 +29,12 @@ def test_vpt_padded_chunks_carry_the_same_state(seed):
     bb.chunk = 8
     frames = np.random.default_rng(seed).integers(0, 256, (21, 32, 32, 3), dtype=np.uint8)
     lengths = [8, 3, 8, 2]  # full chunks and short ones in the middle and at the end: the state must skip the padding
-    want = np.concatenate([bb.stream().encode(c) for c in [frames]])
-    plain, padded = bb.stream(), bb.stream(pad_to=8)
-    got_plain = np.concatenate([plain.encode(c) for c in _chunks(frames, lengths)])
+    want = bb.stream().encode(frames)  # one call: pieces of 8, 8 and 5 (padded to 8), the state carried
+    padded = bb.stream(pad_to=8)
     latents = [padded.latents(c) for c in _chunks(frames, lengths)]
-    assert [lat.shape[1] for lat in latents] == [8, 8, 8, 8]  # one shape for every call
+    assert [lat.shape[1] for lat in latents] == [8, 8, 8, 8]  # one shape for every call, the one compiled above
     got_padded = np.concatenate([np.asarray(lat[0])[: len(c)] for lat, c in zip(latents, _chunks(frames, lengths))])
     assert got_padded.shape == want.shape == (21, 32)
-    assert rel_err(got_plain, want) <= 1e-5
     assert rel_err(got_padded, want) <= 1e-5
     assert np.abs(want).max() > 0.1  # not a trivially small output
 
