@@ -154,7 +154,7 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
     paths = []
     makers = (
         ("demo-vpt", "vpt", vpt.demo_config(), vpt.init, lambda c: c.to_json()),
-        ("demo-siglip2", "siglip", siglip.demo_config(), siglip.init, _demo_siglip_json),
+        ("demo-siglip2", "siglip", siglip.demo_config(), siglip.init, siglip.demo_folder_config),
     )
     for name, kind, cfg, init, to_json in makers:
         out = weights_dir / name
@@ -166,14 +166,6 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
         "below show the machinery working, not the paper's result. Convert the released checkpoints with "
         "convert_weights.py for that.")
     return data_dir, tuple(paths)
-
-
-def _demo_siglip_json(cfg) -> dict:
-    """The demo SigLIP2 tower's config.json: its image processor resizes with Pillow's bilinear filter, the one
-    SigLIP2's NaFlex processor uses, at less than half the bicubic filter's cost per 640x360 frame."""
-    pre = dataclasses.replace(siglip.default_preprocessing(cfg), resample="bilinear")
-    return dict(siglip.config_to_dict(cfg), preprocessing=pre.to_dict(),
-                preprocessing_from="the demo: SiglipImageProcessor's defaults with a bilinear resize")
 
 
 def main(argv=None) -> int:

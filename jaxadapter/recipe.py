@@ -127,9 +127,8 @@ def demo_backbone(path: Path) -> Path:
     resize), written once to ``path``."""
     if not (path / "config.json").is_file():
         cfg = siglip.demo_config()
-        pre = dataclasses.replace(siglip.default_preprocessing(cfg), resample="bilinear")
-        save_converted(path, "siglip", dict(siglip.config_to_dict(cfg), preprocessing=pre.to_dict()),
-                       siglip.init(jax.random.PRNGKey(0), cfg), source={"random_init": True, "seed": 0})
+        save_converted(path, "siglip", siglip.demo_folder_config(cfg), siglip.init(jax.random.PRNGKey(0), cfg),
+                       source={"random_init": True, "seed": 0})
     return path
 
 

@@ -747,6 +747,16 @@ def default_preprocessing(cfg: AnyConfig) -> Preprocessing:
                          max_num_patches=cfg.max_num_patches, patch_size=cfg.patch_size)
 
 
+
+def demo_folder_config(cfg: AnyConfig | None = None) -> dict:
+    """``config.json`` of the demo's random tower (``train.py``'s ``weights/demo-siglip2``, the recipe's):
+    ``cfg`` (:func:`demo_config` by default) with SiglipImageProcessor's defaults but a bilinear resize, the
+    filter SigLIP2's NaFlex processor uses, at less than half the bicubic filter's cost per 640x360 frame."""
+    cfg = demo_config() if cfg is None else cfg
+    pre = dataclasses.replace(default_preprocessing(cfg), resample="bilinear")
+    return dict(config_to_dict(cfg), preprocessing=pre.to_dict(),
+                preprocessing_from="the demo: SiglipImageProcessor's defaults with a bilinear resize")
+
 def _check_preprocessing(pre: Preprocessing, where: str) -> None:
     if pre.processor not in PROCESSOR_KINDS:
         raise UnsupportedPreprocessorError(
@@ -1262,6 +1272,7 @@ __all__ = [
     "SiglipBackbone",
     "SiglipStream",
     "demo_config",
+    "demo_folder_config",
     "config_to_dict",
     "config_from_dict",
     "read_hf_config",

@@ -1116,21 +1116,39 @@ def _complete(mp4: Path, jsonl: Path, n: int) -> bool:
         cap.release()
 
 
+def _segment_counts(frames: int, segment_frames: int | None) -> list[int]:
+    seg = segment_frames or frames
+    return [min(seg, frames - k * seg) for k in range(-(-frames // seg))]
+
+
+def _episode_files(out_dir: Path, seed: int, index: int, frames: int, segment_frames: int | None) -> EpisodeFiles:
+    """Where episode ``index`` is (or will be) written: its ``NAME.mp4`` + ``NAME.jsonl`` per segment."""
+    names = segment_names(seed, index, frames, segment_frames)
+    final = tuple((out_dir / f"{n}.mp4", out_dir / f"{n}.jsonl") for n in names)
+    return EpisodeFiles(names[0] if len(names) == 1 else session_prefix(seed, index), final)
+
+
+def _episode_complete(ep: EpisodeFiles, counts: list[int]) -> bool:
+    return all(_complete(m, j, c) for (m, j), c in zip(ep.segments, counts))
+
+
+def _partial_dir(out_dir: Path, seed: int, index: int, frames: int, segment_frames: int | None) -> Path:
+    """Where episode ``index`` is assembled: a folder of its own, so writers side by side never share one."""
+    return out_dir / ".partial" / segment_names(seed, index, frames, segment_frames)[0]
+
+
 def write_episode(out_dir, seed: int, index: int, frames: int, segment_frames: int | None = None, bar=None) -> EpisodeFiles:
     """Write episode ``index`` (skipped when complete); returns its files. Writes are atomic per episode."""
     import cv2
 
     out_dir = Path(out_dir)
-    names = segment_names(seed, index, frames, segment_frames)
-    seg = frames if not segment_frames else segment_frames
-    counts = [min(seg, frames - k * seg) for k in range(len(names))]
-    final = [(out_dir / f"{n}.mp4", out_dir / f"{n}.jsonl") for n in names]
-    ep = EpisodeFiles(names[0] if len(names) == 1 else session_prefix(seed, index), tuple(final))
-    if all(_complete(m, j, c) for (m, j), c in zip(final, counts)):
+    ep = _episode_files(out_dir, seed, index, frames, segment_frames)
+    final, counts = ep.segments, _segment_counts(frames, segment_frames)
+    if _episode_complete(ep, counts):
         if bar is not None:
             bar.update(frames)
         return ep
-    tmp_dir = out_dir / ".partial" / names[0]  # one folder per episode: writers side by side never share one
+    tmp_dir = _partial_dir(out_dir, seed, index, frames, segment_frames)
     tmps = [(tmp_dir / m.name, tmp_dir / j.name) for m, j in final]
     try:
         tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -1181,11 +1199,9 @@ def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool
         raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    seg = segment_frames or frames
-    counts = [min(seg, frames - k * seg) for k in range(-(-frames // seg))]
-    todo = [i for i in range(episodes) if not all(
-        _complete(out_dir / f"{n}.mp4", out_dir / f"{n}.jsonl", c)
-        for n, c in zip(segment_names(seed, i, frames, segment_frames), counts))]
+    counts = _segment_counts(frames, segment_frames)
+    eps = [_episode_files(out_dir, seed, i, frames, segment_frames) for i in range(episodes)]
+    todo = [i for i, ep in enumerate(eps) if not _episode_complete(ep, counts)]
     bar = None
     if progress:  # a bar only over what is written: a warm run says so instead of a bar at 300,000 frames/s
         if len(todo) < episodes:
@@ -1197,9 +1213,10 @@ def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool
     try:
         if workers > 1 and len(todo) > 1:
             _write_side_by_side(out_dir, seed, frames, segment_frames, todo, min(workers, len(todo)), bar)
-            todo = []
-        return [write_episode(out_dir, seed, i, frames, segment_frames, bar if i in todo else None)
-                for i in range(episodes)]
+        else:
+            for i in todo:
+                write_episode(out_dir, seed, i, frames, segment_frames, bar)
+        return eps
     finally:
         if bar is not None:
             bar.close()
@@ -1262,7 +1279,7 @@ def _write_side_by_side(out_dir: Path, seed: int, frames: int, segment_frames: i
                 child.kill()
                 child.wait()
         for i in todo:  # what a child killed outright left behind
-            shutil.rmtree(out_dir / ".partial" / segment_names(seed, i, frames, segment_frames)[0], ignore_errors=True)
+            shutil.rmtree(_partial_dir(out_dir, seed, i, frames, segment_frames), ignore_errors=True)
         try:
             (out_dir / ".partial").rmdir()
         except OSError:
