@@ -75,10 +75,11 @@ def _link(src: Path, dst: Path) -> None:
         os.symlink(src.resolve(), dst)
 
 
-def split_world(out: Path, cfg: RecipeConfig) -> tuple[list, list]:
+def split_world(out: Path, cfg: RecipeConfig, progress: bool = True) -> tuple[list, list]:
     """Write the episodes (once; deterministic in the seed) and link the first ``train`` (video + actions) into
     ``OUT/idm-train`` and the videos of the rest into ``OUT/videos``; returns (IDM episodes, held-out episodes)."""
-    eps = write_dataset(out / "world", cfg.train + cfg.held_out, cfg.frames, cfg.seed, progress=False)
+    eps = write_dataset(out / "world", cfg.train + cfg.held_out, cfg.frames, cfg.seed, progress=progress,
+                        workers=os.cpu_count() or 1)
     for i, ep in enumerate(eps):
         (mp4, jsonl), = ep.segments
         if i < cfg.train:
@@ -163,15 +164,16 @@ def summarise(scores: dict, truth: dict, idm: dict, val: list) -> dict:
             "val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
 
 
-def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print) -> dict:
-    """The whole recipe into ``out`` (each stage resumes what a previous call left); writes ``OUT/recipe.json``."""
+def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progress: bool = True) -> dict:
+    """The whole recipe into ``out`` (each stage resumes what a previous call left); writes ``OUT/recipe.json``.
+    ``progress``: bars on stderr for the world, the IDM's epochs and the labelling (the adapter runs have theirs)."""
     out, t0 = Path(out), time.perf_counter()
-    _, held = split_world(out, cfg)
+    _, held = split_world(out, cfg, progress)
     log(f"recipe: IDM on {cfg.train} labelled episodes, labelling {cfg.held_out} ({cfg.frames} frames each)")
     T.fit(out / "idm-train", out / "idm", T.tiny_config(img=cfg.idm_img, window=cfg.idm.window), cfg.idm,
-          resume=True, progress=False, log=log)
+          resume=True, progress=progress, log=log)
     t_idm = time.perf_counter() - t0
-    label_folder(out / "idm", out / "videos", out / "labelled", precision="fp32", progress=False, log=log)
+    label_folder(out / "idm", out / "videos", out / "labelled", precision="fp32", progress=progress, log=log)
     scores = idm_scores(held, out / "labelled")
     truth_dir, idm_dir, val = adapter_folders(out, held, out / "labelled", cfg.val_fraction, cfg.seed)
     backbone = Path(backbone) if backbone is not None else demo_backbone(out / "backbone")
