@@ -9,7 +9,7 @@ reads like the checkpoint key it came from, but layouts are JAX's:
 
 Parameters are *described* before they exist: a model's ``param_spec(cfg)`` is a tree (dicts and lists, the
 checkpoint's names) of :class:`Param` leaves, each a shape and an initialiser. Everything else derives from that
-one description: :func:`init` fills it with random numbers (one jitted call), :func:`abstract` gives
+one description: :func:`init` fills it with random numbers, :func:`abstract` gives
 ``jax.ShapeDtypeStruct`` leaves (what ``jax.eval_shape`` would), :func:`shapes` the flat ``{path: shape}``
 table a converter checks a checkpoint against. (The pattern is jax-ml/jax-llm-examples' llama3
 ``ArrayInfo`` leaves with ``abstract(cfg)`` and ``init(key, cfg)``.)
@@ -140,19 +140,44 @@ def abstract(spec, dtype=jnp.float32):
 
 
 def init(key: jax.Array, spec, dtype=jnp.float32):
-    """Fill every leaf of ``spec`` in one jitted call; returns the same tree with arrays.
+    """Fill every leaf of ``spec`` with its initialiser; returns the same tree with arrays on the default device.
 
     Each random leaf draws from ``key`` folded with a hash of its path, so adding, removing or reordering a
     leaf leaves every other leaf's numbers unchanged. The draw is cut into blocks of :data:`DRAW_BLOCK`
-    numbers (block ``j`` of a leaf: its key folded with ``j``) so that one vectorised call makes every
-    block of every leaf: XLA:CPU compiles a random-bits kernel per distinct shape, seconds each under
-    load, and a model has dozens of distinct leaf sizes.
+    numbers (block ``j`` of a leaf: its key folded with ``j``), made :data:`DRAW_CALL` blocks per call of
+    one compiled function whatever the model: XLA:CPU compiles a random-bits kernel per distinct shape
+    (about 3 s on a 2-core machine for one whole-model call, once per model), and with fixed-shape calls
+    every model of a process, and of every process sharing a compilation cache, shares one compile. The
+    rest (scales, norms, constants) is numpy on the host, or jax.numpy where ``init`` is traced (under
+    ``jax.jit`` or ``jax.eval_shape``), which gives the same numbers.
     """
+    xp = jnp if isinstance(key, jax.core.Tracer) else np
     names, leaves, treedef = _leaves(spec)
-    return _init_jit(key, treedef, tuple(names), tuple(leaves), jnp.dtype(dtype))
+    blocks = {"uniform": [], "normal": []}  # (path word 0, path word 1, block index) per block, leaf after leaf
+    first_block = {}
+    for i, p in enumerate(leaves):
+        if p.init in _RANDOM:
+            kind = "normal" if p.init == "normal" else "uniform"
+            first_block[i] = (kind, len(blocks[kind]))
+            w0, w1 = _path_words(names[i])
+            blocks[kind] += [(w0, w1, j) for j in range(-(-math.prod(p.shape) // DRAW_BLOCK))]
+    drawn = {kind: _draw_blocks(key, rows, kind == "normal", xp) for kind, rows in blocks.items()}
+    out = []
+    for i, p in enumerate(leaves):
+        if p.init in _RANDOM:
+            kind, start = first_block[i]
+            n = math.prod(p.shape)
+            out.append(_scale_draw(p, drawn[kind][start * DRAW_BLOCK : start * DRAW_BLOCK + n].reshape(p.shape), xp))
+        elif p.init == "fixed":
+            out.append(xp.broadcast_to(xp.asarray(p.values, np.float32), p.shape))
+        else:
+            out.append((xp.ones if p.init == "ones" else xp.zeros)(p.shape, np.float32))
+    tree = jax.tree_util.tree_unflatten(treedef, [xp.asarray(x).astype(jnp.dtype(dtype)) for x in out])
+    return tree if xp is jnp else jax.device_put(tree)
 
 
 DRAW_BLOCK = 1024  # numbers per random block (a leaf wastes less than one block)
+DRAW_CALL = 256  # blocks per compiled call (256K numbers, 1 MiB)
 
 
 def _path_words(name: str) -> tuple[int, int]:
@@ -161,46 +186,43 @@ def _path_words(name: str) -> tuple[int, int]:
     return int.from_bytes(h[:4], "little"), int.from_bytes(h[4:], "little")
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def _init_jit(key, treedef, names, leaves, dtype):
-    out: list = [None] * len(leaves)
-    blocks = []  # (path word 0, path word 1, block index) per block, leaf after leaf
-    first_block = {}
-    for i, p in enumerate(leaves):
-        if p.init in _RANDOM:
-            first_block[i] = len(blocks)
-            w0, w1 = _path_words(names[i])
-            blocks += [(w0, w1, j) for j in range(-(-math.prod(p.shape) // DRAW_BLOCK))]
-        elif p.init == "fixed":
-            out[i] = jnp.broadcast_to(jnp.asarray(p.values, jnp.float32), p.shape)
-        else:
-            out[i] = (jnp.ones if p.init == "ones" else jnp.zeros)(p.shape, jnp.float32)
-    if blocks:
-        words = jnp.asarray(np.asarray(blocks, np.uint32))
+@functools.partial(jax.jit, static_argnums=2)
+def _draw_call(key, words_n3, normal: bool):
+    """``[DRAW_CALL, DRAW_BLOCK]`` U(-1, 1) numbers, block ``i`` from ``key`` folded with ``words_n3[i]``; with
+    ``normal``, their ``erfinv`` (kept off the boundary), which times sqrt(2) is what ``jax.random.normal`` makes."""
 
-        def block(w):
-            k = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, w[0]), w[1]), w[2])
-            return jax.random.uniform(k, (DRAW_BLOCK,), jnp.float32, -1.0, 1.0)
+    def block(w):
+        k = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, w[0]), w[1]), w[2])
+        return jax.random.uniform(k, (DRAW_BLOCK,), jnp.float32, -1.0, 1.0)
 
-        u_flat = jax.vmap(block)(words).reshape(-1)
-        for i, start in first_block.items():
-            p = leaves[i]
-            n = math.prod(p.shape)
-            out[i] = _from_uniform(p, u_flat[start * DRAW_BLOCK : start * DRAW_BLOCK + n].reshape(p.shape))
-    return jax.tree_util.tree_unflatten(treedef, [x.astype(dtype) for x in out])
+    u = jax.vmap(block)(words_n3)
+    if not normal:
+        return u
+    lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
+    return jax.scipy.special.erfinv(jnp.maximum(u, lo))
 
 
-def _from_uniform(p: Param, u):
-    """A leaf from U(-1, 1) numbers of its shape."""
+def _draw_blocks(key, rows: list, normal: bool, xp=np):
+    """The blocks of ``rows`` (path words and block index each), flat, ``DRAW_CALL`` blocks per call."""
+    if not rows:
+        return xp.zeros(0, np.float32)
+    words = np.asarray(rows, np.uint32)
+    pad = -len(rows) % DRAW_CALL
+    words = np.concatenate([words, np.zeros((pad, 3), np.uint32)])
+    calls = [_draw_call(key, words[i : i + DRAW_CALL], normal) for i in range(0, len(words), DRAW_CALL)]
+    return xp.concatenate([xp.asarray(c).reshape(-1) for c in calls])[: len(rows) * DRAW_BLOCK]
+
+
+def _scale_draw(p: Param, x, xp=np):
+    """A random leaf from its draw (U(-1, 1), or erfinv of it for ``"normal"``) of its shape, float32."""
+    if p.init == "normal":
+        return np.float32(p.scale * math.sqrt(2.0)) * x
     if p.init == "uniform":
-        return p.scale * u
+        return np.float32(p.scale) * x
     if p.init == "torch_uniform":
-        return p.bound * u
-    if p.init == "normal":  # what jax.random.normal does: sqrt(2) erfinv(U(-1, 1)), kept off the boundary
-        lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
-        return p.scale * math.sqrt(2.0) * jax.scipy.special.erfinv(jnp.maximum(u, lo))
+        return np.float32(p.bound) * x
     axes = tuple(range(len(p.shape) - 1))  # fan_in_norm
-    return u * (p.scale / jnp.sqrt(jnp.sum(jnp.square(u), axis=axes, keepdims=True)))
+    return x * (np.float32(p.scale) / xp.sqrt(xp.sum(xp.square(x), axis=axes, keepdims=True, dtype=np.float32)))
 
 
 # --------------------------------------------------------------------------------------------- apply

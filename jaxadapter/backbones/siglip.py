@@ -348,7 +348,7 @@ def abstract(cfg: AnyConfig):
 
 
 def init(key: jax.Array, cfg: AnyConfig) -> Params:
-    """Random parameters from :func:`param_spec`, float32, in one jitted call."""
+    """Random parameters from :func:`param_spec`, float32 (:func:`jaxadapter.nn.init`)."""
     return nn.init(key, param_spec(cfg))
 
 

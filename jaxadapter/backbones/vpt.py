@@ -390,7 +390,7 @@ def param_spec(cfg: VPTConfig) -> dict:
 
 
 def init(key: jax.Array, cfg: VPTConfig) -> dict:
-    """Random parameters from :func:`param_spec`, float32, in one jitted call."""
+    """Random parameters from :func:`param_spec`, float32 (:func:`jaxadapter.nn.init`)."""
     return nn.init(key, param_spec(cfg))
 
 

@@ -229,7 +229,7 @@ def param_spec(cfg: AdapterConfig) -> dict:
 
 
 def init(key, cfg: AdapterConfig) -> dict:
-    """Fresh parameters for either adapter from :func:`param_spec` (float32 dicts and lists), one jitted call."""
+    """Fresh parameters for either adapter from :func:`param_spec` (float32 dicts and lists)."""
     return nn.init(key, param_spec(cfg))
 
 
