@@ -37,17 +37,18 @@ from common import random_batch  # noqa: E402
 import jaxadapter.distributed as distributed  # noqa: E402
 from jaxadapter.training import adapters  # noqa: E402
 from jaxadapter.training import loop as training  # noqa: E402
+from jaxadapter.training.config import OptimConfig  # noqa: E402
 
 
-def setup(k: int, cfg, acfg, batches):
+def setup(k: int, batch: int, acfg, batches):
     """Compile the step for a mesh of the first ``k`` devices; returns ``run(n) -> seconds for n steps``."""
     mesh = distributed.data_mesh(jax.devices()[:k])
-    tx = training.make_optimizer(cfg, 1000)
+    tx = training.make_optimizer(OptimConfig(), 1000)
     step = training.make_train_step(acfg, tx, mesh)
     params = adapters.init(jax.random.PRNGKey(0), acfg)
     state = {"p": distributed.replicate(params, mesh)}
     state["o"] = distributed.replicate(tx.init(params), mesh)
-    placed = [distributed.putrandom_batch(b, mesh, cfg.batch) for b in batches]
+    placed = [distributed.put_batch(b, mesh, batch) for b in batches]
     state["p"], state["o"], loss = step(state["p"], state["o"], placed[0])  # compile
     jax.block_until_ready(loss)
 
@@ -70,25 +71,25 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", help="write the numbers here too")
     args = ap.parse_args(argv)
-    cfg = training.TrainConfig(adapter=args.adapter, batch=args.batch)
-    acfg = training.adapter_config(cfg, args.feature_dim)
+    acfg = adapters.make_config(args.adapter, args.feature_dim, 16)
+    batch, window = args.batch, acfg.window
     rng = np.random.default_rng(0)
-    batches = [random_batch(rng, cfg.batch, cfg.window, args.feature_dim) for _ in range(4)]
+    batches = [random_batch(rng, batch, window, args.feature_dim) for _ in range(4)]
     counts = [k for k in (1, 2, 4) if k <= jax.device_count()]
-    runs = {k: setup(k, cfg, acfg, batches) for k in counts}
+    runs = {k: setup(k, batch, acfg, batches) for k in counts}
     times = {k: [] for k in counts}
     for _ in range(args.rounds):
         for k in counts:
             times[k].append(runs[k](args.steps))
     load = os.getloadavg()
-    out = {"adapter": args.adapter, "feature_dim": args.feature_dim, "batch": cfg.batch, "window": cfg.window,
+    out = {"adapter": args.adapter, "feature_dim": args.feature_dim, "batch": batch, "window": window,
            "cpus": os.cpu_count(), "loadavg": [round(v, 2) for v in load], "devices": {}}
-    print(f"{args.adapter} adapter, D {args.feature_dim}, global batch {cfg.batch}, T {cfg.window}; "
+    print(f"{args.adapter} adapter, D {args.feature_dim}, global batch {batch}, T {window}; "
           f"fake CPU devices sharing {os.cpu_count()} cores (overhead, not speed-up); load {load[0]:.1f}")
     base = None
     for k in counts:
         sec = float(np.median(times[k])) / args.steps
-        wps = cfg.batch / sec
+        wps = batch / sec
         base = base or wps
         out["devices"][k] = {"ms_per_step": round(1e3 * sec, 2), "windows_per_s": round(wps, 1)}
         print(f"  {k} device{'s' if k > 1 else ' '}: {1e3 * sec:7.1f} ms/step  {wps:8.0f} windows/s  ({wps / base:.2f}x)")

@@ -78,8 +78,15 @@ def _write(fig: Figure, path) -> Path:
     return path
 
 
-def _figure(title: str, n_legend_rows: int, rows: int = 1, cols: int = 2) -> tuple[Figure, list]:
-    fig = Figure(figsize=(6 * cols, (4.6 + 0.22 * n_legend_rows) * rows), layout="constrained")
+def _figure(title: str, n_legend_rows: int, rows: int = 1, cols: int = 2, constrained: bool = True) -> tuple[Figure, list]:
+    """A figure of ``rows x cols`` panels with room for legends below them; ``constrained``: matplotlib's
+    constrained layout, else fixed margins (for one row of panels whose legends sit below each axis: the
+    layout solver costs ~0.4 s a figure, a third of drawing one, and a run's curves are drawn every run)."""
+    height = (4.6 + 0.22 * n_legend_rows) * rows
+    fig = Figure(figsize=(6 * cols, height), layout="constrained" if constrained else None)
+    if not constrained:  # inches: y ticks and label left, title and suptitle above, x label and legend below
+        fig.subplots_adjust(left=0.75 / (6 * cols), right=1 - 0.2 / (6 * cols), top=1 - 0.62 / height,
+                            bottom=(0.9 + 0.22 * n_legend_rows) / height, wspace=0.2)
     axes = fig.subplots(rows, cols).ravel()
     if title:
         fig.suptitle(title, fontsize=12)
@@ -96,7 +103,7 @@ def training_curves(path, epochs: list[dict], train_points: list[tuple[float, fl
     """
     ep = [e["epoch"] for e in epochs]
     last = max(ep + [1])
-    fig, (ce, mae, acc) = _figure(title, 2, cols=3)
+    fig, (ce, mae, acc) = _figure(title, 2, cols=3, constrained=False)
     if train_points:
         x, y = _points([p[0] for p in train_points], [p[1] for p in train_points])
         ce.plot(x, y, color="tab:blue", linewidth=1.2, label="train loss (sampled draws)")
