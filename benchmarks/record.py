@@ -3,7 +3,7 @@
     python benchmarks/record.py NAME -- python benchmarks/bench_vpt.py --vpt-repo "$VPT_REPO"
 
 The file starts with the command (with ``--vpt-repo``'s value and any other path of this machine replaced by
-a placeholder), the date, the CPU as the kernel reports it (model, cores, vector units, whether it has
+a placeholder, in the output too), the date, the CPU as the kernel reports it (model, cores, vector units, whether it has
 bfloat16 units: AMX or AVX512-BF16), the GPU where ``nvidia-smi`` names one, and the load average before and
 after; then everything the benchmark printed. ``<machine>`` is derived from the same facts
 (``xeon-2.00ghz-avx512-no-bf16-2vcpu``), so a run on another CPU or on a GPU adds a folder instead of
@@ -18,6 +18,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,6 +109,8 @@ def main(argv=None) -> int:
     for w in command:  # the output may echo a path given on the command line
         if Path(w).is_absolute() and not str(Path(w).resolve()).startswith(str(ROOT)):
             body = body.replace(w, "<path>")
+    body = re.sub(re.escape(tempfile.gettempdir()) + r"/[^/\s]+", "<tmp>", body)  # a peer's code extracted there
+    body = body.replace(str(ROOT), "<repo>")
     path = out_dir / f"{name}.txt"
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, ("\n".join(header) + "\n" + body).encode())
