@@ -467,6 +467,33 @@ def test_shards_union_is_the_whole(work, siglip_cache, siglip_bb, data_dir):
             parse_shard(bad)
 
 
+def test_a_writer_that_races_the_first_one_joins_its_cache(work, siglip_cache, monkeypatch):
+    """Two shards starting at once on an empty folder: the second looked for the manifest just before the first
+    wrote it, then listed the folder holding it and ``episodes/`` (CI saw "not a feature cache (no manifest.json)
+    and not empty (holds episodes and 1 more)"). It joins the cache; a folder of someone else's is still refused."""
+    import jaxadapter.data.features as F
+
+    header = json.loads((siglip_cache[0] / "manifest.json").read_text())
+    out = work / "cache-race"
+    F.CacheWriter(out, header)  # the first writer: manifest.json and episodes/
+    manifest, real_exists, looked = out / "manifest.json", Path.exists, []
+
+    def exists(self, *args, **kwargs):  # the second writer's first look comes just before the manifest
+        if self == manifest and not looked:
+            looked.append(self)
+            return False
+        return real_exists(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "exists", exists)
+    F.CacheWriter(out, header)
+    assert looked and sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["episodes", "manifest.json"]
+    foreign = work / "not-a-cache"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(CacheError, match=r"not a feature cache .*\(holds notes.txt\)"):
+        F.CacheWriter(foreign, header)
+
+
 def test_reads_are_memory_mapped_and_read_only(siglip_cache):
     cache = open_cache(siglip_cache[0])
     ce = cache.episodes[0]

@@ -237,6 +237,8 @@ class CacheWriter:
     def _refuse_foreign(self) -> None:
         # Hidden names are ours (.lock, a manifest being written by a concurrent writer) or nobody's business.
         other = sorted(p.name for p in self.dir.iterdir() if not p.name.startswith("."))
+        if MANIFEST in other:  # a concurrent writer made it a cache since the caller looked: its header is checked
+            return
         if other:
             raise CacheError(
                 f"{self.dir}: not a feature cache (no {MANIFEST}) and not empty (holds {other[0]}"
