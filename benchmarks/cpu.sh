@@ -11,12 +11,13 @@ declare -A RUN=(
   [bench_siglip]="benchmarks/bench_siglip.py --frames 48"
   [bench_train]="benchmarks/bench_train.py --steps 30"
   [bench_synthetic]="benchmarks/bench_synthetic.py"
+  [bench_env_one_core]="benchmarks/bench_env.py --one-core"
   [bench_reader]="benchmarks/bench_reader.py"
   [bench_conv]="benchmarks/bench_conv.py"
   [bench_distributed]="benchmarks/bench_distributed.py"
   [bench_idm_small]="benchmarks/bench_idm.py --layout small --frames 256 --rounds 2 ${VPT_REPO:+--vpt-repo $VPT_REPO}"
 )
-ORDER=(bench_vpt bench_siglip bench_train bench_synthetic bench_reader bench_conv bench_distributed bench_idm_small)
+ORDER=(bench_vpt bench_siglip bench_train bench_synthetic bench_env_one_core bench_reader bench_conv bench_distributed bench_idm_small)
 [ $# -gt 0 ] && ORDER=("$@")
 status=0
 for name in "${ORDER[@]}"; do

@@ -74,15 +74,14 @@ def describe(cpu: dict, gpu: str | None) -> str:
     return f"{cpu['model']}, {cpu['cpus']} logical CPUs{where}; {vec}; {bf16}" + (f"; GPU {gpu}" if gpu else "; no GPU")
 
 
+def _outside(word: str) -> bool:
+    """Whether a command-line word is a path of this machine outside the repository (kept out of the results)."""
+    return Path(word).is_absolute() and not str(Path(word).resolve()).startswith(str(ROOT))
+
+
 def _placeholders(argv: list[str]) -> str:
-    """The command as typed, with paths outside this repository replaced (no machine's path in the results)."""
-    words = []
-    for w in argv:
-        p = Path(w)
-        if p.is_absolute() and not str(p.resolve()).startswith(str(ROOT)):
-            w = "<path>"
-        words.append(w)
-    return " ".join(words)
+    """The command as typed, with paths outside this repository replaced."""
+    return " ".join("<path>" if _outside(w) else w for w in argv)
 
 
 def main(argv=None) -> int:
@@ -106,9 +105,8 @@ def main(argv=None) -> int:
         "",
     ]
     body = proc.stdout
-    for w in command:  # the output may echo a path given on the command line
-        if Path(w).is_absolute() and not str(Path(w).resolve()).startswith(str(ROOT)):
-            body = body.replace(w, "<path>")
+    for w in filter(_outside, command):  # the output may echo a path given on the command line
+        body = body.replace(w, "<path>")
     body = re.sub(re.escape(tempfile.gettempdir()) + r"/[^/\s]+", "<tmp>", body)  # a peer's code extracted there
     body = body.replace(str(ROOT), "<repo>")
     path = out_dir / f"{name}.txt"

@@ -747,7 +747,6 @@ def default_preprocessing(cfg: AnyConfig) -> Preprocessing:
                          max_num_patches=cfg.max_num_patches, patch_size=cfg.patch_size)
 
 
-
 def demo_folder_config(cfg: AnyConfig | None = None) -> dict:
     """``config.json`` of the demo's random tower (``train.py``'s ``weights/demo-siglip2``, the recipe's):
     ``cfg`` (:func:`demo_config` by default) with SiglipImageProcessor's defaults but a bilinear resize, the
@@ -756,6 +755,7 @@ def demo_folder_config(cfg: AnyConfig | None = None) -> dict:
     pre = dataclasses.replace(default_preprocessing(cfg), resample="bilinear")
     return dict(config_to_dict(cfg), preprocessing=pre.to_dict(),
                 preprocessing_from="the demo: SiglipImageProcessor's defaults with a bilinear resize")
+
 
 def _check_preprocessing(pre: Preprocessing, where: str) -> None:
     if pre.processor not in PROCESSOR_KINDS:
