@@ -200,6 +200,9 @@ def _train(args) -> int:
         # A warm rerun (data and feature caches present) otherwise spends most of its first epochs compiling
         # the same train and eval steps again, one pair per backbone x adapter.
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache.resolve()))
+        # and the small programs too (JAX keeps only those that took a second to compile): of a warm demo's 99
+        # compilations 7 were found there, the rest took 4.9 s; with every program kept, 1.4 s in all
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     demo = args.data is None and args.backbone is None
     if demo:
         if not args.overwrite:  # refuse before making the demo's data (run_grid removes the old run otherwise)

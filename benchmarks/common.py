@@ -39,13 +39,26 @@ class DotPeak:
             t32, t16 = torch.from_numpy(a), torch.from_numpy(a).to(torch.bfloat16)
             self.cases[("torch", "fp32")] = lambda: t32 @ t32
             self.cases[("torch", "bf16")] = lambda: t16 @ t16
-        for f in self.cases.values():
-            f()
         self.best = {k: 0.0 for k in self.cases}
+        # A case that takes over SLOW_S seconds (torch's bf16 matmul on a CPU without bf16 units: 0.3 GFLOP/s,
+        # a minute a call, on an AVX2 EPYC) is timed by its first call only and then left out of the samples,
+        # which would otherwise take most of a benchmark's time; its rate includes the warm-up (a lower bound).
+        self.once = set()
+        for key, f in self.cases.items():
+            t = time.perf_counter()
+            f()
+            took = time.perf_counter() - t
+            if took > self.SLOW_S:
+                self.once.add(key)
+                self.best[key] = 2 * self.n**3 / took / 1e9
+
+    SLOW_S = 2.0
 
     def sample(self, repeats: int = 2) -> None:
         flops = 2 * self.n**3
         for key, f in self.cases.items():
+            if key in self.once:
+                continue
             for _ in range(repeats):
                 t = time.perf_counter()
                 f()
@@ -56,7 +69,8 @@ class DotPeak:
         return max(v for (_, p), v in self.best.items() if p == precision)
 
     def describe(self) -> str:
-        return ", ".join(f"{lib} {p} {v:.0f}" for (lib, p), v in self.best.items())
+        return ", ".join(f"{lib} {p} {v:.{1 if v < 10 else 0}f}{' (timed once)' if (lib, p) in self.once else ''}"
+                         for (lib, p), v in self.best.items())
 
 
 def interleave(contenders: dict, rounds: int, peak: DotPeak | None = None) -> dict[str, list[float]]:

@@ -92,10 +92,24 @@ def test_windows_match_the_reference_with_the_state_carried(small, seed, tmp_pat
         assert rel_err(got[k], want[k]) <= 1e-4, k
     ours = idm.predict(got)
     theirs = R.predict({k: torch.from_numpy(v) for k, v in want.items()})
+    clear = {k: _clear_choice(got[k], want[k]) for k in ("buttons", "camera")}  # [T, 20], [T, 2]
     for i, name in enumerate(R.BUTTONS):
-        np.testing.assert_array_equal(ours["buttons"][:, i], theirs[name], err_msg=name)
-    np.testing.assert_array_equal(ours["camera"], theirs["camera"])
+        np.testing.assert_array_equal(ours["buttons"][clear["buttons"][:, i], i],
+                                      theirs[name][clear["buttons"][:, i]], err_msg=name)
+    on = clear["camera"].all(axis=1)
+    np.testing.assert_array_equal(ours["camera"][on], theirs["camera"][on])
     assert ours["buttons"].any() and (ours["camera_bins"] != 5).any()  # not a trivial all-null labelling
+
+
+def _clear_choice(got_logp, want_logp):
+    """Where the reference's argmax is not a near-tie: its top two log-probs further apart than twice the largest
+    difference between the two models' log-probs (only there can rounding not flip the choice; on an AVX2 EPYC
+    one camera bin of 600 in seed 0 was such a tie). Near-ties must stay rare, so that the argmax is still tested."""
+    top2 = np.sort(want_logp, axis=-1)[..., -2:]
+    clear = top2[..., 1] - top2[..., 0] > 2 * np.max(np.abs(got_logp - want_logp))
+    assert clear.mean() >= 0.99, clear.mean()
+    np.testing.assert_array_equal(got_logp.argmax(-1)[clear], want_logp.argmax(-1)[clear])
+    return clear
 
 
 def test_overlapping_tail_is_the_last_full_window(small):
