@@ -21,6 +21,8 @@ def load() -> str:
 class DotPeak:
     """Best rate seen of an ``n x n`` matmul, per library and precision (GFLOP/s)."""
 
+    SLOW_S = 2.0  # seconds: a case slower than this is timed once (see __init__)
+
     def __init__(self, n: int = 2048, torch_too: bool = True):
         import jax
         import jax.numpy as jnp
@@ -51,8 +53,6 @@ class DotPeak:
             if took > self.SLOW_S:
                 self.once.add(key)
                 self.best[key] = 2 * self.n**3 / took / 1e9
-
-    SLOW_S = 2.0
 
     def sample(self, repeats: int = 2) -> None:
         flops = 2 * self.n**3
