@@ -28,6 +28,7 @@ class DotPeak:
         import jax.numpy as jnp
 
         self.n = n
+        self.flops = 2 * n**3
         a = np.random.default_rng(0).standard_normal((n, n), np.float32)
         mm = jax.jit(lambda x, y: jnp.matmul(x, y, preferred_element_type=jnp.float32))
         a32, a16 = jnp.asarray(a), jnp.asarray(a, jnp.bfloat16)
@@ -52,17 +53,16 @@ class DotPeak:
             took = time.perf_counter() - t
             if took > self.SLOW_S:
                 self.once.add(key)
-                self.best[key] = 2 * self.n**3 / took / 1e9
+                self.best[key] = self.flops / took / 1e9
 
     def sample(self, repeats: int = 2) -> None:
-        flops = 2 * self.n**3
         for key, f in self.cases.items():
             if key in self.once:
                 continue
             for _ in range(repeats):
                 t = time.perf_counter()
                 f()
-                self.best[key] = max(self.best[key], flops / (time.perf_counter() - t) / 1e9)
+                self.best[key] = max(self.best[key], self.flops / (time.perf_counter() - t) / 1e9)
 
     def peak(self, precision: str) -> float:
         """The best rate of any library at ``precision`` (the hardware's measured dot peak here)."""
