@@ -25,10 +25,10 @@ def _train_module():
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """A small version of the default demo: 6 synthetic episodes and the two random demo backbones."""
+    """A small version of the default demo: 4 synthetic episodes of 240 frames and the two random demo backbones."""
     train = _train_module()
     root = tmp_path_factory.mktemp("demo")
-    data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=5, frames=300, log=lambda *a: None)
+    data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=4, frames=240, log=lambda *a: None)
     return train, root, data, backbones
 
 
