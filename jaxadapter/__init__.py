@@ -2,7 +2,8 @@
 
 Layout, bottom to top (a module imports only from below itself):
 
-* ``errors``, ``utils``, ``args`` (leaves), ``nn`` (functional layers), ``actions`` (VPT's action space);
+* ``errors``, ``utils``, ``args`` (leaves), ``nn`` (functional layers), ``actions`` (VPT's action space, numpy),
+  ``binary`` (its binary view in jax);
 * ``backbones/``: VPT, SigLIP/SigLIP2, their checkpoint readers, :func:`load_backbone`;
 * ``data/``: contractor reader, synthetic world, feature cache, extraction, window sampling;
 * ``training/``: adapters, losses, the loop, checkpoints, the experiment grid, plots;

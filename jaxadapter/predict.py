@@ -54,6 +54,7 @@ start(__name__, lambda: parser().parse_args())  # --help and bad flags answer he
 import numpy as np  # noqa: E402
 
 import jaxadapter.actions as actions  # noqa: E402
+import jaxadapter.binary as binary  # noqa: E402
 
 from .agent import Agent, to_env  # noqa: E402
 from .backbones import reader_size  # noqa: E402
@@ -135,7 +136,7 @@ def run(run_dir, video, jsonl=None, out=None, backbone=None, sample=False, seed=
                 on = bool(actions.CAMERA_ON_TABLE[tb])
                 ce_b = float(-p["button_logp"][tb])
                 ce_c = float(-p["camera_logp"][tc]) if on else 0.0
-                pred = actions.binary_marginals_numpy(p["button_logp"][None], p["camera_logp"][None])[0]
+                pred = binary.binary_marginals_numpy(p["button_logp"][None], p["camera_logp"][None])[0]
                 truth = actions.binary_vector(*actions.classes_to_factored([tb], [tc]))[0]
                 err = float(np.abs(pred - truth).mean())
                 hit_b = p["button_class"] == tb

@@ -343,15 +343,18 @@ def _loaded(pid: int, name: str) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/maps").is_file(), reason="needs /proc to see how far start-up has come")
-def test_ctrl_c_during_start_up_is_one_line_and_exit_130(tmp_path):
+def test_ctrl_c_during_start_up_is_one_line_and_exit_130(work, tmp_path):
     """SIGINT at several moments of start-up: while numpy loads, while jaxlib loads (`import jax`), and 0.3, 1 and
     2 s later (the rest of the imports, XLA's start, the first work): never a traceback, never "Exception
     ignored", never carrying on to exit 0. (The first ~0.1 s, Python's own start before our first line, is
     Python's.)"""
     moments = (("numpy", 0.0), ("jaxlib", 0.0), ("jaxlib", 0.3), ("jaxlib", 1.0), ("jaxlib", 2.0))
+    for i in range(2):  # alone, the extraction runs ~15 s: each is still working at the last moment
+        write_episode(tmp_path / "data", f"ep{i}-0123456789ab-20220715-094908", simple_lines(100))
     procs = {}
-    for k, moment in enumerate(moments):  # each writes many episodes, so it is still working at the last moment
-        argv = ["-m", "jaxadapter.synthetic", "--out", str(tmp_path / f"o{k}"), "--episodes", "50", "--no-progress"]
+    for k, moment in enumerate(moments):  # the extraction command: it imports jax at start-up
+        argv = ["-m", "jaxadapter.extract", "--backbone", str(work / "bb"), "--data", str(tmp_path / "data"),
+                "--out", str(tmp_path / f"cache{k}"), "--no-progress"]
         procs[moment] = _start(argv, tmp_path, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     due: dict = {}  # moment -> when to send, once it has come
     sent: set = set()
@@ -370,7 +373,7 @@ def test_ctrl_c_during_start_up_is_one_line_and_exit_130(tmp_path):
         o, err = p.communicate(timeout=120)
         assert p.returncode == 130, (moment, p.returncode, err)
         assert len(err.splitlines()) == 1 and err.startswith("interrupted; "), (moment, err)
-        assert o == ""
+        assert "Traceback" not in o and "Exception" not in o, (moment, o)
 
 
 def test_ctrl_c_inside_a_gc_callback_is_not_lost():

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from test_training import StandInCache, StandInEpisode, behaviour_classes, make_standin
 
-from jaxadapter import actions
+from jaxadapter import actions, binary
 from jaxadapter.data import sampling
 from jaxadapter.training import adapters, baselines, losses
 from jaxadapter.training import loop as training
@@ -97,7 +97,7 @@ def test_binary_to_classes_inverts_every_round_trip_vector():
     c = np.random.default_rng(0).integers(0, actions.N_CAMERA_CLASSES, b.size)
     c = np.where(actions.CAMERA_ON_TABLE[b] & (b != actions.INVENTORY_CLASS), c, actions.CAMERA_NULL_CLASS)
     valid = ~(actions.CAMERA_ON_TABLE[b] & (b != actions.INVENTORY_CLASS) & (c == actions.CAMERA_NULL_CLASS))
-    rb, rc = actions.binary_to_classes(actions.binary_vector(*actions.classes_to_factored(b, c)))
+    rb, rc = binary.binary_to_classes(actions.binary_vector(*actions.classes_to_factored(b, c)))
     np.testing.assert_array_equal(np.asarray(rb)[valid], b[valid])
     np.testing.assert_array_equal(np.asarray(rc)[valid], c[valid])
 

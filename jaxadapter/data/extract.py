@@ -9,7 +9,7 @@ encode them with the backbone's ``stream()`` (VPT causally over the whole episod
 carried from chunk to chunk) and write the features and action arrays into the cache
 (:mod:`jaxadapter.features`). For VPT the pretrained head's log-probabilities are reduced on the fly to
 the per-frame zero-shot baseline arrays (log-prob of the true classes and the binary marginals of
-``actions.binary_marginals``), so training can report it without touching the videos again.
+``binary.binary_marginals``), so training can report it without touching the videos again.
 
 Resumable and shardable: finished episodes are skipped, a half-written one is never taken for
 finished, and ``--shard i/n`` takes every n-th episode of the sorted list starting at i, so n processes
@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxadapter.actions as actions
+import jaxadapter.binary as binary
 import jaxadapter.distributed as distributed
 
 from ..backbones import load_backbone, reader_size, resolve_precision, vpt
@@ -319,13 +320,13 @@ def _zero_shot(heads_fn, params, cfg, latent_td, classes_2t):
     logp = heads_fn(params, cfg, latent_td)
     b = jnp.take_along_axis(logp["buttons"], classes_2t[0][:, None], axis=-1)[:, 0]
     c = jnp.take_along_axis(logp["camera"], classes_2t[1][:, None], axis=-1)[:, 0]
-    return b, c, actions.binary_marginals(logp["buttons"], logp["camera"])
+    return b, c, binary.binary_marginals(logp["buttons"], logp["camera"])
 
 
 def _zero_shot_host(logp: dict, bcls, ccls):
     b, c = np.asarray(logp["buttons"], np.float32), np.asarray(logp["camera"], np.float32)
     rows = np.arange(len(b))
-    return b[rows, np.asarray(bcls)], c[rows, np.asarray(ccls)], np.asarray(actions.binary_marginals(b, c), np.float32)
+    return b[rows, np.asarray(bcls)], c[rows, np.asarray(ccls)], np.asarray(binary.binary_marginals(b, c), np.float32)
 
 
 # ------------------------------------------------------------------------------------------- plan

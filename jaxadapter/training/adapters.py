@@ -61,7 +61,8 @@ import numpy as np
 
 import jaxadapter.nn as nn
 
-from ..actions import BINARY_DIM, N_BUTTON_CLASSES, N_BUTTONS, N_CAMERA_CLASSES, binary_to_classes
+from ..actions import BINARY_DIM, N_BUTTON_CLASSES, N_BUTTONS, N_CAMERA_CLASSES
+from ..binary import binary_to_classes
 from ..errors import AdapterError
 
 PARAM_BUDGET = 500_000_000  # backbone + adapter, the seed abstract's budget

@@ -27,10 +27,10 @@ from ..actions import (
     CAMERA_NULL_BIN,
     CAMERA_ON_TABLE,
     N_CAMERA_BINS,
-    binary_marginals_numpy,
     binary_vector,
     classes_to_factored,
 )
+from ..binary import binary_marginals_numpy
 from ..data import sampling
 
 _S_GRID = np.linspace(0.0, 0.9995, 2000)

@@ -8,7 +8,7 @@
   ``ce_camera_on`` is the camera CE averaged over the camera-on samples only, for reading.
 * **MAE over binary vectors** (:func:`mae`): the predicted vector is the marginal probability of each of
   the 20 buttons and of each pitch / yaw bin under the predicted distributions
-  (:func:`jaxadapter.actions.binary_marginals`); the truth is the binary vector of the label after the hierarchical round
+  (:func:`jaxadapter.binary.binary_marginals`); the truth is the binary vector of the label after the hierarchical round
   trip (``actions.binary_vector(*actions.classes_to_factored(b, c))``); the mean absolute difference over
   the 42 dimensions and the samples.
 * **Accuracy** per head: argmax button class == target; argmax camera class == target over camera-on
@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..actions import binary_marginals, camera_on, target_binary
+from ..binary import binary_marginals, camera_on, target_binary
 
 SUM_KEYS = ("n", "n_on", "ce_buttons", "ce_camera", "mae", "correct_buttons", "correct_camera")
 CHANGE_SUM_KEYS = ("n_change", "ce_change", "mae_change", "n_change_buttons", "correct_buttons_change",
