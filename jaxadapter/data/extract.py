@@ -36,7 +36,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxadapter.actions as actions
 import jaxadapter.binary as binary
 import jaxadapter.distributed as distributed
 
