@@ -179,8 +179,9 @@ def _as_buttons(buttons, name: str = "buttons") -> np.ndarray:
     b = np.asarray(buttons)
     if b.ndim != 2 or b.shape[1] != N_BUTTONS:
         raise ValueError(f"{name} must have shape [N, {N_BUTTONS}] (in BUTTONS order), got {b.shape}")
-    if b.size and not np.isin(b, (0, 1)).all():
-        bad = np.argwhere(~np.isin(b, (0, 1)))[0]
+    ok = (b == 0) | (b == 1)  # np.isin's sort costs 30 us a call, a rollout's step makes four
+    if b.size and not ok.all():
+        bad = np.argwhere(~ok)[0]
         raise ValueError(f"{name} must be 0/1, got {b[tuple(bad)]!r} at row {bad[0]} ({BUTTONS[bad[1]]})")
     return b.astype(np.uint8)
 

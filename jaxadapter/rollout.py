@@ -118,6 +118,7 @@ class AgentPolicy:
     """The trained agent; its sampler is reseeded with each episode's seed."""
 
     raw_camera = False
+    looks = True  # it reads obs["pov"]: the env renders its frames (the baselines' envs do not)
 
     def __init__(self, agent: Agent):
         self.agent = agent
@@ -134,6 +135,7 @@ class ScriptedPolicy:
     """The scripted player of the recordings (what the env says it would do)."""
 
     raw_camera = True
+    looks = False
 
     def reset(self, seed: int) -> None:
         pass
@@ -146,6 +148,7 @@ class RandomPolicy:
     """Button and camera classes drawn from a prior (``log p`` over 8641 and 121 classes)."""
 
     raw_camera = False
+    looks = False
 
     def __init__(self, log_prior_button, log_prior_camera):
         self.p_b = _probs(log_prior_button, A.N_BUTTON_CLASSES, "button")
@@ -166,6 +169,7 @@ class NullPolicy:
     """No button, no camera move."""
 
     raw_camera = False
+    looks = False
 
     def reset(self, seed: int) -> None:
         pass
@@ -288,7 +292,7 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
             if shared is not None and key in shared:
                 row[name] = dict(shared[key])
                 continue
-            env = SyntheticEnv(seed=s, episode_frames=frames)
+            env = SyntheticEnv(seed=s, episode_frames=frames, render=policy.looks)
             t0 = time.perf_counter()
             if name == "agent" and video:
                 row[name] = _play_with_video(env, policy, s, truncate, out_dir / f"seed-{s}.mp4")

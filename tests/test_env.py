@@ -59,10 +59,14 @@ def test_replaying_the_scripted_actions_gives_the_recorded_frames_and_state(reco
     assert broken >= 1
 
     env = SyntheticEnv(seed=SEED, episode_frames=T, index=INDEX)
-    obs = env.reset()
+    blind = SyntheticEnv(seed=SEED, episode_frames=T, index=INDEX, render=False)  # the same world, no pixels
+    obs, blind_obs = env.reset(), blind.reset()
     rewards = 0.0
     for i in range(T + 1):
         rec = recs[i]
+        assert blind_obs["pov"] is None and blind.frame is None
+        assert {k: v for k, v in blind_obs.items() if k != "pov"} == {k: v for k, v in obs.items() if k != "pov"}
+        assert blind.state == env.state, f"state {i}, render=False"
         assert np.array_equal(env.frame, frames[i]), f"frame {i}"
         assert obs["pov"].dtype == np.uint8 and obs["pov"].shape == (360, 640, 3)
         assert np.array_equal(obs["pov"], expected_pov(frames[i], rec)), f"pov {i}"
@@ -78,7 +82,10 @@ def test_replaying_the_scripted_actions_gives_the_recorded_frames_and_state(reco
         sa = env.scripted_action
         assert {k: v for k, v in sa.items() if k != "camera"} == {k: v for k, v in acts[i].items() if k != "camera"}
         assert np.array_equal(sa["camera"], acts[i]["camera"])
+        assert str(blind.scripted_action) == str(sa)
         obs, reward, done, info = env.step(acts[i])
+        blind_obs, blind_reward, blind_done, blind_info = blind.step(acts[i])
+        assert (blind_reward, blind_done, str(blind_info)) == (reward, done, str(info)), f"step {i}, render=False"
         rewards += reward
         assert done == (i == T - 1) and info["frame"] == i + 1
     assert rewards == broken

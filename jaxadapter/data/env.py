@@ -23,7 +23,9 @@ fields, the world's ``events`` (``broke``: block id, ``opened``, ``closed``), th
 ``moved`` by the step, ``stuck`` (a move was asked and the walls let through less than 0.02 blocks) and
 ``scripted_action``: what the scripted player would do in the new state (also :attr:`scripted_action`).
 ``reward`` is the number of blocks broken by the step; ``done`` comes with the ``episode_frames``-th step,
-after which :meth:`step` refuses until :meth:`reset`.
+after which :meth:`step` refuses until :meth:`reset`. ``SyntheticEnv(..., render=False)`` makes no pixels
+(``pov`` is None): the world, the scripted player and every other field are the same, for a policy that
+does not look (the rollouts' scripted, random and null baselines; a frame costs 1.5 ms to render).
 
 The scripted player decides on every frame whoever acts (it draws from the episode's random stream in
 the recorder's order), so that a rollout can compare any policy with it state by state, and so that
@@ -130,11 +132,12 @@ class SyntheticEnv:
     """``SyntheticEnv(seed=S, episode_frames=T, index=0)``: ``reset() -> obs``, ``step(action) -> (obs,
     reward, done, info)``; deterministic in ``(seed, index)`` and the actions. See the module docstring."""
 
-    def __init__(self, seed: int = 0, episode_frames: int = 1200, index: int = 0):
+    def __init__(self, seed: int = 0, episode_frames: int = 1200, index: int = 0, render: bool = True):
         for name, v, lo in (("seed", seed, 0), ("episode_frames", episode_frames, 1), ("index", index, 0)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise EnvError(f"SyntheticEnv: {name} must be an integer >= {lo}, got {v!r}")
         self.seed, self.episode_frames, self.index = int(seed), int(episode_frames), int(index)
+        self.render = bool(render)
         self.sim: Simulation | None = None
         self.done = True
 
@@ -181,19 +184,19 @@ class SyntheticEnv:
         import cv2
 
         sim = self.sim
-        self.frame, self.state = sim.observe()  # BGR, before the cursor: the recorder's frame
+        self.frame, self.state = sim.observe(self.render)  # BGR, before the cursor: the recorder's frame
         self._scripted_intent = sim.decide()
         self._scripted_env = intent_to_env(self._scripted_intent, sim.world, self._player_prev)
         w = sim.world
         view = self.frame
-        if w.gui_open:
+        if w.gui_open and view is not None:
             view = view.copy()
             draw_cursor(view, w.cursor[0], w.cursor[1])
         counts = dict.fromkeys(ITEMS, 0)
         for s in w.inventory:
             if s is not None:
                 counts[s[0]] = counts.get(s[0], 0) + int(s[1])
-        return {"pov": cv2.cvtColor(view, cv2.COLOR_BGR2RGB), "inventory": counts, "hotbar": int(w.hotbar),
+        return {"pov": None if view is None else cv2.cvtColor(view, cv2.COLOR_BGR2RGB), "inventory": counts, "hotbar": int(w.hotbar),
                 "isGuiOpen": bool(w.gui_open)}
 
 

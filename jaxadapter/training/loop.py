@@ -442,7 +442,7 @@ class RunState:
     epoch: int = 0
     epochs: list = field(default_factory=list)  # public per-epoch records
     train_points: list = field(default_factory=list)  # (fractional epoch, train loss) as logged
-    curves_drawn_at: float = 0.0  # time.perf_counter() of the last curves.png (0: none in this process)
+    curves_drawn_at: float = 0.0  # time.perf_counter() of the last curves.png, or of this process's start on the run
 
 
 def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
@@ -606,7 +606,7 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
         checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
                         epoch=rec["epoch"], ratio=plan.ratio)
         _append_metrics(run.metrics, [rec])
-        # a figure costs about a second: drawn for the last epoch, and between only where epochs are long
+        # a figure costs 0.3-0.6 s: drawn for the last epoch, and between only where epochs are long
         if rec["epoch"] == cfg.epochs or time.perf_counter() - state.curves_drawn_at >= CURVES_EVERY_S:
             title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
             training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
@@ -640,6 +640,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
     state.params, state.opt_state = distributed.replicate((state.params, state.opt_state), plan.mesh)
     _write_run_json(run, plan, cfg, n_params, cache)
     ratio = tuple(jnp.asarray(r) for r in plan.ratio)
+    state.curves_drawn_at = time.perf_counter()  # the first figure after CURVES_EVERY_S of training, or at the end
     for epoch in range(state.epoch + 1, cfg.epochs + 1):
         t0 = time.perf_counter()
         stats = _train_epoch(run, state, plan, cfg, epoch, train_step)
