@@ -15,6 +15,7 @@ Features are extracted into the cache first when missing (resuming a partial cac
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import shlex
@@ -108,9 +109,10 @@ from jaxadapter.backbones import resolve_precision, siglip, vpt  # noqa: E402
 from jaxadapter.backbones.checkpoints import save_converted  # noqa: E402
 from jaxadapter.data import contractor, synthetic  # noqa: E402
 from jaxadapter.errors import JaxAdapterError  # noqa: E402
-from jaxadapter.rollout import online_column  # noqa: E402
+from jaxadapter.rollout import OnlinePlayer  # noqa: E402
 from jaxadapter.training import adapters, experiment  # noqa: E402
 from jaxadapter.training.config import TrainConfig  # noqa: E402
+from jaxadapter.utils import print_above_bars  # noqa: E402
 
 ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": adapters.FilmAdapterConfig}
 
@@ -227,14 +229,19 @@ def _train(args) -> int:
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
                                args.overwrite, options, precision=args.precision,
                                ablations=(demo or args.compare) and not args.no_ablations)
-    summary = experiment.run_grid(spec, train_config_factory(args, resolve_precision(args.precision)[0]))
-    print()
-    print(experiment.format_table(summary))
-    print()
     n_rollouts = args.rollouts if args.rollouts is not None else (DEMO_ROLLOUTS if demo else 0)
-    if n_rollouts > 0:  # the online column: every run's agent plays the synthetic world
-        print(online_column(summary, spec.run_dir, n_rollouts, ROLLOUT_FRAMES, temperature=ROLLOUT_TEMPERATURE))
+    # the online column: every run's agent plays the synthetic world, in a thread beside the next run's training
+    player = (OnlinePlayer(spec.run_dir, n_rollouts, ROLLOUT_FRAMES, temperature=ROLLOUT_TEMPERATURE, log=print_above_bars)
+              if n_rollouts > 0 else None)
+    with player or contextlib.nullcontext():
+        summary = experiment.run_grid(spec, train_config_factory(args, resolve_precision(args.precision)[0]),
+                                      on_run=player.add if player else None)
         print()
+        print(experiment.format_table(summary))
+        print()
+        if player:
+            print(player.table(summary))
+            print()
     for r in summary["runs"]:
         print(f"curves: {spec.run_dir / r['name'] / 'curves.png'}")
     print(f"comparison: {spec.run_dir / 'compare.png'}")

@@ -205,10 +205,11 @@ def training_prior(run_dir, run: dict) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------------------------ playing
 
 
-def play(env: SyntheticEnv, policy, seed: int, truncate_camera: bool = True, on_step=None) -> dict:
+def play(env: SyntheticEnv, policy, seed: int, truncate_camera: bool = True, on_step=None, stop=None) -> dict:
     """One episode of ``policy`` in ``env`` (reset here); returns its SCORES.
 
-    ``on_step(obs, action, scripted, tally)`` is called before each step (for the video).
+    ``on_step(obs, action, scripted, tally)`` is called before each step (for the video). ``stop``: a
+    ``threading.Event``; once it is set the episode ends at the next step with :class:`Stopped`.
     """
     obs = env.reset()
     policy.reset(seed)
@@ -216,6 +217,8 @@ def play(env: SyntheticEnv, policy, seed: int, truncate_camera: bool = True, on_
              "agree_c": 0, "steps": 0}
     done = False
     while not done:
+        if stop is not None and stop.is_set():
+            raise Stopped(f"rollout of seed {seed} stopped at step {tally['steps']}")
         scripted = env.scripted_action
         action = policy.act(obs, scripted)
         mine = label_classes(action, truncate_camera) if policy.raw_camera else policy_classes(action)
@@ -260,12 +263,14 @@ def held_out_check(run: dict, run_dir, seeds) -> None:
 
 
 def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, temperature: float | None = None,
-                 video: bool = False, backbone=None, log=print, shared: dict | None = None, out_dir=None) -> dict:
+                 video: bool = False, backbone=None, log=print, shared: dict | None = None, out_dir=None,
+                 stop=None) -> dict:
     """Play the run's agent and the baselines; write and return ``RUN_DIR/rollouts/summary.json`` (module docs),
     or ``out_dir/summary.json``.
 
     ``shared``: a dict kept across calls (the runs of a grid) in which the scripted and null agents' scores,
     which do not depend on the run, are reused by world and reader options instead of played again.
+    ``stop``: a ``threading.Event`` that ends the rollouts at the next step (:class:`Stopped`, nothing written).
     """
     run_dir = Path(run_dir)
     for name, v in (("episodes", episodes), ("frames", frames)):
@@ -297,7 +302,7 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
             if name == "agent" and video:
                 row[name] = _play_with_video(env, policy, s, truncate, out_dir / f"seed-{s}.mp4")
             else:
-                row[name] = play(env, policy, s, truncate)
+                row[name] = play(env, policy, s, truncate, stop=stop)
             seconds[name] += time.perf_counter() - t0
             if shared is not None and name in ("scripted", "null"):
                 shared[key] = dict(row[name])
@@ -416,36 +421,110 @@ def score_line(name: str, s: dict, width: int) -> str:
             f"{s['agreement_camera']:>9.3f}")
 
 
+class Stopped(Exception):
+    """Rollouts ended by their ``stop`` event (Ctrl-C, or an error elsewhere in the grid)."""
+
+
+class OnlinePlayer:
+    """The online column of a grid (``train.py --rollouts N``), played beside the training.
+
+    :meth:`add` a finished run's record (ablations are skipped: they are not agents to ship): its agent
+    plays in a background thread while the grid trains its next run. A rollout is mostly one core's
+    Python (the world, the resize, one small program a step), which the train step, compute-bound on
+    two cores, leaves room for: on the 2-core AMD EPYC one transformer run and three runs' rollouts took
+    9.8 s side by side against 11.8-12.7 s one after the other. The scores are the same numbers either way
+    (each world and sampler is seeded by the episode; ``tests/test_train_cli.py``). :meth:`table` waits for
+    them, puts each run's ``rollouts`` into the grid's ``summary.json`` (its rollout summary without
+    ``per_episode``, and where that summary is) and returns the table of val CE and MAE beside the online
+    scores. :meth:`close` (also on leaving a ``with`` block) stops a rollout at its next step and waits
+    for the thread, so that Ctrl-C ends the process at once and no rollout runs on beside an error.
+    """
+
+    def __init__(self, grid_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED,
+                 temperature: float | None = 1.0, log=print):
+        import queue
+        import threading
+
+        self.grid_dir, self.episodes, self.frames = Path(grid_dir), episodes, frames
+        self.seed, self.temperature, self.log = seed, temperature, log
+        self.results: dict[str, dict] = {}
+        self.error: BaseException | None = None
+        self._todo: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="jaxadapter-rollouts", daemon=True)
+        self._thread.start()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def add(self, run: dict) -> None:
+        if self.error is not None:  # the rollouts of an earlier run failed: say so now, not after the grid
+            raise self.error
+        if run.get("ablation", "none") == "none":
+            self._todo.put(run)
+
+    def _work(self) -> None:
+        shared: dict = {}
+        while (run := self._todo.get()) is not None:
+            if self.error is not None or self._stop.is_set():
+                continue
+            run_dir = Path(run.get("run_dir") or self.grid_dir / run["name"])
+            try:
+                self.results[run["name"]] = run_rollouts(run_dir, self.episodes, self.frames, self.seed, self.temperature,
+                                                         log=self.log, shared=shared, stop=self._stop)
+            except Stopped:
+                pass
+            except BaseException as e:  # raised again by table() in the main thread
+                self.error = e
+
+    def close(self) -> None:
+        self._stop.set()
+        self._finish()
+
+    def _finish(self) -> None:
+        if self._thread.is_alive():
+            self._todo.put(None)
+            self._thread.join()
+
+    def table(self, summary: dict) -> str:
+        self._finish()
+        if self.error is not None:
+            raise self.error
+        played = [r for r in summary["runs"] if r.get("ablation", "none") == "none"]
+        for r in played:
+            ro = self.results[r["name"]]
+            run_dir = Path(r.get("run_dir") or self.grid_dir / r["name"])
+            r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
+            r["rollouts"]["temperature"] = self.temperature
+            r["rollouts"]["summary"] = str(run_dir / ROLLOUTS / "summary.json")
+        atomic_write_json(self.grid_dir / "summary.json", summary)
+        how = "argmax" if self.temperature is None else f"sampled at temperature {self.temperature:g}"
+        head = (f"{'run':<24} {'val CE':>8} {'val MAE':>8} {'blocks':>7} {'items':>6} {'distance':>9} {'stuck':>6} "
+                f"{'gui':>6} {'agree btn':>9} {'agree cam':>9}")
+        lines = [f"online: {self.episodes} x {self.frames} steps in held-out synthetic worlds (seeds {self.seed}.."
+                 f"{self.seed + self.episodes - 1}), agents {how}", head]
+        for r in played:
+            last = r["epochs"][-1] if r.get("epochs") else {}
+            ce, mae = last.get("val_ce"), last.get("val_mae")
+            cells = f"{_num(ce, 4):>8} {_num(mae, 4):>8}"
+            lines.append(f"{r['name']:<24} {cells}" + score_line("", r["rollouts"]["agent"], 0))
+        if played:
+            base = played[0]["rollouts"]["baselines"]  # the same worlds for every run
+            for b in BASELINES:
+                lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8}" + score_line("", base[b], 0))
+        return "\n".join(lines)
+
+
 def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED,
                   temperature: float | None = 1.0, log=print) -> str:
-    """Rollouts for every run of a grid (``train.py --rollouts N``): each run gets ``rollouts`` in the grid's
-    ``summary.json`` (its rollout summary without ``per_episode``, and where that summary is); returns the
-    table of val CE and MAE beside the online scores."""
-    grid_dir = Path(grid_dir)
-    shared: dict = {}
-    played = [r for r in summary["runs"] if r.get("ablation", "none") == "none"]  # ablations are not agents to ship
-    for r in played:
-        run_dir = Path(r.get("run_dir") or grid_dir / r["name"])
-        ro = run_rollouts(run_dir, episodes, frames, seed, temperature, log=log, shared=shared)
-        r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
-        r["rollouts"]["temperature"] = temperature
-        r["rollouts"]["summary"] = str(run_dir / ROLLOUTS / "summary.json")
-    atomic_write_json(grid_dir / "summary.json", summary)
-    how = "argmax" if temperature is None else f"sampled at temperature {temperature:g}"
-    head = (f"{'run':<24} {'val CE':>8} {'val MAE':>8} {'blocks':>7} {'items':>6} {'distance':>9} {'stuck':>6} "
-            f"{'gui':>6} {'agree btn':>9} {'agree cam':>9}")
-    lines = [f"online: {episodes} x {frames} steps in held-out synthetic worlds (seeds {seed}..{seed + episodes - 1}), "
-             f"agents {how}", head]
-    for r in played:
-        last = r["epochs"][-1] if r.get("epochs") else {}
-        ce, mae = last.get("val_ce"), last.get("val_mae")
-        cells = f"{_num(ce, 4):>8} {_num(mae, 4):>8}"
-        lines.append(f"{r['name']:<24} {cells}" + score_line("", r["rollouts"]["agent"], 0))
-    if played:
-        base = played[0]["rollouts"]["baselines"]  # the same worlds for every run
-        for b in BASELINES:
-            lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8}" + score_line("", base[b], 0))
-    return "\n".join(lines)
+    """The online column of a trained grid (its ``summary``), played now: see :class:`OnlinePlayer`."""
+    with OnlinePlayer(grid_dir, episodes, frames, seed, temperature, log) as player:
+        for r in summary["runs"]:
+            player.add(r)
+        return player.table(summary)
 
 
 def _num(v, digits: int) -> str:
@@ -476,4 +555,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["SCORES", "AgentPolicy", "NullPolicy", "RandomPolicy", "ScriptedPolicy", "format_table", "label_classes",
-           "main", "play", "policy_classes", "run_rollouts", "training_prior"]
+           "main", "play", "policy_classes", "run_rollouts", "training_prior", "OnlinePlayer", "Stopped"]

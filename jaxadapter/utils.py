@@ -127,6 +127,14 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", **kwargs):
                 mininterval=0.2 if tty else 10.0, file=sys.stderr, **kwargs)
 
 
+def print_above_bars(msg: str) -> None:
+    """``print(msg)`` from a thread beside a progress bar: the bars are cleared, the line printed and the bars
+    drawn again below it (``tqdm.write``), rather than the line landing in the middle of a bar."""
+    from tqdm.auto import tqdm
+
+    tqdm.write(msg, file=sys.stdout)
+
+
 def compiled_yet(fn) -> bool:
     """Whether a jitted ``fn`` has compiled anything in this process (a plain function: True)."""
     size = getattr(fn, "_cache_size", None)

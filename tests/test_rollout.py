@@ -1,6 +1,8 @@
 """jaxadapter.rollout: a small demo-like run plays the synthetic world against the scripted, random and null agents."""
 
 import json
+import shutil
+import time
 
 import cv2
 import jax
@@ -161,3 +163,36 @@ def test_video_and_command_line(trained, capsys):
         R.main(["--run", str(run), "--episodes", "0"])
     with pytest.raises(EnvError, match="temperature must be > 0"):
         R.run_rollouts(run, 1, 5, temperature=0.0)
+
+
+def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(trained, played, tmp_path):
+    """OnlinePlayer: a run's rollouts as run_rollouts plays them, ablations skipped; a failed run's error comes
+    back at the next add() (not after the grid); close() ends a rollout at its next step."""
+    shutil.copytree(trained / "run", tmp_path / "run", ignore=shutil.ignore_patterns("rollouts"))
+    runs = [{"name": "run", "ablation": "none", "epochs": [{"val_ce": 1.0, "val_mae": 0.1}]},
+            {"name": "run-vision-only", "ablation": "vision-only"}]
+    summary = {"runs": runs}
+    with R.OnlinePlayer(tmp_path, 1, 300, seed=1001, temperature=TEMPERATURE, log=quiet) as player:
+        for r in runs:
+            player.add(r)
+        table = player.table(summary)
+    assert runs[0]["rollouts"]["agent"] == played["per_episode"][1]["agent"]  # the same world and sampler seed
+    assert "rollouts" not in runs[1] and table.splitlines()[2].startswith("run ")
+    assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+
+    with R.OnlinePlayer(tmp_path, 1, 5, log=quiet) as player:
+        player.add({"name": "nosuch", "ablation": "none"})
+        deadline = time.monotonic() + 60
+        while player.error is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with pytest.raises(training.TrainError, match="not a training run folder"):
+            player.add(runs[0])
+
+    shutil.rmtree(tmp_path / "run" / "rollouts")
+    player = R.OnlinePlayer(tmp_path, 1, 100_000, log=quiet)  # would play for many minutes
+    player.add(runs[0])
+    time.sleep(3)  # the agent is loaded and playing
+    t0 = time.perf_counter()
+    player.close()
+    assert time.perf_counter() - t0 < 30 and not player._thread.is_alive() and player.error is None
+    assert not (tmp_path / "run" / "rollouts" / "summary.json").exists()  # stopped, so nothing written

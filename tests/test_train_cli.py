@@ -6,12 +6,13 @@ import io
 import json
 import shlex
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxadapter import actions
+from jaxadapter import actions, rollout
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,6 +80,14 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
         assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
         assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()
         assert r["rollouts"]["baselines"]["scripted"]["agreement_buttons"] == 1.0
+    # played beside the training of the next runs, the scores are those of the agent played alone afterwards
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)  # the runs name their feature caches as the command was given them
+        for key in (("vpt", "transformer"), ("siglip2", "film")):
+            r = runs[key]
+            alone = rollout.run_rollouts(r["run_dir"], 1, 20, r["rollouts"]["seed"], train.ROLLOUT_TEMPERATURE,
+                                         log=lambda *a: None, out_dir=root / "alone" / r["name"])
+            assert alone["agent"] == r["rollouts"]["agent"], key
 
 
 def test_the_copy_baseline_is_what_repeating_the_last_action_scores_in_the_cache(demo, grid):
@@ -181,7 +190,7 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     shutil.copytree(root / "runs" / "grid", tmp_path / "grid")
     before = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir() if p.is_dir()}
     argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", "--epochs", "2",
-            "--seed", "1", "--runs", str(tmp_path), "--name", "grid", "--rollouts", "0", "--overwrite"]  # the grid's steps
+            "--seed", "1", "--runs", str(tmp_path), "--name", "grid", "--rollouts", "1", "--overwrite"]  # the grid's steps
     real, trained = train.experiment.training.train, []
 
     def interrupted_second(cache, run_dir, cfg, **kw):
@@ -193,9 +202,13 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
 
     monkeypatch.chdir(root)  # the grid's feature caches
     monkeypatch.setattr(train.experiment.training, "train", interrupted_second)
+    monkeypatch.setattr(train, "ROLLOUT_FRAMES", 10_000)  # the first run's agent is still playing at Ctrl-C
     assert train.main(argv) == 130
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("interrupted; ") and "run the same command again" in err and "--resume" not in err
+    # its rollouts stopped with the rest: no thread left playing, nothing half-written
+    assert not [t for t in threading.enumerate() if t.name == "jaxadapter-rollouts"]
+    assert not (tmp_path / "grid" / "vpt-transformer" / "rollouts" / "summary.json").exists()
     after = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir()
              if p.is_dir() and not p.name.startswith(".")}
     assert trained == ["vpt-transformer"] and set(after) == set(before)

@@ -119,12 +119,14 @@ def finish_overwrite(run_dir: Path, kept: set[str]) -> None:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
-def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
+def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
     """Extract, train every (backbone, adapter), evaluate baselines; write and return the summary.
 
     ``train_cfg_for(adapter, feature_dim, recorded) -> TrainConfig``: the run's configuration for the adapter
     kind, with the backbone's feature width (read from its cache here, the one place it is decided);
     ``recorded`` is the configuration of the run being resumed (from its checkpoint), else None.
+    ``on_run(record)`` is called with each run's record once its folder is in place (``train.py`` starts
+    the run's rollouts there, played while the next run trains).
     Runs land in ``run_dir/<backbone>-<adapter>/``. Every backbone is loaded and every configuration made
     before anything is written, so a wrong path leaves no run folder behind; an existing run folder is
     refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`).
@@ -181,6 +183,8 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print) -> dict:
             summary["runs"].append(record)
             if blind is not None:
                 blind_runs[blind] = record
+            if on_run is not None:
+                on_run(record)
         for key, value in training.baselines(cache, base_cfg).items():
             summary["baselines"].setdefault(key, value)
         if write:
