@@ -15,6 +15,7 @@ import json
 import math
 import os
 import shutil
+import time
 from pathlib import Path
 
 import jaxadapter.distributed as distributed
@@ -46,6 +47,7 @@ class GridSpec:
 
 
 ABLATED = ("history-only", "vision-only")
+COMPARE_EVERY_S = 60.0  # compare.png after a backbone that is not the last, once the grid has run this long
 
 
 def _ablated(cfg, ablation: str):
@@ -141,6 +143,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
     if write:
         claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
+    started = time.perf_counter()
     names_seen: dict[str, int] = {}
     blind_runs: dict[str, dict] = {}  # history-only runs by configuration: the backbone cannot change them
     while loaded:
@@ -189,7 +192,9 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
             summary["baselines"].setdefault(key, value)
         if write:
             atomic_write_json(spec.run_dir / "summary.json", summary)
-            plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
+            # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
+            if not loaded or time.perf_counter() - started >= COMPARE_EVERY_S:
+                plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
     if write and spec.overwrite:
         finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | {"summary.json", "compare.png"})
     return summary
