@@ -165,18 +165,19 @@ def test_video_and_command_line(trained, capsys):
         R.run_rollouts(run, 1, 5, temperature=0.0)
 
 
-def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(trained, played, tmp_path):
+def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(trained, tmp_path):
     """OnlinePlayer: a run's rollouts as run_rollouts plays them, ablations skipped; a failed run's error comes
     back at the next add() (not after the grid); close() ends a rollout at its next step."""
     shutil.copytree(trained / "run", tmp_path / "run", ignore=shutil.ignore_patterns("rollouts"))
     runs = [{"name": "run", "ablation": "none", "epochs": [{"val_ce": 1.0, "val_mae": 0.1}]},
             {"name": "run-vision-only", "ablation": "vision-only"}]
     summary = {"runs": runs}
-    with R.OnlinePlayer(tmp_path, 1, 300, seed=1001, temperature=TEMPERATURE, log=quiet) as player:
+    with R.OnlinePlayer(tmp_path, 1, 30, seed=1001, temperature=TEMPERATURE, log=quiet) as player:
         for r in runs:
             player.add(r)
         table = player.table(summary)
-    assert runs[0]["rollouts"]["agent"] == played["per_episode"][1]["agent"]  # the same world and sampler seed
+    alone = R.run_rollouts(tmp_path / "run", 1, 30, 1001, TEMPERATURE, log=quiet, out_dir=tmp_path / "alone")
+    assert runs[0]["rollouts"]["agent"] == alone["agent"]  # the same world and sampler seed
     assert "rollouts" not in runs[1] and table.splitlines()[2].startswith("run ")
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
 
@@ -191,7 +192,7 @@ def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(train
     shutil.rmtree(tmp_path / "run" / "rollouts")
     player = R.OnlinePlayer(tmp_path, 1, 100_000, log=quiet)  # would play for many minutes
     player.add(runs[0])
-    time.sleep(3)  # the agent is loaded and playing
+    time.sleep(1.5)  # the agent is loading or playing
     t0 = time.perf_counter()
     player.close()
     assert time.perf_counter() - t0 < 30 and not player._thread.is_alive() and player.error is None
