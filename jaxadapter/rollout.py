@@ -471,14 +471,16 @@ class OnlinePlayer:
         while (run := self._todo.get()) is not None:
             if self.error is not None or self._stop.is_set():
                 continue
-            run_dir = Path(run.get("run_dir") or self.grid_dir / run["name"])
             try:
-                self.results[run["name"]] = run_rollouts(run_dir, self.episodes, self.frames, self.seed, self.temperature,
-                                                         log=self.log, shared=shared, stop=self._stop)
+                self.results[run["name"]] = run_rollouts(self._run_dir(run), self.episodes, self.frames, self.seed,
+                                                         self.temperature, log=self.log, shared=shared, stop=self._stop)
             except Stopped:
                 pass
-            except BaseException as e:  # raised again by table() in the main thread
+            except BaseException as e:  # raised again in the main thread, by add() or table()
                 self.error = e
+
+    def _run_dir(self, run: dict) -> Path:
+        return Path(run.get("run_dir") or self.grid_dir / run["name"])
 
     def close(self) -> None:
         self._stop.set()
@@ -495,11 +497,9 @@ class OnlinePlayer:
             raise self.error
         played = [r for r in summary["runs"] if r.get("ablation", "none") == "none"]
         for r in played:
-            ro = self.results[r["name"]]
-            run_dir = Path(r.get("run_dir") or self.grid_dir / r["name"])
-            r["rollouts"] = {k: v for k, v in ro.items() if k != "per_episode"}
+            r["rollouts"] = {k: v for k, v in self.results[r["name"]].items() if k != "per_episode"}
             r["rollouts"]["temperature"] = self.temperature
-            r["rollouts"]["summary"] = str(run_dir / ROLLOUTS / "summary.json")
+            r["rollouts"]["summary"] = str(self._run_dir(r) / ROLLOUTS / "summary.json")
         atomic_write_json(self.grid_dir / "summary.json", summary)
         how = "argmax" if self.temperature is None else f"sampled at temperature {self.temperature:g}"
         head = (f"{'run':<24} {'val CE':>8} {'val MAE':>8} {'blocks':>7} {'items':>6} {'distance':>9} {'stuck':>6} "
