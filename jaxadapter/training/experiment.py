@@ -201,12 +201,11 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
 
 
 def _runs(spec: GridSpec) -> list[tuple[str, str]]:
-    """``(adapter, ablation)`` of every run per backbone: each adapter, the transformer's ablations after it."""
-    out = []
-    for adapter in spec.adapters:
-        out.append((adapter, "none"))
-        if spec.ablations and adapter == "transformer":
-            out += [(adapter, a) for a in ABLATED]
+    """``(adapter, ablation)`` of every run per backbone: each adapter, then the transformer's ablations (the
+    agents first: each one's rollouts play while the runs after it train, an ablation's are not played)."""
+    out = [(adapter, "none") for adapter in spec.adapters]
+    if spec.ablations and "transformer" in spec.adapters:
+        out += [("transformer", a) for a in ABLATED]
     return out
 
 
