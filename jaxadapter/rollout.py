@@ -421,6 +421,11 @@ def score_line(name: str, s: dict, width: int) -> str:
             f"{s['agreement_camera']:>9.3f}")
 
 
+def _is_agent(run: dict) -> bool:
+    """A grid's run whose agent is played: not an ablation (its input is withheld: not an agent to ship)."""
+    return run.get("ablation", "none") == "none"
+
+
 class Stopped(Exception):
     """Rollouts ended by their ``stop`` event (Ctrl-C, or an error elsewhere in the grid)."""
 
@@ -428,7 +433,7 @@ class Stopped(Exception):
 class OnlinePlayer:
     """The online column of a grid (``train.py --rollouts N``), played beside the training.
 
-    :meth:`add` a finished run's record (ablations are skipped: they are not agents to ship): its agent
+    :meth:`add` a finished run's record (ablations are skipped): its agent
     plays in a background thread while the grid trains its next run. A rollout is mostly one core's
     Python (the world, the resize, one small program a step), which the train step, compute-bound on
     two cores, leaves room for: on the 2-core AMD EPYC one transformer run and three runs' rollouts took
@@ -463,7 +468,7 @@ class OnlinePlayer:
     def add(self, run: dict) -> None:
         if self.error is not None:  # the rollouts of an earlier run failed: say so now, not after the grid
             raise self.error
-        if run.get("ablation", "none") == "none":
+        if _is_agent(run):
             self._todo.put(run)
 
     def _work(self) -> None:
@@ -495,7 +500,7 @@ class OnlinePlayer:
         self._finish()
         if self.error is not None:
             raise self.error
-        played = [r for r in summary["runs"] if r.get("ablation", "none") == "none"]
+        played = [r for r in summary["runs"] if _is_agent(r)]
         for r in played:
             r["rollouts"] = {k: v for k, v in self.results[r["name"]].items() if k != "per_episode"}
             r["rollouts"]["temperature"] = self.temperature
@@ -516,15 +521,6 @@ class OnlinePlayer:
             for b in BASELINES:
                 lines.append(f"{'baseline: ' + b:<24} {'':>8} {'':>8}" + score_line("", base[b], 0))
         return "\n".join(lines)
-
-
-def online_column(summary: dict, grid_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED,
-                  temperature: float | None = 1.0, log=print) -> str:
-    """The online column of a trained grid (its ``summary``), played now: see :class:`OnlinePlayer`."""
-    with OnlinePlayer(grid_dir, episodes, frames, seed, temperature, log) as player:
-        for r in summary["runs"]:
-            player.add(r)
-        return player.table(summary)
 
 
 def _num(v, digits: int) -> str:
