@@ -115,6 +115,43 @@ def put_until_stopped(q: queue.Queue, item, stop: threading.Event, poll_s: float
     return False
 
 
+class Background:
+    """Jobs run one at a time, in the order given, in one background thread (``jaxadapter-NAME``).
+
+    ``submit(fn, *args)`` queues ``fn(*args)``, first raising the error of an earlier job that failed;
+    ``wait()`` returns once every job given so far is done and raises the first error among them. Leaving
+    the ``with`` block waits for every job, on an exception (Ctrl-C) too: the jobs are short (a checkpoint, a
+    figure), and what they write was already computed; without an exception it raises as ``wait`` does.
+    """
+
+    def __init__(self, name: str):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jaxadapter-{name}")
+        self._jobs: list = []
+
+    def submit(self, fn, *args, **kwargs) -> None:
+        done = [job for job in self._jobs if job.done()]
+        self._jobs = [job for job in self._jobs if not job.done()]
+        for job in done:  # each error is raised once
+            if job.exception() is not None:
+                raise job.exception()
+        self._jobs.append(self._pool.submit(fn, *args, **kwargs))
+
+    def wait(self) -> None:
+        jobs, self._jobs = self._jobs, []
+        for job in jobs:
+            job.result()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        self._pool.shutdown(wait=True)
+        if exc_type is None:
+            self.wait()
+
+
 # ---------------------------------------------------------------------------------------- progress
 
 

@@ -206,8 +206,8 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     assert train.main(argv) == 130
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("interrupted; ") and "run the same command again" in err and "--resume" not in err
-    # its rollouts stopped with the rest: no thread left playing, nothing half-written
-    assert not [t for t in threading.enumerate() if t.name == "jaxadapter-rollouts"]
+    # its rollouts and figures stopped with the rest: no thread left playing or drawing, nothing half-written
+    assert not [t for t in threading.enumerate() if t.name.startswith(("jaxadapter-rollouts", "jaxadapter-figures"))]
     assert not (tmp_path / "grid" / "vpt-transformer" / "rollouts" / "summary.json").exists()
     after = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir()
              if p.is_dir() and not p.name.startswith(".")}

@@ -25,6 +25,7 @@ from jaxadapter.data.sampling import TrainError
 from jaxadapter.training import adapters, checkpoint
 from jaxadapter.training import loop as training
 from jaxadapter.training.config import DataConfig, OptimConfig, TrainConfig
+from jaxadapter.utils import Background
 
 
 class StandInEpisode:
@@ -129,9 +130,15 @@ def test_training_beats_the_class_prior_and_writes_the_run(tmp_path):
     assert any(f"{m}" in " ".join(logs) for m in ("val CE",))
 
 
-def test_resume_equals_an_uninterrupted_run(tmp_path):
-    cache = make_standin(seed=1)
-    full = training.train(cache, tmp_path / "full", CFG, log=lambda m: None)
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """An uninterrupted run on ``make_standin(seed=1)``: ``(cache, run folder, record)``."""
+    cache, run_dir = make_standin(seed=1), tmp_path_factory.mktemp("full") / "full"
+    return cache, run_dir, training.train(cache, run_dir, CFG, log=lambda m: None)
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path, full_run):
+    cache, full_dir, full = full_run
 
     class Stop(Exception):
         pass
@@ -147,7 +154,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:
         f.write('{"kind": "train", "epoch": 2, "st')  # a line torn by the interruption
     resumed = training.train(cache, tmp_path / "cut", CFG, resume=True, log=lambda m: None)
-    a, _ = _tensors(tmp_path / "full" / "checkpoint.safetensors")
+    a, _ = _tensors(full_dir / "checkpoint.safetensors")
     b, _ = _tensors(tmp_path / "cut" / "checkpoint.safetensors")
     assert sorted(a) == sorted(b)
     for k in a:
@@ -161,6 +168,44 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
                                          r"optim.lr=0.003 \(now 0.001\)"):
         training.train(cache, tmp_path / "cut", dataclasses.replace(CFG, optim=OptimConfig(lr=1e-3)), resume=True,
                        log=lambda m: None)
+
+
+def test_a_background_writer_writes_the_same_run_and_a_lost_checkpoint_costs_only_its_epoch(tmp_path, full_run):
+    """run_grid's writer thread: the same checkpoint and metrics as written in line; the last figure left to the
+    caller (draw_curves, from the run's files); a checkpoint the process died before writing leaves the metrics
+    ahead of it, and resuming cuts them back and trains that epoch again, to the same end."""
+    cache, full_dir, full = full_run
+    quiet = lambda m: None  # noqa: E731
+    with Background("writer") as writer:
+        training.train(cache, tmp_path / "bg", CFG, log=quiet, writer=writer, last_curves=False)
+    assert not (tmp_path / "bg" / "curves.png").exists()
+    img = cv2.imread(str(training.draw_curves(tmp_path / "bg")))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 800
+
+    class DiesBeforeTheLastCheckpoint:
+        def submit(self, fn, *args):
+            if not (fn is checkpoint._write and args[2]["epoch"] == "2"):
+                fn(*args)
+
+    training.train(cache, tmp_path / "lost", CFG, log=quiet, writer=DiesBeforeTheLastCheckpoint())
+    _, meta = _tensors(tmp_path / "lost" / "checkpoint.safetensors")
+    kinds = [json.loads(line)["kind"] for line in (tmp_path / "lost" / "metrics.jsonl").read_text().splitlines()]
+    assert meta["epoch"] == "1" and kinds.count("epoch") == 2
+    resumed = training.train(cache, tmp_path / "lost", CFG, resume=True, log=quiet)
+    strip = lambda eps: [{k: v for k, v in e.items() if "seconds" not in k} for e in eps]  # noqa: E731
+    assert strip(resumed["epochs"]) == strip(full["epochs"])
+    a = _tensors(full_dir / "checkpoint.safetensors")[0]
+    for other in ("bg", "lost"):
+        b = _tensors(tmp_path / other / "checkpoint.safetensors")[0]
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{other}: {k}")
+    assert _epoch_lines(tmp_path / "bg") == _epoch_lines(full_dir) == _epoch_lines(tmp_path / "lost")
+
+
+def _epoch_lines(run_dir) -> list[dict]:
+    lines = map(json.loads, (run_dir / "metrics.jsonl").read_text().splitlines())
+    return [{k: v for k, v in r.items() if "seconds" not in k and "per_s" not in k} for r in lines if r["kind"] == "epoch"]
 
 
 def test_checkpoint_round_trip_and_what_does_not_fit(tmp_path):

@@ -1,5 +1,6 @@
 """jaxadapter.utils: atomic writes give the mode an ordinary open() gives (umask respected), the flat <-> tree
-round trip, and that every file the package writes goes through them or through an ordinary open()."""
+round trip, that every file the package writes goes through them or through an ordinary open(), and the
+background jobs' order, errors and Ctrl-C."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import contextlib
 import os
 import re
 import stat
+import threading
+import time
 from pathlib import Path
 
 import jax
@@ -16,7 +19,7 @@ import pytest
 from jaxadapter.backbones import siglip
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.data.features import CacheWriter
-from jaxadapter.utils import atomic_write_bytes, atomic_write_json, flatten, unflatten
+from jaxadapter.utils import Background, atomic_write_bytes, atomic_write_json, flatten, unflatten
 
 PACKAGE = Path(__file__).resolve().parents[1] / "jaxadapter"
 
@@ -113,3 +116,35 @@ def test_flatten_round_trip():
     assert sorted(flat) == ["a/b", "a/c/0", "a/c/1/d", "e"]
     back = unflatten(flat)
     assert isinstance(back["a"]["c"], list) and back["a"]["c"][1]["d"].tolist() == [0, 1, 2]
+
+
+def test_background_jobs_run_in_order_and_their_errors_reach_the_caller():
+    done, started, release = [], threading.Event(), threading.Event()
+    with Background("test") as bg:
+        for i in range(5):
+            bg.submit(done.append, i)
+        bg.wait()
+        assert done == [0, 1, 2, 3, 4] and [t for t in threading.enumerate() if t.name.startswith("jaxadapter-test")]
+        bg.submit(_fail, "figure")
+        with pytest.raises(ValueError, match="figure"):  # by wait() ...
+            bg.wait()
+        bg.submit(_fail, "again")
+        time.sleep(0.2)
+        with pytest.raises(ValueError, match="again"):  # ... and, once it has failed, by the next submit()
+            bg.submit(done.append, "never")
+    assert "never" not in done and not [t for t in threading.enumerate() if t.name.startswith("jaxadapter-test")]
+
+    # leaving on an exception (Ctrl-C) finishes the jobs given (a checkpoint taken is kept), raising none of their errors
+    with pytest.raises(KeyboardInterrupt), Background("test") as bg:
+        bg.submit(lambda: (started.set(), release.wait(5), done.append("running")))
+        bg.submit(done.append, "queued")
+        bg.submit(_fail, "hidden by the interrupt")
+        started.wait(5)
+        threading.Timer(0.2, release.set).start()
+        raise KeyboardInterrupt
+    assert done[-2:] == ["running", "queued"]
+    assert not [t for t in threading.enumerate() if t.name.startswith("jaxadapter-test")]
+
+
+def _fail(what: str):
+    raise ValueError(what)

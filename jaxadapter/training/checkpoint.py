@@ -60,10 +60,9 @@ def named_leaves(tree, prefix: str) -> dict[str, np.ndarray]:
     return {f"{prefix}/{leaf_name(p)}": np.array(v, order="C") for p, v in leaves}
 
 
-def save(path, params, opt_state, *, config: TrainConfig, step: int, epoch: int, ratio) -> None:
-    """Write params, optimiser state and the prior correction ``ratio`` to ``path`` (atomically)."""
-    from safetensors.numpy import save as save_tensors
-
+def save(path, params, opt_state, *, config: TrainConfig, step: int, epoch: int, ratio, writer=None) -> None:
+    """Write params, optimiser state and the prior correction ``ratio`` to ``path`` (atomically); with ``writer``
+    (a :class:`jaxadapter.utils.Background`) they are copied to the host here and written in its thread."""
     tensors = {**named_leaves(params, "params"), **named_leaves(opt_state, "opt")}
     tensors["prior/button_ratio"] = np.asarray(ratio[0], np.float32)
     tensors["prior/camera_ratio"] = np.asarray(ratio[1], np.float32)
@@ -73,6 +72,15 @@ def save(path, params, opt_state, *, config: TrainConfig, step: int, epoch: int,
         "epoch": str(int(epoch)),
         "train_config": json.dumps(config.to_dict(), sort_keys=True),
     }
+    if writer is None:
+        _write(path, tensors, meta)
+    else:
+        writer.submit(_write, path, tensors, meta)
+
+
+def _write(path, tensors: dict, meta: dict) -> None:
+    from safetensors.numpy import save as save_tensors
+
     atomic_write_bytes(path, save_tensors(tensors, metadata=meta))
 
 

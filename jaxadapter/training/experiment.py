@@ -10,6 +10,7 @@ are evaluated on the same validation windows, and everything goes to ``runs/NAME
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -24,7 +25,7 @@ from ..backbones import load_backbone, resolve_precision
 from ..data import features
 from ..data.extract import cache_for, extract
 from ..errors import TrainError
-from ..utils import atomic_write_json
+from ..utils import Background, atomic_write_json
 from . import checkpoint, plots
 from . import loop as training
 from .loop import backbone_label
@@ -143,58 +144,66 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
     if write:
         claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
-    started = time.perf_counter()
-    names_seen: dict[str, int] = {}
-    blind_runs: dict[str, dict] = {}  # history-only runs by configuration: the backbone cannot change them
-    while loaded:
-        bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
-        backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
-                                             auto=spec.precision == "auto")
-        log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
-            f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
-        extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
-        del backbone
-        cache = features.open_cache(cache_dir)
-        label = backbone_label(cache.kind)
-        base_cfg = None
-        for adapter, ablation in _runs(spec):
-            name = f"{label}-{adapter}" + ("" if ablation == "none" else f"-{ablation}")
-            names_seen[name] = names_seen.get(name, 0) + 1
-            if names_seen[name] > 1:
-                name = f"{name}-{names_seen[name]}"
-            ck = spec.run_dir / name / training.CHECKPOINT
-            recorded = checkpoint.read_config(ck) if spec.resume and ck.is_file() else None
-            cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
-            cfg = cfg if ablation == "none" else _ablated(cfg, ablation)
-            base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
-            blind = json.dumps(cfg.to_dict(), sort_keys=True) if ablation == "history-only" else None
-            if blind in blind_runs:  # no frame reaches it: the same windows and configuration give the same run
-                twin = blind_runs[blind]
-                log(f"[{name}] the history-only ablation sees no frame: it is {twin['name']} (same windows and "
-                    f"configuration), not trained again")
-                summary["runs"].append({**twin, "backbone": label, "backbone_path": str(bb_path), "name": name,
-                                        "same_as": twin["name"]})
-                continue
-            what = "" if ablation == "none" else f" ({ablation} ablation)"
-            log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
-            stage = staging_dir(spec.run_dir, name, spec.overwrite and write)
-            record = training.train(cache, stage, cfg, resume=spec.resume, log=log)
+    # checkpoints and figures are written in a thread of their own while the training goes on (a figure is
+    # 0.3-0.8 s of Python, a checkpoint 50 ms, 7 figures and 28 checkpoints in the demo); it is drained
+    # before a run's folder is renamed and before run_grid returns
+    with Background("writer") as writer:
+        started = time.perf_counter()
+        names_seen: dict[str, int] = {}
+        blind_runs: dict[str, dict] = {}  # history-only runs by configuration: the backbone cannot change them
+        while loaded:
+            bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
+            backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
+                                                 auto=spec.precision == "auto")
+            log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
+                f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
+            extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+            del backbone
+            cache = features.open_cache(cache_dir)
+            label = backbone_label(cache.kind)
+            base_cfg = None
+            for adapter, ablation in _runs(spec):
+                name = f"{label}-{adapter}" + ("" if ablation == "none" else f"-{ablation}")
+                names_seen[name] = names_seen.get(name, 0) + 1
+                if names_seen[name] > 1:
+                    name = f"{name}-{names_seen[name]}"
+                ck = spec.run_dir / name / training.CHECKPOINT
+                recorded = checkpoint.read_config(ck) if spec.resume and ck.is_file() else None
+                cfg = train_cfg_for(adapter, int(cache.feature_dim), recorded)
+                cfg = cfg if ablation == "none" else _ablated(cfg, ablation)
+                base_cfg = base_cfg or cfg  # the baselines are scored on the first run's split and windows
+                blind = json.dumps(cfg.to_dict(), sort_keys=True) if ablation == "history-only" else None
+                if blind in blind_runs:  # no frame reaches it: the same windows and configuration give the same run
+                    twin = blind_runs[blind]
+                    log(f"[{name}] the history-only ablation sees no frame: it is {twin['name']} (same windows and "
+                        f"configuration), not trained again")
+                    summary["runs"].append({**twin, "backbone": label, "backbone_path": str(bb_path), "name": name,
+                                            "same_as": twin["name"]})
+                    continue
+                what = "" if ablation == "none" else f" ({ablation} ablation)"
+                log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
+                stage = staging_dir(spec.run_dir, name, spec.overwrite and write)
+                record = training.train(cache, stage, cfg, resume=spec.resume, log=log, writer=writer,
+                                        last_curves=False)
+                if write:
+                    writer.wait()  # nothing is writing into the folder while it moves
+                    replace_run(spec.run_dir, name, stage)
+                    writer.submit(training.draw_curves, spec.run_dir / name)
+                record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name,
+                               "ablation": ablation, "run_dir": str(spec.run_dir / name)})
+                summary["runs"].append(record)
+                if blind is not None:
+                    blind_runs[blind] = record
+                if on_run is not None:
+                    on_run(record)
+            for key, value in training.baselines(cache, base_cfg).items():
+                summary["baselines"].setdefault(key, value)
             if write:
-                replace_run(spec.run_dir, name, stage)
-            record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name,
-                           "ablation": ablation, "run_dir": str(spec.run_dir / name)})
-            summary["runs"].append(record)
-            if blind is not None:
-                blind_runs[blind] = record
-            if on_run is not None:
-                on_run(record)
-        for key, value in training.baselines(cache, base_cfg).items():
-            summary["baselines"].setdefault(key, value)
-        if write:
-            atomic_write_json(spec.run_dir / "summary.json", summary)
-            # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
-            if not loaded or time.perf_counter() - started >= COMPARE_EVERY_S:
-                plots.comparison(spec.run_dir / "compare.png", summary, title=f"{spec.run_dir.name}: backbones x adapters")
+                atomic_write_json(spec.run_dir / "summary.json", summary)
+                # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
+                if not loaded or time.perf_counter() - started >= COMPARE_EVERY_S:
+                    writer.submit(plots.comparison, spec.run_dir / "compare.png", copy.deepcopy(summary),
+                                   title=f"{spec.run_dir.name}: backbones x adapters")
     if write and spec.overwrite:
         finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | {"summary.json", "compare.png"})
     return summary

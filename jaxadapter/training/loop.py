@@ -272,6 +272,8 @@ def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int,
     """(optimizer, train step, eval step) for one adapter, schedule and mesh; cached so that runs with the
     same configuration in one process (a resume, a test suite) compile once."""
     tx = make_optimizer(ocfg, total_steps)
+    # the state's init jitted: eagerly it is a call per leaf, 50-60 ms a run at the demo's sizes, 3 ms jitted
+    tx = optax.GradientTransformation(jax.jit(tx.init), tx.update)
     return tx, make_train_step(acfg, tx, mesh), make_eval_step(acfg, mesh)
 
 
@@ -441,7 +443,6 @@ class RunState:
     step: int = 0
     epoch: int = 0
     epochs: list = field(default_factory=list)  # public per-epoch records
-    train_points: list = field(default_factory=list)  # (fractional epoch, train loss) as logged
     curves_drawn_at: float = 0.0  # time.perf_counter() of the last curves.png, or of this process's start on the run
 
 
@@ -477,9 +478,7 @@ def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: 
         if plan.write:
             _write_metrics(run.metrics, kept)
         log(f"[{run.name}] resuming after epoch {ck.epoch} (step {ck.step}) from {run.checkpoint}")
-        return RunState(ck.params, ck.opt_state, ck.step, ck.epoch,
-                        [_public_epoch(r) for r in kept if r.get("kind") == "epoch"],
-                        [(r["epoch_frac"], r["loss"]) for r in kept if r.get("kind") == "train" and r.get("loss") is not None])
+        return RunState(ck.params, ck.opt_state, ck.step, ck.epoch, [_public_epoch(r) for r in kept if r.get("kind") == "epoch"])
     if resume:
         log(f"[{run.name}] nothing to resume in {run.dir}; starting a new run")
     if plan.write:
@@ -547,7 +546,6 @@ class _LossLog:
                "loss": float(vals.mean()), "samples_per_s": done / max(time.perf_counter() - self.t0, 1e-9)}
         if self.plan.write:
             _append_metrics(self.run.metrics, [rec])
-        self.state.train_points.append((rec["epoch_frac"], rec["loss"]))
         self.bar.set_postfix_str(f"loss {rec['loss']:.4f}")
         self.pending = []
 
@@ -598,18 +596,35 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
             "train_samples_per_s": plan.steps_per_epoch * plan.batch / seconds}
 
 
-def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, rec: dict, log) -> None:
-    """Checkpoint, metrics line, curves (process 0) and a log line for the epoch just finished (``rec``)."""
+def draw_curves(run_dir) -> Path:
+    """``run_dir/curves.png`` (:func:`jaxadapter.training.plots.training_curves`) from the run's files: the losses
+    and epoch records of ``metrics.jsonl``, the title and the class prior's line from ``run.json``."""
+    run = RunFiles(Path(run_dir))
+    info = json.loads(run.run_json.read_text())
+    records = _read_metrics(run.metrics)
+    epochs = [r for r in records if r.get("kind") == "epoch"]
+    points = [(r["epoch_frac"], r["loss"]) for r in records if r.get("kind") == "train" and r.get("loss") is not None]
+    title = f"{run.name}: {info['train_config']['adapter']['kind']} adapter on {info['backbone']['label']}"
+    return training_curves(run.curves, epochs, points, info.get("prior_baseline"), title=title)
+
+
+def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, rec: dict, log, writer=None,
+                  last_curves: bool = True) -> None:
+    """Checkpoint, metrics line, curves (process 0; written by ``writer``, a :class:`jaxadapter.utils.Background`,
+    if given) and a log line for the epoch just finished (``rec``)."""
     state.epoch = rec["epoch"]
     state.epochs.append(_public_epoch(rec))
     if plan.write:
         checkpoint.save(run.checkpoint, state.params, state.opt_state, config=cfg, step=state.step,
-                        epoch=rec["epoch"], ratio=plan.ratio)
+                        epoch=rec["epoch"], ratio=plan.ratio, writer=writer)
         _append_metrics(run.metrics, [rec])
         # a figure costs 0.3-0.6 s: drawn for the last epoch, and between only where epochs are long
-        if rec["epoch"] == cfg.epochs or time.perf_counter() - state.curves_drawn_at >= CURVES_EVERY_S:
-            title = f"{run.name}: {cfg.adapter.kind} adapter on {plan.backbone['label']}"
-            training_curves(run.curves, state.epochs, state.train_points, plan.prior_baseline, title=title)
+        last = rec["epoch"] == cfg.epochs
+        if (last and last_curves) or (not last and time.perf_counter() - state.curves_drawn_at >= CURVES_EVERY_S):
+            if writer is None:
+                draw_curves(run.dir)
+            else:
+                writer.submit(draw_curves, run.dir)
             state.curves_drawn_at = time.perf_counter()
     log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
         f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
@@ -618,14 +633,18 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
         f"{rec['train_samples_per_s']:.0f} samples/s, {rec['seconds']:.1f}s")
 
 
-def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> dict:
+def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, writer=None,
+          last_curves: bool = True) -> dict:
     """Train ``cfg.adapter`` on ``cache`` into ``run_dir``; returns the run's record.
 
     ``{"backbone": label, "adapter": kind, "params", "epochs": [{"epoch", "train_loss", "val_ce",
     "val_ce_buttons", "val_ce_camera", "val_ce_camera_on", "val_mae", "val_acc_buttons",
     "val_acc_camera", "step", "seconds", ...}, ...], "run_dir"}``. With ``resume`` a run whose checkpoint
     exists continues after its last finished epoch (the configuration must be the same); without, the
-    folder's previous checkpoint and metrics are replaced.
+    folder's previous checkpoint and metrics are replaced. ``writer`` (a :class:`jaxadapter.utils.Background`)
+    writes the run's checkpoints and draws its ``curves.png`` off this thread (a resume cuts the metrics back to
+    the checkpoint, should one be lost); ``last_curves=False`` leaves the figure after the last epoch to the caller (:func:`draw_curves`; :func:`jaxadapter.training.experiment.run_grid` draws it once the run's
+    folder is in place).
     """
     if not isinstance(cfg, TrainConfig):
         raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
@@ -650,7 +669,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print) -> 
         rec = {"kind": "epoch", "epoch": epoch, "step": state.step, **stats,
                **{k: _json_float(v) for k, v in _val_record(m).items()},
                "seconds": time.perf_counter() - t0, "eval_seconds": time.perf_counter() - te}
-        _record_epoch(run, state, plan, cfg, rec, log)
+        _record_epoch(run, state, plan, cfg, rec, log, writer, last_curves)
     return {"backbone": plan.backbone["label"], "adapter": cfg.adapter.kind, "params": n_params,
             "epochs": state.epochs, "run_dir": str(run.dir)}
 
@@ -706,6 +725,7 @@ __all__ = [
     "TrainError",
     "backbone_label",
     "baselines",
+    "draw_curves",
     "evaluate",
     "load_run",
     "make_batch",
