@@ -1138,7 +1138,7 @@ class SiglipBackbone:
         pre = default_preprocessing(config) if preprocessing is None else preprocessing
         _check_fits(pre, config, f"{path}/config.json" if path else "preprocessing")
         self.preprocessing = pre
-        self._table = jnp.asarray(pre.pixel_table())
+        self._table = jax.device_put(pre.pixel_table())
         self.kind = kind
         self.config = config
         self.source = source or {}
@@ -1150,7 +1150,8 @@ class SiglipBackbone:
         host = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
         if nn.compute_dtype(precision) != jnp.float32:  # the float32 weights are gone after the cast
             self.__dict__["identity"] = self._digest(host)
-        self.prepared = jax.tree_util.tree_map(jnp.asarray, with_precision(prepare(host), precision))
+        # device_put, not jnp.asarray: a compiled program per leaf shape otherwise (28 in the demo's, 0.3 s)
+        self.prepared = jax.device_put(with_precision(prepare(host), precision))
         del host
         self.feature_dim = config.hidden_size
         self.num_params = int(sum(math.prod(s) for s in want.values()))

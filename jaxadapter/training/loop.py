@@ -658,7 +658,7 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, wri
     state = _init_or_resume(run, plan, cfg, tx, resume, log)
     state.params, state.opt_state = distributed.replicate((state.params, state.opt_state), plan.mesh)
     _write_run_json(run, plan, cfg, n_params, cache)
-    ratio = tuple(jnp.asarray(r) for r in plan.ratio)
+    ratio = jax.device_put(tuple(plan.ratio))
     state.curves_drawn_at = time.perf_counter()  # the first figure after CURVES_EVERY_S of training, or at the end
     for epoch in range(state.epoch + 1, cfg.epochs + 1):
         t0 = time.perf_counter()

@@ -19,12 +19,12 @@ from __future__ import annotations
 import io
 import math
 from pathlib import Path
-
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator
+from typing import TYPE_CHECKING
 
 from ..utils import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 PRIOR_STYLE = {"color": "0.35", "linestyle": (0, (5, 3)), "linewidth": 1.6, "zorder": 3}
 COPY_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.8, "zorder": 3}
@@ -45,6 +45,8 @@ def _points(xs, ys) -> tuple[list, list]:
 
 
 def _style(ax, title: str, ylabel: str, last_epoch: float, legend: bool = True) -> None:
+    from matplotlib.ticker import MaxNLocator
+
     ax.set_title(title, fontsize=11)
     ax.set_xlabel("epoch")
     ax.set_ylabel(ylabel)
@@ -70,6 +72,8 @@ def _prior_line(ax, value, label: str = "class prior (val)", style=PRIOR_STYLE) 
 
 
 def _write(fig: Figure, path) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     buf = io.BytesIO()
     FigureCanvasAgg(fig)
     fig.savefig(buf, format="png", dpi=100)
@@ -82,6 +86,8 @@ def _figure(title: str, n_legend_rows: int, rows: int = 1, cols: int = 2, constr
     """A figure of ``rows x cols`` panels with room for legends below them; ``constrained``: matplotlib's
     constrained layout, else fixed margins (for one row of panels whose legends sit below each axis: the
     layout solver costs ~0.4 s a figure, a third of drawing one, and a run's curves are drawn every run)."""
+    from matplotlib.figure import Figure  # imported with the first figure (0.3 s): a run need not wait for it
+
     height = (4.6 + 0.22 * n_legend_rows) * rows
     fig = Figure(figsize=(6 * cols, height), layout="constrained" if constrained else None)
     if not constrained:  # inches: y ticks and label left, title and suptitle above, x label and legend below
