@@ -5,7 +5,9 @@ into the cache (resuming whatever is already there), then each adapter is traine
 transformer adapter also twice more as ablations, once with the frames withheld (``history-only``) and once
 with the action history withheld (``vision-only``), unless ``GridSpec.ablations`` is off; the baselines
 (class prior, "repeat the previous action", VPT's own pretrained head where a VPT backbone is in the grid)
-are evaluated on the same validation windows, and everything goes to ``runs/NAME/summary.json``.
+are evaluated on the same validation windows, and everything goes to ``runs/NAME/summary.json``. The runs'
+checkpoints and figures are written by one background thread (:class:`jaxadapter.utils.Background`) while
+the next epochs train.
 """
 
 from __future__ import annotations

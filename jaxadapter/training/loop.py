@@ -9,6 +9,10 @@
       metrics.jsonl             {"kind": "train", ...} every ``log_every`` steps, {"kind": "epoch", ...}
       curves.png                train / val CE and val MAE against epoch (jaxadapter.training.plots), drawn
                                 after the last epoch and after any epoch that ends 30 s after the last drawing
+                                (:func:`draw_curves`, from the files above)
+
+With ``writer`` (:class:`jaxadapter.utils.Background`, as :func:`jaxadapter.training.experiment.run_grid`
+passes it) the checkpoints and figures are written in that thread while the training goes on.
 
 It reads as its steps: :func:`plan_run` (split, windows, sampler, batch and step counts),
 :func:`_init_or_resume` (fresh parameters, or the last checkpoint's), then per epoch :func:`_train_epoch`
