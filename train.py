@@ -242,8 +242,9 @@ def _train(args) -> int:
         if player:
             print(player.table(summary))
             print()
-    for r in summary["runs"]:
-        print(f"curves: {spec.run_dir / r['name'] / 'curves.png'}")
+    for r in summary["runs"]:  # a history-only twin has no folder: its curves are its twin's
+        same = f"  ({r['name']} is the same run)" if r.get("same_as") else ""
+        print(f"curves: {spec.run_dir / r.get('same_as', r['name']) / 'curves.png'}{same}")
     print(f"comparison: {spec.run_dir / 'compare.png'}")
     print(f"summary: {spec.run_dir / 'summary.json'}  ({time.perf_counter() - start:.0f} s)")
     return 0

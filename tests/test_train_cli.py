@@ -66,6 +66,8 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
             assert set(e) >= {"epoch", "train_loss", "val_ce", "val_mae", "val_acc_buttons", "val_acc_camera"}
         assert (root / "runs" / "grid" / r["name"] / "curves.png").stat().st_size > 1000
     assert (root / "runs" / "grid" / "compare.png").stat().st_size > 1000
+    printed = [line.split()[1] for line in out.splitlines() if line.startswith("curves: ")]
+    assert len(printed) == len(summary["runs"]) and all(Path(p).is_file() for p in printed), printed
     prior = summary["baselines"]["prior"]
     assert set(summary["baselines"]) >= {"prior", "vpt_zero_shot"}
     for backbone in ("vpt", "siglip2"):

@@ -147,7 +147,7 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
         claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
     summary = {"runs": [], "baselines": {}}
     # checkpoints and figures are written in a thread of their own while the training goes on (a figure is
-    # 0.3-0.8 s of Python, a checkpoint 50 ms, 7 figures and 28 checkpoints in the demo); it is drained
+    # 0.3-0.8 s of Python, a checkpoint 50 ms: 8 figures and 28 checkpoints in the demo); it is drained
     # before a run's folder is renamed and before run_grid returns
     with Background("writer") as writer:
         started = time.perf_counter()

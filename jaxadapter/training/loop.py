@@ -482,7 +482,8 @@ def _init_or_resume(run: RunFiles, plan: RunPlan, cfg: TrainConfig, tx, resume: 
         if plan.write:
             _write_metrics(run.metrics, kept)
         log(f"[{run.name}] resuming after epoch {ck.epoch} (step {ck.step}) from {run.checkpoint}")
-        return RunState(ck.params, ck.opt_state, ck.step, ck.epoch, [_public_epoch(r) for r in kept if r.get("kind") == "epoch"])
+        epochs = [_public_epoch(r) for r in kept if r.get("kind") == "epoch"]
+        return RunState(ck.params, ck.opt_state, ck.step, ck.epoch, epochs)
     if resume:
         log(f"[{run.name}] nothing to resume in {run.dir}; starting a new run")
     if plan.write:
@@ -646,8 +647,9 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, wri
     "val_acc_camera", "step", "seconds", ...}, ...], "run_dir"}``. With ``resume`` a run whose checkpoint
     exists continues after its last finished epoch (the configuration must be the same); without, the
     folder's previous checkpoint and metrics are replaced. ``writer`` (a :class:`jaxadapter.utils.Background`)
-    writes the run's checkpoints and draws its ``curves.png`` off this thread (a resume cuts the metrics back to
-    the checkpoint, should one be lost); ``last_curves=False`` leaves the figure after the last epoch to the caller (:func:`draw_curves`; :func:`jaxadapter.training.experiment.run_grid` draws it once the run's
+    writes the run's checkpoints and draws its ``curves.png`` off this thread (a resume cuts the metrics back
+    to the checkpoint, should one be lost); ``last_curves=False`` leaves the figure after the last epoch to
+    the caller (:func:`draw_curves`; :func:`jaxadapter.training.experiment.run_grid` draws it once the run's
     folder is in place).
     """
     if not isinstance(cfg, TrainConfig):
