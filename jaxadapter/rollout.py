@@ -550,5 +550,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["SCORES", "AgentPolicy", "NullPolicy", "RandomPolicy", "ScriptedPolicy", "format_table", "label_classes",
-           "main", "play", "policy_classes", "run_rollouts", "training_prior", "OnlinePlayer", "Stopped"]
+__all__ = ["SCORES", "AgentPolicy", "NullPolicy", "OnlinePlayer", "RandomPolicy", "ScriptedPolicy", "Stopped",
+           "format_table", "label_classes", "main", "play", "policy_classes", "run_rollouts", "training_prior"]

@@ -152,6 +152,14 @@ class Background:
             self.wait()
 
 
+def run_or_submit(writer: Background | None, fn, *args) -> None:
+    """``fn(*args)`` now, or queued on ``writer`` where there is one."""
+    if writer is None:
+        fn(*args)
+    else:
+        writer.submit(fn, *args)
+
+
 # ---------------------------------------------------------------------------------------- progress
 
 

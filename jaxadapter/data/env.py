@@ -196,8 +196,8 @@ class SyntheticEnv:
         for s in w.inventory:
             if s is not None:
                 counts[s[0]] = counts.get(s[0], 0) + int(s[1])
-        return {"pov": None if view is None else cv2.cvtColor(view, cv2.COLOR_BGR2RGB), "inventory": counts, "hotbar": int(w.hotbar),
-                "isGuiOpen": bool(w.gui_open)}
+        pov = None if view is None else cv2.cvtColor(view, cv2.COLOR_BGR2RGB)
+        return {"pov": pov, "inventory": counts, "hotbar": int(w.hotbar), "isGuiOpen": bool(w.gui_open)}
 
 
 def _axis(it: Intent, plus: str, minus: str) -> int:

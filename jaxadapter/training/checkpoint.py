@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import TrainError
-from ..utils import atomic_write_bytes
+from ..utils import atomic_write_bytes, run_or_submit
 from . import adapters
 from .config import TrainConfig, differences
 
@@ -72,10 +72,7 @@ def save(path, params, opt_state, *, config: TrainConfig, step: int, epoch: int,
         "epoch": str(int(epoch)),
         "train_config": json.dumps(config.to_dict(), sort_keys=True),
     }
-    if writer is None:
-        _write(path, tensors, meta)
-    else:
-        writer.submit(_write, path, tensors, meta)
+    run_or_submit(writer, _write, path, tensors, meta)
 
 
 def _write(path, tensors: dict, meta: dict) -> None:

@@ -58,7 +58,15 @@ import jaxadapter.distributed as distributed
 
 from ..data import sampling
 from ..errors import TrainError
-from ..utils import atomic_write_bytes, atomic_write_json, compiled_yet, progress_bar, put_until_stopped, restart_clock
+from ..utils import (
+    atomic_write_bytes,
+    atomic_write_json,
+    compiled_yet,
+    progress_bar,
+    put_until_stopped,
+    restart_clock,
+    run_or_submit,
+)
 from . import adapters, checkpoint, losses
 from . import baselines as baseline_scores
 from .config import AntiCopyConfig, DataConfig, OptimConfig, TrainConfig
@@ -626,10 +634,7 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
         # a figure costs 0.3-0.6 s: drawn for the last epoch, and between only where epochs are long
         last = rec["epoch"] == cfg.epochs
         if (last and last_curves) or (not last and time.perf_counter() - state.curves_drawn_at >= CURVES_EVERY_S):
-            if writer is None:
-                draw_curves(run.dir)
-            else:
-                writer.submit(draw_curves, run.dir)
+            run_or_submit(writer, draw_curves, run.dir)
             state.curves_drawn_at = time.perf_counter()
     log(f"[{run.name}] epoch {rec['epoch']}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val CE {_f(rec['val_ce'])} "
         f"(buttons {_f(rec['val_ce_buttons'])}, camera {_f(rec['val_ce_camera'])}), val MAE {_f(rec['val_mae'], 5)}, "
