@@ -20,11 +20,11 @@ want to feed the recorded actions back instead of the agent's own (``jaxadapter.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import jaxadapter.actions as actions
@@ -73,15 +73,7 @@ class Agent:
         if temperature <= 0:
             raise AgentError(f"temperature must be > 0, got {temperature}")
         self.sample, self.seed, self.temperature = bool(sample), int(seed), float(temperature)
-        cfg, ablation = self.config, loaded["config"].anti_copy.ablation
-
-        @jax.jit
-        def _logits(params, feats_td, prev_sa, ratio_b, ratio_c):
-            feats_td, prev_sa = withhold(feats_td, prev_sa, ablation)  # an ablation run sees what it was trained on
-            bl, cl = adapters.apply(params, cfg, feats_td[None], prev_sa[None])
-            return jax.nn.log_softmax(bl[0] + ratio_b), jax.nn.log_softmax(cl[0] + ratio_c)
-
-        self._logits = _logits
+        self._logits = _logits_fn(self.config, loaded["config"].anti_copy.ablation)
         self.reset()
 
     @property
@@ -140,7 +132,7 @@ class Agent:
             raise AgentError("no frame yet: call predict(frame) or push_features(feature) first")
         feats = np.stack(self.frames)
         prev = np.stack(self.prev).astype(np.float32)
-        lb, lc = self._logits(self.params, jnp.asarray(feats), jnp.asarray(prev), self.ratio[0], self.ratio[1])
+        lb, lc = self._logits(self.params, jax.device_put(feats), jax.device_put(prev), self.ratio[0], self.ratio[1])
         lb, lc = np.asarray(lb, np.float64), np.asarray(lc, np.float64)
         if self.sample:
             b = int(self.rng.choice(lb.size, p=_softmax(lb / self.temperature)))
@@ -163,6 +155,21 @@ class Agent:
         p = self.predict(frame_rgb)
         self.record(p["button_class"], p["camera_class"])
         return to_env(p["button_class"], p["camera_class"])
+
+
+@functools.lru_cache(maxsize=8)
+def _logits_fn(cfg: adapters.AdapterConfig, ablation: str):
+    """``(params, feats [T, D], prev [T-1, 42], ratio_b, ratio_c) -> (button logp [8641], camera logp [121])``,
+    jitted once per adapter configuration and ablation: the agents of a grid (the same adapter on two 192-d
+    backbones) share one trace and one compiled program."""
+
+    @jax.jit
+    def logits(params, feats_td, prev_sa, ratio_b, ratio_c):
+        feats_td, prev_sa = withhold(feats_td, prev_sa, ablation)  # an ablation run sees what it was trained on
+        bl, cl = adapters.apply(params, cfg, feats_td[None], prev_sa[None])
+        return jax.nn.log_softmax(bl[0] + ratio_b), jax.nn.log_softmax(cl[0] + ratio_c)
+
+    return logits
 
 
 def to_env(button_class: int, camera_class: int) -> dict:

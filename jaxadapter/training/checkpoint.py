@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..errors import TrainError
@@ -150,7 +149,7 @@ def restore_tree(path, tensors: dict, prefix: str, like, what: str):
         if tuple(a.shape) != shape or a.dtype != dtype:
             raise TrainError(f"{path}: {name} is {a.dtype} {tuple(a.shape)} in the checkpoint but {what} "
                              f"needs {dtype} {shape}")
-        out.append(jnp.asarray(a))
+        out.append(jax.device_put(a))  # jnp.asarray would compile a program per leaf shape
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
