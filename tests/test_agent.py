@@ -87,6 +87,11 @@ def test_reset_and_sampling_are_reproducible(trained):
     a.reset()
     again = [a.act(f) for f in frames]
     assert json.dumps(first, default=lambda x: x.tolist()) == json.dumps(again, default=lambda x: x.tolist())
+    # another agent of the same adapter configuration shares the traced and compiled logits, and nothing else
+    b = Agent(None, root / "run", sample=True, seed=3)
+    assert b._logits is a._logits and b.stream is not a.stream
+    other = [b.act(f) for f in frames]
+    assert json.dumps(other, default=lambda x: x.tolist()) == json.dumps(first, default=lambda x: x.tolist())
     # sampling draws from the distribution: over many steps it does not always take the argmax
     a.reset()
     argmax_hits = 0
