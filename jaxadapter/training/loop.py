@@ -703,7 +703,7 @@ def load_run(run_dir) -> dict:
                          f"{info.get('format')!r}); train it again")
     ck = checkpoint.load(run.checkpoint)
     return {"run": info, "config": ck.config, "params": ck.params,
-            "ratio": tuple(jnp.asarray(r) for r in ck.ratio), "epoch": ck.epoch}
+            "ratio": jax.device_put(tuple(ck.ratio)), "epoch": ck.epoch}
 
 
 def _f(v, digits: int = 4) -> str:
