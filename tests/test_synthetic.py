@@ -299,3 +299,22 @@ def test_cli(tmp_path, capsys):
     assert synthetic_cli.main(["--out", str(tmp_path), "--episodes", "1", "--frames", "8", "--seed", "5", "--no-progress"]) == 0
     assert len(list(tmp_path.glob("*.mp4"))) == 1 and len(list(tmp_path.glob("*.jsonl"))) == 1
     assert "1 episode(s)" in capsys.readouterr().out
+
+
+def test_origins_name_each_recordings_simulation(tmp_path):
+    """synthetic.json maps every name the reader gives a recording (a whole episode, each segment, a joined
+    session) to its (seed, index, first frame); a second seed's write keeps the first's entries."""
+    whole = S.write_dataset(tmp_path, episodes=2, frames=12, seed=3, progress=False)
+    split = S.write_dataset(tmp_path / "split", episodes=1, frames=12, seed=4, progress=False, segment_frames=5)
+    assert [S.origin(tmp_path, ep.name) for ep in whole] == [S.Origin(3, 0, 0), S.Origin(3, 1, 0)]
+    stems = [m.stem for m, _ in split[0].segments]
+    assert [S.origin(tmp_path / "split", n) for n in stems] == [S.Origin(4, 0, k) for k in (0, 5, 10)]
+    joined, _ = C.find_episodes(tmp_path / "split", C.ReaderOptions(join_segments=True))
+    assert S.origin(tmp_path / "split", joined[0].name) == S.Origin(4, 0, 0)
+    S.write_dataset(tmp_path, episodes=1, frames=12, seed=9, progress=False)
+    assert S.origin(tmp_path, whole[1].name) == S.Origin(3, 1, 0)
+    assert S.origin(tmp_path, "not-a-recording") is None and S.origin(tmp_path / "none", whole[0].name) is None
+    # the frames a segment's origin names are the simulation's own: segment 2's first line is frame 5's
+    lines = [json.loads(x) for x in split[0].segments[1][1].read_text().splitlines()]
+    recs = [rec for _, rec, _ in S.simulate_episode(4, 0, 12, render=False)]
+    assert lines[0] == recs[5]

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..utils import progress_bar
+from ..utils import atomic_write_json, progress_bar
 from .contractor import CAMERA_SCALER, EpisodeFiles
 
 WIDTH, HEIGHT, FPS = 640, 360, 20
@@ -1216,10 +1216,60 @@ def write_dataset(out_dir, episodes: int, frames: int, seed: int, progress: bool
         else:
             for i in todo:
                 write_episode(out_dir, seed, i, frames, segment_frames, bar)
+        _write_origins(out_dir, seed, frames, segment_frames, episodes)
         return eps
     finally:
         if bar is not None:
             bar.close()
+
+
+ORIGINS = "synthetic.json"  # beside the recordings: which simulation each one is (Origin), for the floor and truth
+ORIGINS_FORMAT = "jaxadapter.synthetic/1"
+
+
+@dataclass(frozen=True)
+class Origin:
+    """The simulation behind a recording: episode ``(seed, index)``, whose frame ``first_frame`` is its frame 0
+    (a segment of a split episode starts later; a joined or whole episode at 0)."""
+
+    seed: int
+    index: int
+    first_frame: int = 0
+
+
+def _write_origins(out_dir: Path, seed: int, frames: int, segment_frames: int | None, episodes: int) -> None:
+    """``out_dir/synthetic.json``: every recording name (segment stems and, for a split episode, the session
+    prefix the reader joins them under) -> its :class:`Origin`. Other seeds' entries already there are kept."""
+    path = out_dir / ORIGINS
+    before = _read_origins(out_dir)
+    known = dict(before)
+    seg = segment_frames or frames
+    for i in range(episodes):
+        names = segment_names(seed, i, frames, segment_frames)
+        for k, n in enumerate(names):
+            known[n] = Origin(seed, i, k * seg)
+        if len(names) > 1:
+            known[session_prefix(seed, i)] = Origin(seed, i, 0)
+    if known != before or not path.is_file():
+        body = {n: [o.seed, o.index, o.first_frame] for n, o in sorted(known.items())}
+        atomic_write_json(path, {"format": ORIGINS_FORMAT, "episodes": body})
+
+
+def _read_origins(data_dir: Path) -> dict[str, Origin]:
+    path = Path(data_dir) / ORIGINS
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("format") != ORIGINS_FORMAT:
+            return {}
+        return {n: Origin(int(s), int(i), int(f)) for n, (s, i, f) in doc["episodes"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def origin(data_dir, name: str) -> Origin | None:
+    """The simulation behind recording ``name`` of ``data_dir`` (from its ``synthetic.json``, written by
+    :func:`write_dataset`), or None where there is none: real recordings, or synthetic ones written otherwise."""
+    return _read_origins(Path(data_dir)).get(name)
 
 
 def _write_side_by_side(out_dir: Path, seed: int, frames: int, segment_frames: int | None, todo: list[int],
