@@ -41,7 +41,8 @@ _NULL_BINARY = actions.binary_vector(*actions.classes_to_factored([0], [actions.
 class Agent:
     """``Agent(backbone_path, run_path, sample=False, seed=0)``; ``reset()``; ``act(frame_rgb) -> dict``.
 
-    ``backbone_path`` None takes the backbone folder recorded in the run's ``run.json``.
+    ``backbone_path`` None takes the backbone folder recorded in the run's ``run.json``, found as
+    :func:`jaxadapter.training.loop.recorded_folder` says (absolute, then relative to the run folder).
     ``temperature`` divides the logits when sampling.
     """
 
@@ -53,10 +54,12 @@ class Agent:
         self.config: adapters.AdapterConfig = loaded["config"].adapter
         self.ratio = loaded["ratio"]
         recorded = self.run.get("backbone", {}) or {}
-        if backbone_path is None:
-            backbone_path = recorded.get("path")
-            if not backbone_path:
-                raise AgentError(f"{self.run_path / 'run.json'}: records no backbone folder; pass backbone_path")
+        if backbone_path is None:  # given (--backbone) it comes first; else where run.json says
+            backbone_path, tried = training.recorded_folder(self.run_path, recorded, "path")
+            if backbone_path is None:
+                where = f"it is at none of {', '.join(tried)}" if tried else "it records none"
+                raise AgentError(f"{self.run_path / 'run.json'}: the run's backbone folder is not found ({where}); "
+                                 f"give the folder with --backbone DIR")
         self.backbone_path = str(backbone_path)
         self.backbone = load_backbone(backbone_path)
         if int(self.backbone.feature_dim) != int(self.config.feature_dim):

@@ -189,10 +189,11 @@ def _probs(logp, n: int, what: str) -> np.ndarray:
 def training_prior(run_dir, run: dict) -> tuple[np.ndarray, np.ndarray]:
     """The run's training prior ``(log p_button [8641], log p_camera [121])``: the smoothed class frequencies of
     its training targets (its split and windows), as the ``prior`` baseline of training uses them."""
-    cache_dir = (run.get("backbone") or {}).get("cache_dir")
-    if not cache_dir:
-        raise EnvError(f"{Path(run_dir) / training.RUN_JSON}: records no feature cache, so the random agent has no "
-                       "training prior")
+    cache_dir, tried = training.recorded_folder(run_dir, run.get("backbone") or {}, "cache_dir")
+    if cache_dir is None:
+        where = f"none of {', '.join(tried)} is there" if tried else "it records none"
+        raise EnvError(f"{Path(run_dir) / training.RUN_JSON}: the run's feature cache is not found ({where}), so the "
+                       "random agent has no training prior")
     try:
         cache = open_cache(cache_dir)
     except CacheError as e:

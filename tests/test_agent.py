@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -113,6 +114,33 @@ def test_wrong_backbone_is_refused(trained, tmp_path):
     agent = Agent(root / "bb", root / "run")
     with pytest.raises(AgentError, match=r"frame 0: expected uint8 RGB \[H, W, 3\]"):
         agent.act(np.zeros((8, 8), np.uint8))
+
+
+def test_the_recorded_backbone_is_found_from_any_folder_and_in_a_moved_copy(trained, tmp_path, monkeypatch):
+    """run.json records the backbone folder absolute and relative to the run: found from another current folder,
+    found in a copy moved with its weights, and when found nowhere the error names --backbone."""
+    root, bb = trained
+    monkeypatch.chdir(tmp_path)  # neither the run's nor the backbone's folder
+    recorded = json.loads((root / "run" / "run.json").read_text())["backbone"]
+    assert recorded["path"] == str((root / "bb").absolute()) and recorded["path_from_run"] == "../bb"
+    assert Path(recorded["cache_dir"] or "/").is_absolute()
+    assert Agent(None, root / "run").backbone.identity == bb.identity
+
+    moved = tmp_path / "clone"  # the runs and weights cloned elsewhere: the absolute path is someone else's
+    shutil.copytree(root / "bb", moved / "bb")
+    shutil.copytree(root / "run", moved / "run")
+    info = json.loads((moved / "run" / "run.json").read_text())
+    info["backbone"]["path"] = "/nonexistent/elsewhere/bb"
+    (moved / "run" / "run.json").write_text(json.dumps(info))
+    agent = Agent(None, moved / "run")
+    assert Path(agent.backbone_path).resolve() == (moved / "bb").resolve()
+
+    shutil.rmtree(moved / "bb")
+    with pytest.raises(AgentError) as e:
+        Agent(None, moved / "run")
+    msg = str(e.value)
+    assert "--backbone" in msg and "convert_weights" not in msg and "/nonexistent/elsewhere/bb" in msg
+    assert str(moved / "run" / "../bb") in msg and str(moved / "run" / "run.json") in msg
 
 
 def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):

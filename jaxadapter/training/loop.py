@@ -42,6 +42,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import queue
 import threading
 import time
@@ -397,22 +398,55 @@ def _json_float(v):
     return v if math.isfinite(v) else None
 
 
-def _backbone_info(cache) -> dict:
+def _backbone_info(cache, backbone_path=None, placed_at=None) -> dict:
+    """run.json's ``backbone``: the folders recorded twice, absolute (``path``, ``cache_dir``) and relative to the
+    run folder (``path_from_run``, ``cache_dir_from_run``: a clone or copy moved with its weights and caches);
+    :func:`recorded_folder` finds them again. ``backbone_path``: the folder the backbone was loaded from
+    (default: the one the cache's manifest names); ``placed_at``: where the run folder ends up (default: where
+    it trains)."""
     manifest = getattr(cache, "manifest", None) or {}
-    path = manifest.get("backbone_path") or None
+    path = str(backbone_path or "") or manifest.get("backbone_path") or None
     n = manifest.get("num_params")
     if n is None and path:
         n = _count_saved_params(Path(path) / "params.safetensors")
     kind = getattr(cache, "kind", manifest.get("kind"))
+    cache_dir = str(getattr(cache, "dir", "") or "")
     return {
         "kind": kind,
         "label": backbone_label(kind),
         "identity": getattr(cache, "identity", manifest.get("identity")),
-        "path": path,
+        **_recorded("path", path, placed_at),
         "feature_dim": int(cache.feature_dim),
         "num_params": n,
-        "cache_dir": str(getattr(cache, "dir", "") or ""),
+        **_recorded("cache_dir", cache_dir, placed_at),
     }
+
+
+def _recorded(key: str, path, placed_at) -> dict:
+    """``{key: absolute path, key_from_run: the same relative to the run folder placed_at}`` ("" or None kept)."""
+    if not path:
+        return {key: path}
+    absolute = Path(os.path.abspath(path))
+    out = {key: str(absolute)}
+    if placed_at is not None:
+        out[f"{key}_from_run"] = os.path.relpath(absolute, os.path.abspath(placed_at))
+    return out
+
+
+def recorded_folder(run_dir, backbone: dict, key: str = "path") -> tuple[Path | None, list[str]]:
+    """Where a folder that run.json's ``backbone`` records (``key``: ``"path"``, the backbone folder, or
+    ``"cache_dir"``, the feature cache) is now, and the places tried, in this order: the absolute path recorded;
+    the path recorded relative to the run folder (``KEY_from_run``: the runs moved or cloned together with
+    their weights and caches); a relative path recorded by an older run, taken from the current folder.
+    (A folder given on the command line, ``--backbone``, comes before all of them; the callers see to it.)"""
+    tried: list[str] = []
+    rel = backbone.get(f"{key}_from_run")
+    for p in (backbone.get(key), str(Path(run_dir) / rel) if rel else None):
+        if p and p not in tried:
+            tried.append(p)
+            if Path(p).is_dir():
+                return Path(p), tried
+    return None, tried
 
 
 def _count_saved_params(path: Path) -> int | None:
@@ -458,8 +492,9 @@ class RunState:
     curves_drawn_at: float = 0.0  # time.perf_counter() of the last curves.png, or of this process's start on the run
 
 
-def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
-    """Split, windows and class-balanced sampler of ``cache`` under ``cfg``; logs what it found."""
+def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run", backbone_path=None, placed_at=None) -> RunPlan:
+    """Split, windows and class-balanced sampler of ``cache`` under ``cfg``; logs what it found.
+    ``backbone_path``, ``placed_at``: what run.json records of the backbone (:func:`_backbone_info`)."""
     if int(cache.feature_dim) != cfg.adapter.feature_dim:
         raise TrainError(f"{getattr(cache, 'dir', None) or 'the feature cache'}: has {int(cache.feature_dim)}-d features "
                          f"but the adapter configuration says feature_dim {cfg.adapter.feature_dim}")
@@ -476,7 +511,8 @@ def plan_run(cache, cfg: TrainConfig, log=print, name: str = "run") -> RunPlan:
         f"{len(data.val_names)} validation episodes ({len(data.val)} windows); T={cfg.window}, "
         f"stride {cfg.data.stride}, batch {batch}, {steps} steps/epoch x {cfg.epochs} epochs")
     log(f"[{name}] {sampler.describe()}")
-    return RunPlan(data, sampler, sampler.log_prior_ratio(), batch, steps, steps * cfg.epochs, _backbone_info(cache),
+    return RunPlan(data, sampler, sampler.log_prior_ratio(), batch, steps, steps * cfg.epochs,
+                   _backbone_info(cache, backbone_path, placed_at),
                    baseline_scores.prior(data.train, data.val), mesh, distributed.local_rows(mesh, batch), distributed.is_main())
 
 
@@ -644,7 +680,7 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
 
 
 def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, writer=None,
-          last_curves: bool = True) -> dict:
+          last_curves: bool = True, backbone_path=None, placed_at=None) -> dict:
     """Train ``cfg.adapter`` on ``cache`` into ``run_dir``; returns the run's record.
 
     ``{"backbone": label, "adapter": kind, "params", "epochs": [{"epoch", "train_loss", "val_ce",
@@ -655,12 +691,14 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, wri
     writes the run's checkpoints and draws its ``curves.png`` off this thread (a resume cuts the metrics back
     to the checkpoint, should one be lost); ``last_curves=False`` leaves the figure after the last epoch to
     the caller (:func:`draw_curves`; :func:`jaxadapter.training.experiment.run_grid` draws it once the run's
-    folder is in place).
+    folder is in place). ``backbone_path``: the backbone folder the cache was made with, as run.json records it
+    (default: the one the cache's manifest names); ``placed_at``: where the run folder will be once in place, if
+    it trains elsewhere (an ``--overwrite`` trains under ``.overwrite/``), for run.json's relative paths.
     """
     if not isinstance(cfg, TrainConfig):
         raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     run = RunFiles(Path(run_dir))
-    plan = plan_run(cache, cfg, log, run.name)
+    plan = plan_run(cache, cfg, log, run.name, backbone_path, placed_at or run.dir)
     tx, train_step, eval_step = _compiled(cfg.adapter, cfg.optim, plan.total_steps, plan.mesh)
     n_params = adapters.param_count(cfg.adapter)
     adapters.check_budget(n_params, plan.backbone["num_params"], log=lambda m: log(f"[{run.name}] {m}"))
@@ -745,5 +783,6 @@ __all__ = [
     "make_train_step",
     "plan_run",
     "prepare_data",
+    "recorded_folder",
     "train",
 ]
