@@ -8,6 +8,9 @@ A backbone lives in a converted folder (``weights/NAME/``, written by ``convert_
   :class:`jaxadapter.backbones.idm.InverseDynamicsModel` (it labels videos: ``python -m jaxadapter.label``)
 * ``"siglip"`` (FixRes: SigLIP 1 and fixed-resolution SigLIP2) and ``"siglip2"`` (NaFlex)
   -> :class:`jaxadapter.backbones.siglip.SiglipBackbone`
+* ``"truth"`` (synthetic recordings only: the world's own state, replayed; no parameters)
+  -> :class:`jaxadapter.backbones.truth.TruthBackbone`
+* ``"pixels"`` (frames downsampled to a grid of RGB cells; a probe's control) -> :class:`jaxadapter.backbones.pixels.PixelsBackbone`
 
 Every backbone class offers:
 
@@ -37,7 +40,9 @@ import jaxadapter.nn as nn
 from ..errors import CheckpointError
 from .checkpoints import load_converted, save_converted
 from .idm import InverseDynamicsModel
+from .pixels import PixelsBackbone
 from .siglip import SiglipBackbone
+from .truth import TruthBackbone
 from .vpt import VPTBackbone
 
 PRECISIONS = tuple(nn.PRECISIONS)  # ("fp32", "bf16")
@@ -114,12 +119,14 @@ def load_backbone(path: str | os.PathLike, precision: str = "fp32"):
         return VPTBackbone.from_converted(config, params, source=source, path=str(path), precision=precision)
     if kind in ("siglip", "siglip2"):
         return SiglipBackbone.from_converted(kind, config, params, source=source, path=str(path), precision=precision)
+    if kind in ("truth", "pixels"):
+        return (TruthBackbone if kind == "truth" else PixelsBackbone).from_converted(config, path=str(path))
     if kind == "idm":
         raise CheckpointError(
             f"{path}: an inverse dynamics model (it labels videos with actions), not a backbone; "
             f"label videos with it: python -m jaxadapter.label --idm {path} --videos DIR"
         )
-    raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip or siglip2)")
+    raise CheckpointError(f"{path}/config.json: unknown backbone kind {kind!r} (expected vpt, siglip, siglip2, truth or pixels)")
 
 
 def load_idm(path: str | os.PathLike, precision: str = "fp32") -> InverseDynamicsModel:

@@ -120,6 +120,8 @@ def _preprocessing(bb) -> dict:
     the backbone applies its checkpoint's image processor, recorded in full under ``image_processor``; a cache
     made before that (resized by the reader) differs in ``resize`` and is refused as made otherwise.
     """
+    if not getattr(bb, "reads_pixels", True):  # the truth backbone: no frame is read
+        return dict(bb.preprocessing)
     size = reader_size(bb)
     out = {"reader": "jaxadapter.contractor.iter_episode_frames", "cursor": "drawn while isGuiOpen", "color": "RGB"}
     if size is not None:
@@ -136,9 +138,10 @@ class _Producer(threading.Thread):
     ``("error", ep, EpisodeError)``, and finally ``("done", None, None)`` or ``("crash", ep, exc)``.
     """
 
-    def __init__(self, contractor, episodes, options, size, chunk, prefetch):
+    def __init__(self, contractor, episodes, options, size, chunk, prefetch, pixels: bool = True):
         super().__init__(daemon=True, name="extract-decoder")
         self.c, self.episodes, self.options, self.size, self.chunk = contractor, episodes, options, size, chunk
+        self.pixels = pixels  # False: a backbone that reads no frame (truth) gets [t, 1, 1, 3] zeros per chunk
         self.q: queue.Queue = queue.Queue(maxsize=prefetch)
         self.stop = threading.Event()
 
@@ -151,7 +154,9 @@ class _Producer(threading.Thread):
                 actions = load_actions(self.c, ep, self.options)
                 if not self._put(("start", ep, actions)):
                     return
-                for frames in self.c.iter_episode_frames(ep, size=self.size, options=self.options, chunk=self.chunk):
+                chunks = (self.c.iter_episode_frames(ep, size=self.size, options=self.options, chunk=self.chunk)
+                          if self.pixels else _placeholders(len(actions["rows"]["frame"]), self.chunk))
+                for frames in chunks:
                     if not self._put(("frames", ep, frames)):
                         return
                 if not self._put(("end", ep, None)):
@@ -172,6 +177,11 @@ class _Producer(threading.Thread):
             except queue.Empty:
                 break
         self.join(timeout=5)
+
+
+def _placeholders(n: int, chunk: int):
+    for s in range(0, n, chunk):
+        yield np.zeros((min(chunk, n - s), 1, 1, 3), np.uint8)
 
 
 def load_actions(contractor, ep, options) -> dict:
@@ -236,7 +246,8 @@ class _EpisodeJob:
         self.pos = 0
         self.vpt = bb.kind == "vpt"
         # episodes end in chunks of every length: one compiled shape, not one per power of two
-        self.stream = _stream(bb, chunk)
+        # a backbone that encodes from the episode's own record (truth: its simulation replayed) says so
+        self.stream = bb.episode_stream(ep, actions) if hasattr(bb, "episode_stream") else _stream(bb, chunk)
         self.writer = cache.begin(ep.name)
         self.writer.stream("features", dtype, (self.length, int(bb.feature_dim)))
         if self.vpt:
@@ -541,7 +552,8 @@ def encode_pending(plan_: Plan, bb, options, dtype: str, chunk: int, prefetch: i
 def _encode_in_turn(plan_: Plan, episodes, bb, options, dtype, chunk, prefetch, tally, stop=None) -> None:
     """Decode ``episodes`` in a background thread and encode them one after the other on ``bb``'s device,
     refreshing the manifest at most every 30 s."""
-    producer = _Producer(contractor, episodes, options, reader_size(bb), chunk, prefetch)
+    producer = _Producer(contractor, episodes, options, reader_size(bb), chunk, prefetch,
+                         pixels=getattr(bb, "reads_pixels", True))
     producer.start()
     last_manifest = time.monotonic()
     try:
