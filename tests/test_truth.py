@@ -72,7 +72,11 @@ def test_features_follow_the_rays_and_state_of_a_recorded_episode():
         assert f[truth.PITCH] * 180 - 90 == pytest.approx(state["pitch"], abs=1e-3)
         seen_gui += state["isGuiOpen"]
         seen_reach += r.crosshair is not None
-        seen_target += bool(np.isin(r.block, S.TARGETS).any())
+        lab = truth.frame_labels(w, r)
+        assert lab["truth_reach"] == f[truth.REACH] and f[truth.CROSSHAIR + lab["truth_crosshair"]] == 1
+        assert lab["truth_wall"] == (f[truth.AHEAD] * S.VIEW_DIST < 1.5)
+        seen_target += lab["truth_target"] > 0
+        assert (lab["truth_target"] > 0) == bool((np.isin(r.block, S.TARGETS) & (r.dist < 12)).any())
         sim.step(sim.decide())
     assert seen_gui and seen_reach and seen_target  # the episode shows each of them
 
@@ -91,13 +95,16 @@ def test_the_cache_is_the_replay_of_each_recording(tmp_path):
         o = S.origin(data, ep.name)
         frames = np.asarray(ep.array("frame"))
         assert len(frames) < 60 and frames[-1] > len(frames) - 1  # rows are not every frame
-        sim, want = S.Simulation(o.seed, o.index), {}
+        sim, want, labels = S.Simulation(o.seed, o.index), {}, {}
         for i in range(60):
             sim.observe(render=False)
             want[i] = truth.encode_frame(sim.world, sim.rays)
+            labels[i] = truth.frame_labels(sim.world, sim.rays)
             sim.step(sim.decide())
         expect = np.stack([want[int(k)] for k in frames]).astype(np.float16)
         assert np.array_equal(np.asarray(ep.features), expect)
+        for key in truth.LABELS:  # the probes' labels, stored beside them
+            assert np.array_equal(ep.array(key), [labels[int(k)][key] for k in frames])
 
 
 def test_real_recordings_are_refused_with_their_name(tmp_path):

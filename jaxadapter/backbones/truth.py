@@ -34,6 +34,10 @@ dims                  n     what
 ``191``               1     0 (reserved)
 ====================  ====  ===========================================================================
 
+Beside the features the cache gets, per row, the :data:`LABELS` a probe is asked to read
+(:func:`frame_labels`: the crosshair block and reach, the nearest target block's screen third, a wall close
+ahead), so that :mod:`jaxadapter.probe` needs no second replay.
+
 Only the extraction job can use it (through :meth:`TruthBackbone.episode_stream`, which it calls with the
 episode and its rows): frames are not read at all, and a recording that is not a synthetic one (no
 ``synthetic.json`` entry beside it) stops the job with one error naming it.
@@ -111,6 +115,27 @@ def encode_frame(world: S.World, rays: S.Rays) -> np.ndarray:
     return out
 
 
+LABELS = {  # the truth a probe is asked to read (jaxadapter.probe), per cached row: name -> classes
+    "truth_crosshair": KINDS,  # the block face under the crosshair (crosshair_kind)
+    "truth_reach": ("no", "yes"),  # that block is within reach (attack works)
+    "truth_target": ("none", "left", "centre", "right"),  # the nearest log or ore within 12 blocks, by screen third
+    "truth_wall": ("no", "yes"),  # a wall within 1.5 blocks of the 16 centre columns (the player turns away)
+}
+TARGET_DIST, WALL_DIST = 12.0, 1.5  # the scripted player's own thresholds (Player._visible_target, _explore)
+
+
+def frame_labels(world: S.World, rays: S.Rays) -> dict[str, int]:
+    """The :data:`LABELS` of one observed frame, as class indices."""
+    ok = np.isin(rays.block, S.TARGETS) & (rays.dist < TARGET_DIST)
+    target = 0
+    if ok.any():  # the column the player would pick (Player._visible_target): the nearest such hit
+        col = int(np.flatnonzero(ok)[np.argmin(rays.dist[ok])])
+        target = 1 + min(3 * col // S.RW, 2)
+    c = S.RW // 2
+    return {"truth_crosshair": crosshair_kind(world, rays), "truth_reach": int(rays.crosshair is not None),
+            "truth_target": target, "truth_wall": int(rays.dist[c - 8 : c + 8].min() < WALL_DIST)}
+
+
 class ReplayStream:
     """Episode ``(seed, index)`` stepped forward with its own player's decisions, exactly as recorded."""
 
@@ -164,6 +189,12 @@ class TruthStream:
         self.frames = origin.first_frame + np.asarray(offsets)[segment] + np.asarray(rows["frame"])
         self.replay = ReplayStream(origin)
         self.pos = 0
+        self.labels: dict[str, list[int]] = {k: [] for k in LABELS}
+
+    def _row(self, sim) -> np.ndarray:
+        for k, v in frame_labels(sim.world, sim.rays).items():
+            self.labels[k].append(v)
+        return encode_frame(sim.world, sim.rays)
 
     def encode(self, frames) -> np.ndarray:
         t = len(frames)
@@ -171,7 +202,11 @@ class TruthStream:
         if len(want) != t:
             raise ExtractError(f"truth backbone: {t} frames asked past the episode's {len(self.frames)} rows")
         self.pos += t
-        return np.stack([self.replay.at(int(f), lambda sim: encode_frame(sim.world, sim.rays)) for f in want])
+        return np.stack([self.replay.at(int(f), self._row) for f in want])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The :data:`LABELS` of the rows encoded so far, int8 ``[rows]`` each (stored beside the features)."""
+        return {k: np.asarray(v, np.int8) for k, v in self.labels.items()}
 
 
 class _NoPixels:
@@ -230,4 +265,4 @@ def save_folder(out_dir: str | os.PathLike) -> Path:
                           source={"truth": "the synthetic world's own state, replayed"})
 
 
-__all__ = ["KINDS", "WIDTH", "TruthBackbone", "encode_frame", "column_kinds", "crosshair_kind", "save_folder"]
+__all__ = ["KINDS", "LABELS", "WIDTH", "frame_labels", "TruthBackbone", "encode_frame", "column_kinds", "crosshair_kind", "save_folder"]

@@ -304,6 +304,8 @@ class _EpisodeJob:
             value = np.asarray(self.actions[key])
             if value.ndim >= 1 and len(value) == self.length:
                 self.writer.save(key, value)
+        for key, value in getattr(self.stream, "arrays", dict)().items():  # per-row arrays a stream adds (truth's labels)
+            self.writer.save(key, np.asarray(value))
         return self.writer.commit({"length": self.length, "null_dropped": int(null_dropped), "sources": source_files,
                                    "labels": contractor.labels_kind(self.ep)})
 
