@@ -228,77 +228,112 @@ def _read_lines(jsonl_path: Path) -> list[dict]:
     return lines
 
 
-def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dict[str, np.ndarray]:
-    """VPT's per-line conversion; one row per line."""
-    t = len(lines)
-    bidx = A.BUTTON_INDEX
-    buttons = np.zeros((t, A.N_BUTTONS), np.uint8)
-    extra = np.zeros((t, len(_EXTRA_ENV)), np.uint8)
-    camera = np.zeros((t, 2), np.float64)
-    json_null = np.ones(t, bool)
-    hotbar = np.zeros(t, np.int64)
-    gui = np.zeros(t, bool)
-    mouse_xy = np.zeros((t, 2), np.float64)
+@dataclass
+class LineContext:
+    """What converting a line carries over from the lines before it in its file (both fixes restart at each
+    file): the line's 0-based ``index``, whether the attack button is taken as stuck, the previous line's
+    ``hotbar`` field. :func:`convert_line` advances it; copy it (``dataclasses.replace``) to convert
+    alternatives of one line from the same context (the oracle baseline's draws)."""
+
+    index: int = 0
+    attack_is_stuck: bool = False
+    last_hotbar: int = 0
+
+
+@dataclass(frozen=True)
+class LineAction:
+    """One line converted (before null dropping): ``buttons uint8 [20]``, ``extra uint8 [3]`` (ESC, pickItem,
+    swapHands), ``camera`` (pitch, yaw degrees), ``json_null`` (null for ``json_action_to_env_action``), the
+    line's ``hotbar`` and ``gui_open`` fields, ``mouse_xy`` (recorder pixels, 0 while no GUI is open)."""
+
+    buttons: np.ndarray
+    extra: np.ndarray
+    camera: tuple[float, float]
+    json_null: bool
+    hotbar: int
+    gui_open: bool
+    mouse_xy: tuple[float, float]
+
+
+def convert_line(line: dict, context: LineContext, options: ReaderOptions = ReaderOptions(),
+                 where: str = "line") -> LineAction:
+    """VPT's conversion of one jsonl line (``json_action_to_env_action`` with the stuck-attack and hotbar fixes),
+    given what the lines before it in the file left in ``context``, which it advances. ``where`` names the line
+    in errors."""
     num = (int, float)
-    def press(i: int, name: str) -> None:
-        # a mapped key or mouse button makes the line non-null for json_action_to_env_action
-        json_null[i] = False
+    bidx = A.BUTTON_INDEX
+    buttons = np.zeros(A.N_BUTTONS, np.uint8)
+    extra = np.zeros(len(_EXTRA_ENV), np.uint8)
+    json_null = True
+    keys = _get(line, "keyboard.keys", where, (list,), "a list of key names")
+    mbuttons = _get(line, "mouse.buttons", where, (list,), "a list of mouse button numbers")
+    new_buttons = _get(line, "mouse.newButtons", where, (list,), "a list of mouse button numbers")
+    dx = _get(line, "mouse.dx", where, num, "a number")
+    dy = _get(line, "mouse.dy", where, num, "a number")
+    h = _get(line, "hotbar", where, (int,), "an integer 0..8")
+    if not 0 <= h <= 8:
+        raise EpisodeError(f"{where}: field 'hotbar' must be 0..8, got {h}")
+    if not (np.isfinite(dx) and np.isfinite(dy)):
+        raise EpisodeError(f"{where}: mouse dx/dy must be finite, got {dx}, {dy}")
+    gui = bool(line.get("isGuiOpen", False))
+    mouse_xy = (0.0, 0.0)
+    if gui:
+        mouse_xy = (float(_get(line, "mouse.x", where, num, "a number")), float(_get(line, "mouse.y", where, num, "a number")))
+
+    if context.index == 0:
+        context.attack_is_stuck = new_buttons == [0]
+    elif context.attack_is_stuck and 0 in new_buttons:
+        context.attack_is_stuck = False
+    if context.attack_is_stuck:
+        mbuttons = [b for b in mbuttons if b != 0]
+
+    pressed = []
+    for j, key in enumerate(keys):
+        if not isinstance(key, str):
+            raise EpisodeError(f"{where}: keyboard.keys[{j}] must be a key name string, got {key!r:.40}")
+        name = KEYBOARD_BUTTON_MAPPING.get(key)
+        if name is not None:  # other keys VPT does not use
+            pressed.append(name)
+    pitch, yaw = dy * CAMERA_SCALER, dx * CAMERA_SCALER
+    if options.truncate_camera:
+        pitch, yaw = float(int(pitch)), float(int(yaw))
+    if dx != 0 or dy != 0:
+        json_null = False
+    pressed += [name for code, name in MOUSE_BUTTON_MAPPING.items() if code in mbuttons]
+    for name in pressed:  # a mapped key or mouse button makes the line non-null for json_action_to_env_action
+        json_null = False
         if name in bidx:
-            buttons[i, bidx[name]] = 1
+            buttons[bidx[name]] = 1
         else:
-            extra[i, _EXTRA_ENV.index(name)] = 1
+            extra[_EXTRA_ENV.index(name)] = 1
+    if h != context.last_hotbar:
+        buttons[bidx[f"hotbar.{h + 1}"]] = 1
+    context.last_hotbar = h
+    context.index += 1
+    return LineAction(buttons, extra, (float(pitch), float(yaw)), json_null, int(h), gui, mouse_xy)
 
-    attack_is_stuck = False
-    last_hotbar = 0
-    for i, line in enumerate(lines):
-        where = f"{jsonl_path}:{i + 1}"
-        keys = _get(line, "keyboard.keys", where, (list,), "a list of key names")
-        mbuttons = _get(line, "mouse.buttons", where, (list,), "a list of mouse button numbers")
-        new_buttons = _get(line, "mouse.newButtons", where, (list,), "a list of mouse button numbers")
-        dx = _get(line, "mouse.dx", where, num, "a number")
-        dy = _get(line, "mouse.dy", where, num, "a number")
-        h = _get(line, "hotbar", where, (int,), "an integer 0..8")
-        if not 0 <= h <= 8:
-            raise EpisodeError(f"{where}: field 'hotbar' must be 0..8, got {h}")
-        if not (np.isfinite(dx) and np.isfinite(dy)):
-            raise EpisodeError(f"{where}: mouse dx/dy must be finite, got {dx}, {dy}")
-        gui[i] = bool(line.get("isGuiOpen", False))
-        if gui[i]:
-            mouse_xy[i] = (_get(line, "mouse.x", where, num, "a number"), _get(line, "mouse.y", where, num, "a number"))
 
-        if i == 0:
-            attack_is_stuck = new_buttons == [0]
-        elif attack_is_stuck and 0 in new_buttons:
-            attack_is_stuck = False
-        if attack_is_stuck:
-            mbuttons = [b for b in mbuttons if b != 0]
-
-        for j, key in enumerate(keys):
-            if not isinstance(key, str):
-                raise EpisodeError(f"{where}: keyboard.keys[{j}] must be a key name string, got {key!r:.40}")
-            name = KEYBOARD_BUTTON_MAPPING.get(key)
-            if name is None:  # keys VPT does not use
-                continue
-            press(i, name)
-        pitch, yaw = dy * CAMERA_SCALER, dx * CAMERA_SCALER
-        if options.truncate_camera:
-            pitch, yaw = float(int(pitch)), float(int(yaw))
-        camera[i] = (pitch, yaw)
-        if dx != 0 or dy != 0:
-            json_null[i] = False
-        for code, name in MOUSE_BUTTON_MAPPING.items():
-            if code not in mbuttons:
-                continue
-            press(i, name)
-
-        hotbar[i] = h
-        if h != last_hotbar:
-            buttons[i, bidx[f"hotbar.{h + 1}"]] = 1
-        last_hotbar = h
-
-    bins = A.camera_to_bins(camera)
+def action_classes(buttons, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(camera_bins [T, 2], button_class [T], camera_class [T], policy_null [T])`` of converted lines'
+    ``buttons [T, 20]`` and ``camera [T, 2]`` degrees: VPT's bins and classes, and its BC step's null test (no
+    policy button and both camera bins at the null bin)."""
+    buttons = np.asarray(buttons, np.uint8)
+    bins = A.camera_to_bins(np.asarray(camera, np.float64).reshape(-1, 2))
     policy_null = ~buttons.any(axis=1) & np.all(bins == A.CAMERA_NULL_BIN, axis=1)
     button_class, camera_class = A.factored_to_classes(buttons, bins)
+    return bins, button_class, camera_class, policy_null
+
+
+def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dict[str, np.ndarray]:
+    """VPT's per-line conversion (:func:`convert_line`); one row per line."""
+    t = len(lines)
+    context = LineContext()
+    rows = [convert_line(line, context, options, f"{jsonl_path}:{i + 1}") for i, line in enumerate(lines)]
+    buttons = np.array([r.buttons for r in rows], np.uint8).reshape(t, A.N_BUTTONS)
+    extra = np.array([r.extra for r in rows], np.uint8).reshape(t, len(_EXTRA_ENV))
+    camera = np.array([r.camera for r in rows], np.float64).reshape(t, 2)
+    json_null = np.array([r.json_null for r in rows], bool).reshape(t)
+    bins, button_class, camera_class, policy_null = action_classes(buttons, camera)
     return {
         "buttons": buttons,
         "camera": camera,
@@ -309,9 +344,9 @@ def _convert(jsonl_path: Path, lines: list[dict], options: ReaderOptions) -> dic
         "esc": extra[:, 0],
         "pick_item": extra[:, 1],
         "swap_hands": extra[:, 2],
-        "hotbar": hotbar,
-        "gui_open": gui,
-        "mouse_xy": mouse_xy,
+        "hotbar": np.array([r.hotbar for r in rows], np.int64).reshape(t),
+        "gui_open": np.array([r.gui_open for r in rows], bool).reshape(t),
+        "mouse_xy": np.array([r.mouse_xy for r in rows], np.float64).reshape(t, 2),
         "frame": np.arange(t, dtype=np.int64),
     }
 

@@ -1051,36 +1051,12 @@ def simulate_episode(seed: int, index: int, frames: int, render: bool = True) ->
     sees the same ray hits), which is much faster.
     """
     sim = Simulation(seed, index)
-    world = sim.world
     stuck = sim.player.stuck_attack
     prev = Intent()
     for i in range(frames):
         frame, state = sim.observe(render)
-        cursor = list(world.cursor) if world.gui_open else [640.0, 360.0]
         it = sim.decide()
-        rec_new = it.buttons - prev.buttons  # the recorder reports real presses
-        if stuck and i > 0 and 0 in rec_new:
-            stuck = False
-        rec_buttons = it.buttons | {0} if stuck else it.buttons
-        if stuck and i == 0:
-            rec_new = rec_new | {0}
-        new_keys = sorted(it.keys - prev.keys)
-        chars = "".join(k[len(K) :] for k in new_keys if len(k) == len(K) + 1) if world.gui_open else ""
-        rec = {
-            "mouse": {
-                "x": cursor[0],
-                "y": cursor[1],
-                "dx": float(it.dx),
-                "dy": float(it.dy),
-                "scaledX": cursor[0] / 2.0,
-                "scaledY": cursor[1] / 2.0,
-                "dwheel": float(it.wheel),
-                "buttons": sorted(rec_buttons),
-                "newButtons": sorted(rec_new),
-            },
-            "keyboard": {"keys": sorted(it.keys), "newKeys": new_keys, "chars": chars},
-            **state,
-        }
+        rec, stuck_after = record_line(it, prev, stuck, i, sim.world, state)
         truth = {
             "keys": sorted(it.keys),
             "mouse_buttons": sorted(it.buttons),
@@ -1092,7 +1068,39 @@ def simulate_episode(seed: int, index: int, frames: int, render: bool = True) ->
         }
         yield frame, rec, truth
         sim.step(it)
-        prev = it
+        prev, stuck = it, stuck_after
+
+
+def record_line(it: Intent, prev: Intent, stuck: bool, i: int, world: World, state: dict) -> tuple[dict, bool]:
+    """The jsonl line the recorder writes for intent ``it`` at frame ``i`` of an episode, and whether the
+    recorder's stuck attack lasts after it. ``prev``: the intent of frame ``i - 1`` (``Intent()`` at 0);
+    ``stuck``: the stuck attack before this frame (``Player.stuck_attack`` at 0); ``world`` and ``state``:
+    the world as observed at this frame and its state fields (:meth:`Simulation.observe`)."""
+    cursor = list(world.cursor) if world.gui_open else [640.0, 360.0]
+    rec_new = it.buttons - prev.buttons  # the recorder reports real presses
+    if stuck and i > 0 and 0 in rec_new:
+        stuck = False
+    rec_buttons = it.buttons | {0} if stuck else it.buttons
+    if stuck and i == 0:
+        rec_new = rec_new | {0}
+    new_keys = sorted(it.keys - prev.keys)
+    chars = "".join(k[len(K) :] for k in new_keys if len(k) == len(K) + 1) if world.gui_open else ""
+    rec = {
+        "mouse": {
+            "x": cursor[0],
+            "y": cursor[1],
+            "dx": float(it.dx),
+            "dy": float(it.dy),
+            "scaledX": cursor[0] / 2.0,
+            "scaledY": cursor[1] / 2.0,
+            "dwheel": float(it.wheel),
+            "buttons": sorted(rec_buttons),
+            "newButtons": sorted(rec_new),
+        },
+        "keyboard": {"keys": sorted(it.keys), "newKeys": new_keys, "chars": chars},
+        **state,
+    }
+    return rec, stuck
 
 
 # ------------------------------------------------------------------------------------------ writing
@@ -1264,6 +1272,11 @@ def _read_origins(data_dir: Path) -> dict[str, Origin]:
         return {n: Origin(int(s), int(i), int(f)) for n, (s, i, f) in doc["episodes"].items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {}
+
+
+def origins(data_dir) -> dict[str, Origin]:
+    """Every recording name of ``data_dir``'s ``synthetic.json`` -> its :class:`Origin` (empty where there is none)."""
+    return _read_origins(Path(data_dir))
 
 
 def origin(data_dir, name: str) -> Origin | None:
