@@ -33,7 +33,10 @@ Scores of one episode (``SCORES``), counted by the world:
      "baselines": {"scripted": SCORES, "random": SCORES, "null": SCORES},
      "per_episode": [{"seed": s, "agent": SCORES, "scripted": SCORES, "random": SCORES, "null": SCORES}, ...]}
 
-with the top-level SCORES the means over the episodes. ``--video`` also writes
+with the top-level SCORES the means over the episodes. ``RUN_DIR/rollouts/progress.json`` holds every
+finished episode's scores with what they depend on (the checkpoint's hash, the backbone, ``--frames``,
+``--temperature``): run again, interrupted or not, the same rollouts play only the episodes not yet
+finished (with ``--video``, also those whose video is missing). ``--video`` also writes
 ``RUN_DIR/rollouts/seed-<s>.mp4`` per agent episode: the frames it saw with its action drawn on them
 (the buttons it holds, an arrow for the camera move, the scripted player's choice below) and the score so far.
 """
@@ -41,6 +44,8 @@ with the top-level SCORES the means over the episodes. ``--video`` also writes
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import sys
 import time
@@ -271,7 +276,8 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
 
     ``shared``: a dict kept across calls (the runs of a grid) in which the scripted and null agents' scores,
     which do not depend on the run, are reused by world and reader options instead of played again.
-    ``stop``: a ``threading.Event`` that ends the rollouts at the next step (:class:`Stopped`, nothing written).
+    ``stop``: a ``threading.Event`` that ends the rollouts at the next step (:class:`Stopped`; the episodes finished
+    before are kept in ``progress.json``).
     """
     run_dir = Path(run_dir)
     for name, v in (("episodes", episodes), ("frames", frames)):
@@ -291,7 +297,14 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
     out_dir.mkdir(parents=True, exist_ok=True)
     per_episode = []
     seconds = dict.fromkeys(POLICIES, 0.0)
+    progress = out_dir / PROGRESS
+    same = _progress_key(run_dir, agent, frames, temperature, truncate, policies["random"])
+    finished = _finished_episodes(progress, same)
     for s in seeds:
+        if s in finished and (not video or (out_dir / f"seed-{s}.mp4").is_file()):
+            per_episode.append(finished[s])
+            log(f"[{run_dir.name}] rollout seed {s}: played before, by the same agent ({progress}); not played again")
+            continue
         row: dict = {"seed": s}
         for name, policy in policies.items():
             key = (name, s, frames, truncate)
@@ -308,6 +321,8 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
             if shared is not None and name in ("scripted", "null"):
                 shared[key] = dict(row[name])
         per_episode.append(row)
+        finished[s] = row  # an interrupted rollout, run again, takes up after its finished episodes
+        atomic_write_json(progress, {"key": same, "episodes": [finished[k] for k in sorted(finished)]})
         a = row["agent"]
         log(f"[{run_dir.name}] rollout seed {s}: agent broke {a['blocks_broken']} blocks "
             f"(scripted {row['scripted']['blocks_broken']}), agreement buttons {a['agreement_buttons']:.3f} "
@@ -321,6 +336,30 @@ def run_rollouts(run_dir, episodes: int, frames: int, seed: int = DEFAULT_SEED, 
     log(f"[{run_dir.name}] rollouts: {episodes} x {frames} steps; agent {steps / max(seconds['agent'], 1e-9):.0f} steps/s "
         f"({seconds['agent']:.0f} s), baselines {sum(seconds[b] for b in BASELINES):.0f} s")
     return summary
+
+
+PROGRESS = "progress.json"  # OUT/progress.json: every finished episode's scores, and what played them
+
+
+def _progress_key(run_dir: Path, agent: Agent, frames: int, temperature, truncate: bool, random: RandomPolicy) -> dict:
+    """What an episode's scores depend on besides its seed: the adapter (its checkpoint's bytes), the backbone,
+    the episode length, the sampling, the labels and the random agent's prior."""
+    prior = hashlib.sha256(np.ascontiguousarray(random.p_b).tobytes() + np.ascontiguousarray(random.p_c).tobytes())
+    return {"checkpoint": hashlib.sha256((run_dir / training.CHECKPOINT).read_bytes()).hexdigest(),
+            "backbone": str(agent.backbone.identity), "precision": str(getattr(agent.backbone, "precision", "fp32")),
+            "frames": int(frames), "temperature": temperature, "truncate_camera": bool(truncate),
+            "random_prior": prior.hexdigest()}
+
+
+def _finished_episodes(path: Path, key: dict) -> dict[int, dict]:
+    """``{seed: row}`` of the episodes ``path`` holds that were played as ``key`` says (else none)."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(saved, dict) or saved.get("key") != json.loads(json.dumps(key)):
+        return {}
+    return {int(r["seed"]): r for r in saved.get("episodes", []) if isinstance(r, dict) and set(POLICIES) <= set(r)}
 
 
 # -------------------------------------------------------------------------------------------- video

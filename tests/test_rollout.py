@@ -197,3 +197,47 @@ def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(train
     player.close()
     assert time.perf_counter() - t0 < 30 and not player._thread.is_alive() and player.error is None
     assert not (tmp_path / "run" / "rollouts" / "summary.json").exists()  # stopped, so nothing written
+
+
+def test_an_interrupted_rollout_keeps_its_finished_episodes(trained, played, tmp_path, monkeypatch):
+    """Stopped in its second episode, the same rollouts run again play only that one, and score as if never
+    stopped; another checkpoint (another adapter) plays everything again."""
+    import threading
+
+    stop = threading.Event()
+    out = tmp_path / "out"
+
+    def stop_after_the_first(msg):
+        if "rollout seed 1000:" in msg:
+            stop.set()
+
+    with pytest.raises(R.Stopped):
+        R.run_rollouts(trained / "run", 2, 300, 1000, TEMPERATURE, log=stop_after_the_first, out_dir=out, stop=stop)
+    assert not (out / "summary.json").exists()
+    real, played_now = R.play, []
+
+    def counted(env, policy, seed, *a, **kw):
+        played_now.append((type(policy).__name__, seed))
+        return real(env, policy, seed, *a, **kw)
+
+    monkeypatch.setattr(R, "play", counted)
+    again = R.run_rollouts(trained / "run", 2, 300, 1000, TEMPERATURE, log=quiet, out_dir=out)
+    assert {seed for _, seed in played_now} == {1001} and len(played_now) == 4
+    assert again["per_episode"] == json.loads(json.dumps(played["per_episode"][:2]))
+
+    played_now.clear()
+    R.run_rollouts(trained / "run", 2, 300, 1000, TEMPERATURE, log=quiet, out_dir=out)  # finished: nothing to play
+    assert played_now == []
+    shutil.copytree(trained / "run", tmp_path / "retrained", ignore=shutil.ignore_patterns("rollouts"))
+    ck = tmp_path / "retrained" / training.CHECKPOINT
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(str(ck), framework="numpy") as f:  # another adapter: one weight changed
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    first = sorted(k for k in tensors if tensors[k].dtype.kind == "f")[0]
+    tensors[first] = tensors[first] + np.asarray(1e-3, tensors[first].dtype)
+    save_file(tensors, str(ck), metadata=meta)
+    shutil.copytree(out, tmp_path / "retrained" / "rollouts")
+    R.run_rollouts(tmp_path / "retrained", 1, 300, 1000, TEMPERATURE, log=quiet)
+    assert ("AgentPolicy", 1000) in played_now
