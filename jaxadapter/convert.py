@@ -8,6 +8,9 @@
 :mod:`jaxadapter.backbones`; nothing in a checkpoint is ever executed. For SigLIP the folder's
 ``preprocessor_config.json`` (its Hugging Face image processor) is recorded in the output's ``config.json``;
 the summary line says whether it came from that file or, without one, from the transformers class defaults.
+A full SigLIP model's folder (``Siglip(2)Model``) gives both towers, the text tower with the model's
+``logit_scale`` and ``logit_bias`` (:attr:`jaxadapter.backbones.siglip.SiglipBackbone.text`); a vision-only one
+gives the vision tower.
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ def parser(prog: str | None = None) -> argparse.ArgumentParser:
     p_idm.add_argument("--weights", type=Path, required=True, help="e.g. 4x_idm.weights")
     p_idm.add_argument("--out", type=Path, required=True, help="output folder, e.g. weights/idm-4x")
     for name, text in SIGLIP_FAMILIES.items():
-        p_sig = sub.add_parser(name, help=text, description=f"Convert {text}. The text tower is dropped.")
+        p_sig = sub.add_parser(name, help=text, description=f"Convert {text}. A full model's folder (Siglip(2)Model) "
+                                                            "converts the text tower too, with logit_scale and logit_bias.")
         p_sig.add_argument("--checkpoint", type=Path, required=True,
                            help="folder with config.json and model.safetensors / shards / pytorch_model.bin")
         p_sig.add_argument("--out", type=Path, required=True, help=f"output folder, e.g. weights/{name}-b16")
@@ -71,7 +75,8 @@ def convert(args: argparse.Namespace) -> int:
     save_converted(args.out, kind, config, params, source=source)
     # SigLIP: the image preprocessing recorded, and whether it is the folder's own or the class defaults
     pre = f"; {summary['preprocessing']}" if "preprocessing" in summary else ""
-    print(f"{kind}: {summary_line(summary)}{pre} -> {args.out}")
+    text = f"; {summary['text']}" if "text" in summary else ""  # SigLIP from a full model: the text tower
+    print(f"{kind}: {summary_line(summary)}{pre}{text} -> {args.out}")
     return 0
 
 

@@ -174,12 +174,15 @@ def tiny_folder(tmp_path_factory):
 
 def test_fixres_conversion_summary(fixres):
     hf, bb, summary = fixres
-    vision = {k: v for k, v in hf.state_dict().items() if k.startswith("vision_model.")}
+    sd = hf.state_dict()
+    vision = {k: v for k, v in sd.items() if k.startswith("vision_model.")}
     assert summary["kind"] == "siglip" and summary["model_type"] == "siglip"
-    assert summary["tensors"] == len(vision)
-    assert summary["parameters"] == bb.num_params == sum(v.numel() for v in vision.values())
-    assert "logit_scale" in summary["ignored"] and "logit_bias" in summary["ignored"]
-    assert any(k.startswith("text_model.") for k in summary["ignored"])
+    # a full model converts both towers and the logit scalars (tests/test_siglip_text.py); nothing is ignored
+    assert summary["tensors"] == len(sd) and summary["ignored"] == []
+    assert summary["tensors"] - summary["text_tensors"] - 2 == len(vision)
+    assert bb.num_params == sum(v.numel() for v in vision.values())
+    assert summary["parameters"] - summary["text_parameters"] - 2 == bb.num_params
+    assert bb.text is not None and bb.logit_scale == float(sd["logit_scale"][0])
     assert bb.kind == "siglip" and bb.feature_dim == 768 and bb.input_size == (224, 224)
 
 
@@ -324,7 +327,7 @@ def test_naflex_full_model_sharded(tmp_path):
     hf = _hf_naflex(layers=1, seed=6, full=True)
     hf.save_pretrained(tmp_path / "hf", max_shard_size="20MB")
     bb, summary = _convert_and_load(tmp_path / "hf", tmp_path / "jax")
-    assert "logit_scale" in summary["ignored"]
+    assert summary["ignored"] == [] and summary["text_tensors"] > 0 and bb.text is not None
     patches, shapes, mask = _naflex_batch(bb.config, 64, 7)
     with torch.no_grad():
         ref = hf.vision_model(pixel_values=_t(patches), pixel_attention_mask=_t(mask), spatial_shapes=_t(shapes))
@@ -412,9 +415,10 @@ def test_sparse_hub_configs_fill_defaults(tmp_path):
     hf = _hf_fixres(layers=1, seed=8, full=True)
     hf.save_pretrained(tmp_path / "full")
     (tmp_path / "full" / "config.json").write_text(json.dumps(
-        {"architectures": ["SiglipModel"], "model_type": "siglip", "text_config": {"vocab_size": 64},
+        {"architectures": ["SiglipModel"], "model_type": "siglip", "text_config": TINY_TEXT,
          "vision_config": {"num_hidden_layers": 1}}))
     kind, config, params, _ = S.convert_checkpoint(tmp_path / "full")
+    assert config.pop("text_config")["max_position_embeddings"] == 64  # a class default (tests/test_siglip_text.py)
     pre = config.pop("preprocessing")
     assert config.pop("preprocessing_from").startswith("no preprocessor_config.json")
     assert kind == "siglip" and config == S.config_to_dict(S.SiglipVisionConfig(num_hidden_layers=1))

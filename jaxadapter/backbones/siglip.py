@@ -1,4 +1,5 @@
-"""SigLIP and SigLIP2 vision towers in pure JAX: configs, forward passes, preprocessing, converter, backbone.
+"""SigLIP and SigLIP2 in pure JAX: the vision towers (configs, forward passes, preprocessing, backbone), the
+text tower and the full model's similarity, and the converter of a Hugging Face folder.
 
 Two variants, both a pre-LN ViT with a multi-head attention pooling ("MAP") head:
 
@@ -60,6 +61,20 @@ frames, for every ``resample``. The torchvision ("Fast") processors resize diffe
 :class:`SiglipBackbone` wraps either variant behind :mod:`jaxadapter.backbone`'s protocol; its feature is
 the MAP head's pooled embedding (``pooler_output``), or the mean of the last hidden states for a checkpoint
 saved without a head.
+
+**The text tower** (HF ``SiglipTextModel``; ``Siglip2TextModel`` is the same code, and FixRes and NaFlex
+checkpoints share it): token embedding plus learned positions (the first ``T``), the vision tower's pre-LN
+encoder block (:func:`encoder_layer`, reused), ``final_layer_norm``, then the LAST position (SigLIP is trained
+and used with ``padding="max_length"``, 64 tokens, so it is a pad token) through a linear ``head`` to
+``projection_size`` (:func:`apply_text`). No causal mask; an optional attention mask hides padded keys only,
+as transformers' ``create_bidirectional_mask`` does. The full model's similarity is
+``logits_per_text = normalise(text) @ normalise(image).T * exp(logit_scale) + logit_bias``
+(:func:`logits_per_text`). A folder saved for ``Siglip(2)Model`` converts both towers, completely or not at
+all: the text tower's tensors sit under ``text_model/`` (HF keys with ``.`` -> ``/``, linears transposed) with
+``logit_scale`` and ``logit_bias`` (``[1]`` each) beside the vision tower's, and ``config.json`` holds
+``text_config``. :class:`SiglipBackbone` loads them as ``backbone.text`` (:class:`SiglipText`):
+``encode_text(ids)``, ``logit_scale``, ``logit_bias``, ``logits_per_text(text, image)``; a vision-only folder
+has ``text`` None, as before.
 """
 
 from __future__ import annotations
@@ -81,7 +96,7 @@ import PIL.Image
 
 import jaxadapter.nn as nn
 
-from ..errors import BackboneError, CheckpointError, FrameError, UnsupportedPreprocessorError
+from ..errors import BackboneError, CheckpointError, FrameError, JaxAdapterError, UnsupportedPreprocessorError
 from ..utils import flatten, params_digest, unflatten
 from .checkpoints import assign_strict, check_tree_shapes, read_hf_state_dict
 
@@ -156,6 +171,27 @@ class Siglip2VisionConfig:
 
 AnyConfig = SiglipVisionConfig | Siglip2VisionConfig
 
+
+@dataclass(frozen=True)
+class SiglipTextConfig:
+    """The text tower of a SigLIP / SigLIP2 model (HF ``SiglipTextConfig`` = ``Siglip2TextConfig``: the same
+    fields and defaults, the same math). ``projection_size`` (the width of the pooled embedding, the ``head``'s
+    output) is ``hidden_size`` when not given, as in transformers."""
+
+    vocab_size: int = 32000
+    hidden_size: int = 768
+    intermediate_size: int = 3072
+    num_hidden_layers: int = 12
+    num_attention_heads: int = 12
+    max_position_embeddings: int = 64
+    hidden_act: str = "gelu_pytorch_tanh"
+    layer_norm_eps: float = 1e-6
+    projection_size: int | None = None
+
+    def __post_init__(self):
+        if self.projection_size is None:
+            object.__setattr__(self, "projection_size", self.hidden_size)
+
 KIND_OF = {SiglipVisionConfig: "siglip", Siglip2VisionConfig: "siglip2"}
 CONFIG_OF = {"siglip": SiglipVisionConfig, "siglip2": Siglip2VisionConfig}
 
@@ -227,6 +263,35 @@ def _validate(cfg: AnyConfig, filename: str) -> None:
         raise CheckpointError(f"{filename}: num_patches {cfg.num_patches} is not a square (the position grid is square)")
 
 
+def text_config_to_dict(cfg: SiglipTextConfig) -> dict:
+    """The JSON form stored as ``text_config`` in a converted folder's ``config.json``."""
+    return dataclasses.asdict(cfg)
+
+
+def text_config_from_dict(d: dict, filename: str = "config") -> SiglipTextConfig:
+    """A :class:`SiglipTextConfig` from :func:`text_config_to_dict` output or a HF ``text_config`` (sparse:
+    missing keys take transformers' class defaults; keys that change no tensor, like the token ids, are left)."""
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{filename}: the text config must be a JSON object, got {type(d).__name__}")
+    values = {}
+    for f in dataclasses.fields(SiglipTextConfig):
+        if f.name not in d or d[f.name] is None:
+            continue
+        v = d[f.name]
+        if f.name == "projection_size":  # its default is None (= hidden_size), so _check_field cannot type it
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise CheckpointError(f"{filename}: projection_size must be a positive integer, got {v!r}")
+            values[f.name] = v
+        else:
+            values[f.name] = _check_field(SiglipTextConfig, f, v, filename)
+    cfg = SiglipTextConfig(**values)
+    if cfg.hidden_size % cfg.num_attention_heads:
+        raise CheckpointError(
+            f"{filename}: hidden_size {cfg.hidden_size} is not divisible by num_attention_heads {cfg.num_attention_heads}"
+        )
+    return cfg
+
+
 _MODEL_TYPES = {
     "siglip": ("siglip", True),
     "siglip_vision_model": ("siglip", False),
@@ -242,6 +307,19 @@ def read_hf_config(folder: str | os.PathLike) -> AnyConfig:
     ``max_num_patches`` comes from ``preprocessor_config.json`` when the folder has one (else 256).
     """
     return _read_hf_config(folder)[0]
+
+
+def read_hf_text_config(folder: str | os.PathLike) -> SiglipTextConfig | None:
+    """The text tower's config of a HF folder saved for ``Siglip(2)Model``, or None for a vision-only folder
+    (``Siglip(2)VisionModel``). A full model always has a text tower: an absent or sparse ``text_config`` takes
+    transformers' class defaults, as ``SiglipConfig`` does."""
+    folder = Path(folder)
+    read_hf_config(folder)  # the model_type and the vision config first, with their errors
+    path = folder / "config.json"
+    top = _read_json_object(path)
+    if not _MODEL_TYPES[top["model_type"]][1]:
+        return None
+    return text_config_from_dict(top.get("text_config") or {}, f"{path} (text_config)")
 
 
 def read_hf_preprocessing(folder: str | os.PathLike) -> tuple[Preprocessing, bool]:
@@ -337,6 +415,38 @@ def param_spec(cfg: AnyConfig) -> Params:
     return spec
 
 
+def text_param_spec(cfg: SiglipTextConfig) -> Params:
+    """Every parameter of the text tower at its HF key's path without ``text_model.``: ``embeddings``
+    (``token_embedding/weight [V, D]``, ``position_embedding/weight [P, D]``, N(0, 1) like a fresh
+    ``nn.Embedding``), ``encoder/layers/i`` (the vision tower's block), ``final_layer_norm``, ``head`` (a linear
+    ``[D, projection_size]``)."""
+    d = cfg.hidden_size
+    return {
+        "embeddings": {
+            "token_embedding": {"weight": nn.Param((cfg.vocab_size, d), "normal", 1.0)},
+            "position_embedding": {"weight": nn.Param((cfg.max_position_embeddings, d), "normal", 1.0)},
+        },
+        "encoder": {"layers": [_layer_spec(d, cfg.intermediate_size) for _ in range(cfg.num_hidden_layers)]},
+        "final_layer_norm": nn.norm_spec(d),
+        "head": nn.dense_spec(d, cfg.projection_size),
+    }
+
+
+#: Top-level keys of a converted folder's tree that are not the vision tower's: the text tower and the
+#: full model's two contrastive scalars (each ``[1]``, as in the checkpoint).
+TEXT_KEYS = ("text_model", "logit_scale", "logit_bias")
+
+
+def model_param_shapes(cfg: AnyConfig, text_cfg: SiglipTextConfig | None) -> dict[str, tuple[int, ...]]:
+    """Flat ``{path: shape}`` of a whole converted folder: the vision tower (:func:`param_shapes`) and, with a
+    text config, ``text_model/...`` (:func:`text_param_spec`), ``logit_scale`` and ``logit_bias`` (``(1,)``)."""
+    out = dict(param_shapes(cfg))
+    if text_cfg is not None:
+        out.update({f"text_model/{k}": v for k, v in nn.shapes(text_param_spec(text_cfg)).items()})
+        out.update(logit_scale=(1,), logit_bias=(1,))
+    return out
+
+
 def param_shapes(cfg: AnyConfig) -> dict[str, tuple[int, ...]]:
     """Flat ``{path: shape}`` of :func:`param_spec` (the converter's target table)."""
     return nn.shapes(param_spec(cfg))
@@ -426,7 +536,8 @@ def with_precision(prepared: Params, precision: str) -> Params:
 
     def cast(path, a):
         name = "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-        matrix = name.endswith("weight") and "norm" not in name and "position_embedding" not in name
+        matrix = (name.endswith("weight") and "norm" not in name and "position_embedding" not in name
+                  and "token_embedding" not in name)  # embeddings are gathered, not multiplied
         if not matrix:
             return a
         return a.astype(dtype) if isinstance(a, np.ndarray) else jnp.asarray(a, dtype)
@@ -535,6 +646,84 @@ def apply(params: Params, cfg: SiglipVisionConfig, pixels_bhwc: jax.Array) -> tu
     """
     _check_pixels(cfg, pixels_bhwc)
     return _apply_jit(params, cfg, jnp.asarray(pixels_bhwc, jnp.float32))
+
+
+# ------------------------------------------------------------------------------------------ text tower
+
+
+class TokenError(JaxAdapterError, ValueError):
+    """Token ids (or their attention mask) handed to the text tower have the wrong type, shape or range."""
+
+
+def embed_text(params: Params, cfg: SiglipTextConfig, ids_bt: jax.Array) -> jax.Array:
+    """HF ``SiglipTextEmbeddings``: token embedding plus the first ``T`` learned positions -> ``[B, T, D]``."""
+    emb = params["embeddings"]
+    t = ids_bt.shape[1]
+    return jnp.take(emb["token_embedding"]["weight"], ids_bt, axis=0) + emb["position_embedding"]["weight"][None, :t]
+
+
+def _text_tower(params: Params, cfg: SiglipTextConfig, ids_bt, mask_bt):
+    x_btd = encoder(params["encoder"], cfg, embed_text(params, cfg, ids_bt), mask_bt)
+    last_btd = nn.layer_norm(params["final_layer_norm"], x_btd, cfg.layer_norm_eps)
+    # SigLIP pools the LAST position whatever it holds (trained with padding="max_length": a pad token).
+    return last_btd, nn.dense(params["head"], last_btd[:, -1])
+
+
+_text_jit = jax.jit(_text_tower, static_argnums=1)
+
+
+def _check_ids(cfg: SiglipTextConfig, ids_bt, mask_bt) -> tuple[np.ndarray, np.ndarray | None]:
+    ids = np.asarray(ids_bt)
+    if ids.ndim == 1:
+        ids = ids[None]
+    if ids.ndim != 2 or ids.shape[1] < 1 or not np.issubdtype(ids.dtype, np.integer):
+        raise TokenError(f"token ids must be integers [B, T] (T >= 1); got {ids.dtype} {tuple(np.shape(ids_bt))}")
+    if ids.shape[1] > cfg.max_position_embeddings:
+        raise TokenError(f"{ids.shape[1]} tokens per text, but the text tower has max_position_embeddings "
+                         f"{cfg.max_position_embeddings}")
+    if ids.size and (ids.min() < 0 or ids.max() >= cfg.vocab_size):
+        raise TokenError(f"token id {int(ids.min() if ids.min() < 0 else ids.max())} is outside the vocabulary "
+                         f"(vocab_size {cfg.vocab_size})")
+    if mask_bt is None:
+        return ids.astype(np.int32), None
+    mask = np.asarray(mask_bt)
+    if mask.ndim == 1:
+        mask = mask[None]
+    if mask.shape != ids.shape or not (np.issubdtype(mask.dtype, np.integer) or mask.dtype == bool):
+        raise TokenError(f"attention_mask must be 0/1 integers or booleans shaped like the ids {ids.shape}; "
+                         f"got {mask.dtype} {tuple(mask.shape)}")
+    if not np.isin(mask, (0, 1)).all():
+        raise TokenError("attention_mask must hold only 0 (padding) and 1 (a real token)")
+    if len(mask) and not mask.any(axis=1).all():
+        raise TokenError("attention_mask has a text with no real token (a row of zeros)")
+    return ids.astype(np.int32), mask.astype(bool)
+
+
+def apply_text(params: Params, cfg: SiglipTextConfig, ids_bt, attention_mask_bt=None) -> tuple[jax.Array, jax.Array]:
+    """Text forward (HF ``SiglipTextModel`` = ``Siglip2TextModel``), jitted.
+
+    ``params``: the text tower's tree (a converted folder's ``text_model`` subtree, checkpoint-shaped or
+    :func:`prepare`-d); ``ids_bt``: int ``[B, T]`` token ids, ``T <= max_position_embeddings`` (SigLIP's
+    tokenizers pad to 64 with ``padding="max_length"``, how the checkpoints were trained and used);
+    ``attention_mask_bt``: optional 0/1 ``[B, T]``; as in transformers it only hides padded keys from every
+    query (the encoder is bidirectional), and the pooled token is still the last one. Returns
+    ``(last_hidden_state [B, T, D], pooled [B, projection_size])`` (HF's ``pooler_output``: ``head`` of the
+    last position after ``final_layer_norm``).
+    """
+    ids, mask = _check_ids(cfg, ids_bt, attention_mask_bt)
+    return _text_jit(params, cfg, jnp.asarray(ids), None if mask is None else jnp.asarray(mask))
+
+
+def logits_per_text(text_embeds_bd, image_embeds_bd, logit_scale, logit_bias) -> jax.Array:
+    """The full model's similarity (HF ``SiglipModel.forward``): both embeddings L2-normalised, then
+    ``text @ image.T * exp(logit_scale) + logit_bias`` -> ``[B_text, B_image]`` (``sigmoid`` of it is the
+    probability that a text matches an image; ``logits_per_image`` is its transpose)."""
+    t = jnp.asarray(text_embeds_bd, jnp.float32)
+    i = jnp.asarray(image_embeds_bd, jnp.float32)
+    t = t / jnp.linalg.norm(t, axis=-1, keepdims=True)
+    i = i / jnp.linalg.norm(i, axis=-1, keepdims=True)
+    scale, bias = (jnp.asarray(v, jnp.float32).reshape(()) for v in (logit_scale, logit_bias))
+    return jnp.matmul(t, i.T, precision=jax.lax.Precision.HIGHEST) * jnp.exp(scale) + bias
 
 
 # --------------------------------------------------------------------------------------------- NaFlex
@@ -1022,13 +1211,59 @@ def _rule_for(kind: str):
     return rule
 
 
+_TEXT_PREFIX = "text_model."
+
+
+def _text_rule(key: str):
+    """Map a HF text-tower key (``text_model.`` stripped) to ``(tree path under text_model/, transform)``."""
+    for pat, fn in _TEXT_TABLE:
+        if pat.fullmatch(key):
+            return key.replace(".", "/"), fn
+    return None
+
+
+_TEXT_TABLE = [(re.compile(pat), fn) for pat, fn in [
+    (r"embeddings\.(token|position)_embedding\.weight", _same),
+    (r"encoder\.layers\.\d+\.layer_norm[12]\.(weight|bias)", _same),
+    (r"encoder\.layers\.\d+\.self_attn\.(q|k|v|out)_proj\.weight", _linear_t),
+    (r"encoder\.layers\.\d+\.self_attn\.(q|k|v|out)_proj\.bias", _same),
+    (r"encoder\.layers\.\d+\.mlp\.fc[12]\.weight", _linear_t),
+    (r"encoder\.layers\.\d+\.mlp\.fc[12]\.bias", _same),
+    (r"final_layer_norm\.(weight|bias)", _same),
+    (r"head\.weight", _linear_t),
+    (r"head\.bias", _same),
+]]
+
+
+def _model_rule(kind: str):
+    """The whole folder's table: ``text_model.*`` -> ``text_model/...``, the two logit scalars as they are,
+    everything else through the vision tower's :func:`_rule_for`."""
+    vision = _rule_for(kind)
+
+    def rule(key: str):
+        if key.startswith(_TEXT_PREFIX):
+            mapped = _text_rule(key[len(_TEXT_PREFIX) :])
+            return None if mapped is None else ("text_model/" + mapped[0], mapped[1])
+        if key in ("logit_scale", "logit_bias"):
+            return key, _same
+        return vision(key)
+
+    return rule
+
+
 def _ignored(key: str) -> bool:
-    """Keys dropped on purpose: the text tower, the contrastive scale/bias, and integer position-id buffers."""
+    """Keys a vision-only folder drops on purpose: a stray text tower or contrastive scale/bias (a
+    ``Siglip(2)VisionModel`` config has no place for them), and integer position-id buffers."""
     return (
-        key.startswith("text_model.")
+        key.startswith(_TEXT_PREFIX)
         or key in ("logit_scale", "logit_bias")
         or key.endswith("embeddings.position_ids")
     )
+
+
+def _ignored_full(key: str) -> bool:
+    """Keys a full-model folder drops: only the integer position-id buffers (both towers are converted)."""
+    return key.endswith("embeddings.position_ids")
 
 
 def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, dict]:
@@ -1037,22 +1272,41 @@ def convert_checkpoint(folder: str | os.PathLike) -> tuple[str, dict, Params, di
     Returns ``(kind, config_json, params, summary)``: ``kind`` is ``"siglip"`` (FixRes) or ``"siglip2"``
     (NaFlex); ``config_json`` is :func:`config_to_dict` of the vision config plus ``"preprocessing"`` (the
     folder's image processor as :meth:`Preprocessing.to_dict`, from its ``preprocessor_config.json`` or, without
-    one, the processor's transformers class defaults) and ``"preprocessing_from"`` (which of the two);
-    ``params`` is the tree of numpy float32 arrays; ``summary`` counts tensors and parameters, lists the
-    ignored keys and says where the preprocessing came from (``summary["preprocessing"]``). Raises
-    :class:`~jaxadapter.errors.CheckpointError` naming the file and key on any mismatch, and its subclass
-    :class:`~jaxadapter.errors.UnsupportedPreprocessorError` for an image processor it cannot reproduce.
+    one, the processor's transformers class defaults) and ``"preprocessing_from"`` (which of the two), and for
+    a full model (``Siglip(2)Model``) ``"text_config"`` (:func:`text_config_to_dict`);
+    ``params`` is the tree of numpy float32 arrays: the vision tower at the top, and for a full model the text
+    tower under ``text_model`` plus ``logit_scale`` / ``logit_bias`` (:data:`TEXT_KEYS`); ``summary`` counts
+    tensors and parameters (``text_tensors`` / ``text_parameters`` of them the text tower's), lists the
+    ignored keys and says where the preprocessing came from (``summary["preprocessing"]``) and what the text
+    tower is (``summary["text"]``, a full model only). A full model's folder converts both towers completely
+    or not at all. Raises :class:`~jaxadapter.errors.CheckpointError` naming the file and key on any
+    mismatch, and its subclass :class:`~jaxadapter.errors.UnsupportedPreprocessorError` for an image processor
+    it cannot reproduce.
     """
     folder = Path(folder)
     cfg, model_type, pre, from_file = _read_hf_config(folder)
+    text_cfg = read_hf_text_config(folder)
     kind = KIND_OF[type(cfg)]
     source, described = read_hf_state_dict(folder)
-    flat, summary = assign_strict(source, param_shapes(cfg), _rule_for(kind), _ignored, described)
+    if text_cfg is None:
+        flat, summary = assign_strict(source, param_shapes(cfg), _rule_for(kind), _ignored, described)
+    else:
+        flat, summary = assign_strict(source, model_param_shapes(cfg, text_cfg), _model_rule(kind), _ignored_full,
+                                      described)
     origin = ("preprocessor_config.json" if from_file else
               f"no preprocessor_config.json: the transformers class defaults of {pre.processor}Pil")
     summary = dict(summary, kind=kind, model_type=model_type, read=described,
                    preprocessing=f"preprocessing ({origin}) {pre.describe()}")
     config = dict(config_to_dict(cfg), preprocessing=pre.to_dict(), preprocessing_from=origin)
+    if text_cfg is not None:
+        text = {k: v for k, v in flat.items() if k.startswith("text_model/")}
+        summary.update(
+            text_tensors=len(text), text_parameters=int(sum(v.size for v in text.values())),
+            text=(f"text tower: {len(text)} tensors, {sum(v.size for v in text.values()):,} parameters "
+                  f"(vocab {text_cfg.vocab_size}, {text_cfg.max_position_embeddings} positions, width "
+                  f"{text_cfg.hidden_size}, {text_cfg.num_hidden_layers} layers, pooled {text_cfg.projection_size}); "
+                  f"logit_scale {float(flat['logit_scale'][0]):.4g}, logit_bias {float(flat['logit_bias'][0]):.4g}"))
+        config["text_config"] = text_config_to_dict(text_cfg)
     return kind, config, unflatten(flat), summary
 
 
@@ -1131,10 +1385,21 @@ class SiglipBackbone:
     frame_size = None
 
     def __init__(self, kind: str, config: AnyConfig, params: Params, source: dict | None = None, path: str | None = None,
-                 batch_size: int | None = None, precision: str = "fp32", preprocessing: Preprocessing | None = None):
+                 batch_size: int | None = None, precision: str = "fp32", preprocessing: Preprocessing | None = None,
+                 text_config: SiglipTextConfig | None = None):
         where = f"{path}/params.safetensors" if path else "params"
         if KIND_OF.get(type(config)) != kind:
             raise CheckpointError(f"{where}: kind {kind!r} does not match the config ({type(config).__name__})")
+        params = dict(params)
+        text_tree = {k: params.pop(k) for k in TEXT_KEYS if k in params}
+        #: The text tower (a :class:`SiglipText`), or None for a vision-only checkpoint.
+        self.text = None
+        if text_config is not None:
+            self.text = SiglipText(text_config, text_tree, where, precision)
+        elif text_tree:
+            extra = sorted(flatten(text_tree))[0]
+            raise CheckpointError(f"{where}: unexpected tensor {extra} (the config has no text_config: a vision-only "
+                                  "model; convert the folder again)")
         pre = default_preprocessing(config) if preprocessing is None else preprocessing
         _check_fits(pre, config, f"{path}/config.json" if path else "preprocessing")
         self.preprocessing = pre
@@ -1174,7 +1439,9 @@ class SiglipBackbone:
         cfg = config_from_dict(kind, config, where)
         pre = config.get("preprocessing") if isinstance(config, dict) else None
         pre = None if pre is None else Preprocessing.from_dict(pre, f"{where} (preprocessing)")
-        return cls(kind, cfg, params, source=source, path=path, precision=precision, preprocessing=pre)
+        text = config.get("text_config") if isinstance(config, dict) else None
+        text = None if text is None else text_config_from_dict(text, f"{where} (text_config)")
+        return cls(kind, cfg, params, source=source, path=path, precision=precision, preprocessing=pre, text_config=text)
 
     @classmethod
     def random(cls, cfg: AnyConfig | None = None, seed: int = 0, precision: str = "fp32"):
@@ -1244,6 +1511,38 @@ class SiglipBackbone:
         most that many frames, short ones compiled at a full one's shape (:meth:`_batches`; an extractor's)."""
         return SiglipStream(self, pad_to)
 
+    # -- the text tower (full-model checkpoints)
+
+    def _need_text(self) -> SiglipText:
+        if self.text is None:
+            raise BackboneError(
+                f"{self.path or 'this backbone'}: converted from a vision-only checkpoint (Siglip(2)VisionModel); "
+                "it has no text tower (convert a Siglip(2)Model folder, which has both towers)"
+            )
+        return self.text
+
+    def encode_text(self, token_ids, attention_mask=None) -> np.ndarray:
+        """int ``[B, T]`` token ids -> float32 ``[B, projection_size]`` pooled text embeddings (HF
+        ``SiglipTextModel(...).pooler_output``; see :func:`apply_text`). Raises
+        :class:`~jaxadapter.errors.BackboneError` for a vision-only backbone."""
+        return self._need_text().encode(token_ids, attention_mask)
+
+    @property
+    def logit_scale(self) -> float | None:
+        """The full model's learned log temperature (None for a vision-only checkpoint)."""
+        return None if self.text is None else self.text.logit_scale
+
+    @property
+    def logit_bias(self) -> float | None:
+        """The full model's learned logit bias (None for a vision-only checkpoint)."""
+        return None if self.text is None else self.text.logit_bias
+
+    def logits_per_text(self, text_embeds, image_embeds) -> np.ndarray:
+        """``[B_text, B_image]`` float32: HF ``SiglipModel``'s ``logits_per_text`` of pooled text embeddings
+        (:meth:`encode_text`) and pooled image embeddings (:meth:`encode`); see :func:`logits_per_text`."""
+        text = self._need_text()
+        return np.asarray(logits_per_text(text_embeds, image_embeds, text.logit_scale, text.logit_bias))
+
     def action_log_probs(self, frames) -> dict[str, np.ndarray]:
         """Not for SigLIP: zero-shot action heads exist only for VPT backbones (a SigLIP tower has none)."""
         raise BackboneError(
@@ -1252,8 +1551,47 @@ class SiglipBackbone:
         )
 
     def __repr__(self):
+        text = "" if self.text is None else f", text={self.text!r}"
         return (f"SiglipBackbone(kind={self.kind!r}, D={self.feature_dim}, layers={self.config.num_hidden_layers}, "
-                f"input_size={self.input_size}, params={self.num_params:,})")
+                f"input_size={self.input_size}, params={self.num_params:,}{text})")
+
+
+class SiglipText:
+    """The text tower of a full SigLIP / SigLIP2 checkpoint with the model's ``logit_scale`` / ``logit_bias``:
+    what :class:`SiglipBackbone` holds as ``text`` (None for a vision-only checkpoint).
+
+    ``tree`` is a converted folder's ``{"text_model": ..., "logit_scale": [1], "logit_bias": [1]}`` (every
+    tensor checked against ``config``); the tower is held once, :func:`prepare`-d (stacked layers, one
+    ``lax.scan``) at ``precision`` (bf16: the encoder's and the head's matrices; the token table is gathered
+    and stays float32). ``num_params`` counts the tower's tensors and the two scalars.
+    """
+
+    def __init__(self, config: SiglipTextConfig, tree: Params, where: str = "params", precision: str = "fp32"):
+        want = {f"text_model/{k}": v for k, v in nn.shapes(text_param_spec(config)).items()}
+        want.update(logit_scale=(1,), logit_bias=(1,))
+        check_tree_shapes(want, tree, where, "the text_config")
+        self.config = config
+        self.precision = precision
+        host = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), tree["text_model"])
+        self.prepared = jax.device_put(with_precision(prepare(host), precision))
+        self.logit_scale = float(np.asarray(tree["logit_scale"]).reshape(()))
+        self.logit_bias = float(np.asarray(tree["logit_bias"]).reshape(()))
+        self.feature_dim = config.projection_size
+        self.num_params = int(sum(math.prod(s) for s in want.values()))
+
+    @property
+    def params(self) -> Params:
+        """The checkpoint-mirroring text tree (``text_model``'s; rebuilt from the prepared weights)."""
+        return unprepare(self.prepared)
+
+    def encode(self, token_ids, attention_mask=None) -> np.ndarray:
+        """int ``[B, T]`` -> float32 ``[B, projection_size]`` (:func:`apply_text`'s pooled output)."""
+        return np.asarray(apply_text(self.prepared, self.config, token_ids, attention_mask)[1], np.float32)
+
+    def __repr__(self):
+        c = self.config
+        return (f"SiglipText(D={c.hidden_size}, layers={c.num_hidden_layers}, vocab={c.vocab_size}, "
+                f"positions={c.max_position_embeddings}, pooled={c.projection_size}, params={self.num_params:,})")
 
 
 class SiglipStream:
@@ -1270,8 +1608,20 @@ __all__ = [
     "FrameError",
     "SiglipVisionConfig",
     "Siglip2VisionConfig",
+    "SiglipTextConfig",
     "SiglipBackbone",
     "SiglipStream",
+    "SiglipText",
+    "TokenError",
+    "TEXT_KEYS",
+    "text_config_to_dict",
+    "text_config_from_dict",
+    "read_hf_text_config",
+    "text_param_spec",
+    "model_param_shapes",
+    "embed_text",
+    "apply_text",
+    "logits_per_text",
     "demo_config",
     "demo_folder_config",
     "config_to_dict",
