@@ -17,6 +17,14 @@ value answer before jax is imported) and, until :func:`run` begins, ends the pro
 While :func:`run` runs, SIGINT raises ``KeyboardInterrupt`` as usual, so ``finally`` blocks clean up, except
 inside a garbage-collector callback (jax installs one), where Python would print "Exception ignored" and
 drop it; there it is raised again a moment later, once the callback has returned.
+
+A command interrupted ends with ``os._exit(130)`` once its ``finally`` blocks have run and its streams are
+flushed, not through the interpreter's shutdown: XLA compiles on its own threads, and when Ctrl-C comes
+while it does, the shutdown's garbage collection frees JAX's client (``~PjRtClient``) under a compilation
+still running (``PjRtLoadedExecutable::Create``): a segmentation fault, exit 139, in 13 of 20 interrupts
+of an extraction while its encoder compiled. Nothing is lost by skipping the shutdown: the ``finally``
+blocks have removed what was half-written, every file is written atomically, and the background writers
+were waited for on the way out.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from .errors import JaxAdapterError
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
+_program = False  # whether start() saw this process run a command as its program (not a test calling run())
 
 
 def start(module_name: str, parse: Callable[[], object], resume_hint: str = "nothing was written; run the same command again") -> None:
@@ -40,6 +49,8 @@ def start(module_name: str, parse: Callable[[], object], resume_hint: str = "not
     (argparse exits on ``--help`` or a bad value). Imported as a module, nothing happens."""
     if module_name != "__main__":
         return
+    global _program
+    _program = True
     line = f"interrupted; {resume_hint}\n".encode()
 
     def stop(signum, frame):  # nothing to clean up yet; exit before a traceback from inside an import
@@ -66,7 +77,20 @@ def run(main: Callable[[], int | None], resume_hint: str = "run the same command
         sys.stdout.flush()
     except BrokenPipeError:
         _quiet_pipe()
+    if code == EXIT_INTERRUPTED and _program:
+        _exit_now(code)
     return code
+
+
+def _exit_now(code: int) -> None:
+    """End the process without the interpreter's shutdown (see the module's docstring): XLA may still be
+    compiling on its threads, and JAX's exit-time cleanup would free the client under it."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be said there
+            pass
+    os._exit(code)
 
 
 def _call(main: Callable[[], int | None], resume_hint: str) -> int:

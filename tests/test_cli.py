@@ -402,3 +402,36 @@ def test_ctrl_c_inside_a_gc_callback_is_not_lost():
         assert cli.run(work) == 130 and time.monotonic() - t0 < 2
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+
+def _interrupt_while_compiling(argv: list[str], cwd: Path, delay_s: float) -> tuple[int, list[str]]:
+    """Run ``argv`` with JAX's compile log on and send SIGINT ``delay_s`` after the encoder's XLA compilation
+    began; return the exit code and stderr less the compile log."""
+    p = _start(argv, cwd, env=_env(JAX_LOG_COMPILES="1", PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL,
+               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    err = []
+    for line in p.stderr:  # XLA's compilation of the encoder starts right after this line
+        err.append(line)
+        if line.startswith("Finished jaxpr to MLIR module conversion jit(_encode"):
+            break
+    time.sleep(delay_s)
+    p.send_signal(signal.SIGINT)
+    err += p.stderr.readlines()
+    return p.wait(timeout=120), [x for x in err if not x.startswith(("Finished ", "Compiling "))]
+
+
+def test_ctrl_c_while_xla_compiles_is_one_line_and_exit_130(work, tmp_path):
+    """Ctrl-C while XLA compiles the encoder: the command must not go through the interpreter's shutdown,
+    where the garbage collector frees JAX's client under a compilation still running on XLA's threads (a
+    segmentation fault, exit 139: 5 of 6 such interrupts before the command ended with os._exit)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    write_episode(tmp_path / "data", "ep0-0123456789ab-20220715-094908", simple_lines(100))
+    delays = [0.03 * k for k in range(10)]  # the compilation takes 0.2-2 s here
+    argvs = [["-m", "jaxadapter.extract", "--backbone", str(work / "bb"), "--data", str(tmp_path / "data"),
+              "--out", str(tmp_path / f"cache{k}"), "--no-progress"] for k in range(len(delays))]
+    with ThreadPoolExecutor(2) as pool:  # two at a time: one compiles while the other starts up
+        results = list(pool.map(lambda a, d: _interrupt_while_compiling(a, tmp_path, d), argvs, delays))
+    for d, (rc, err) in zip(delays, results):
+        assert (rc, len(err)) == (130, 1) and err[0].startswith("interrupted; "), (d, rc, err)
