@@ -6,7 +6,7 @@ A :class:`TrainConfig` is three parts and the run's length and seed::
         adapter=TransformerAdapterConfig(feature_dim=1024, window=16, width=128, ...),   # the model
         data=DataConfig(stride=1, batch=64, balance_power=0.25, ...),                    # windows, draws
         optim=OptimConfig(lr=2e-3, weight_decay=0.05, warmup=0.05, clip=1.0),            # the update rule
-        anti_copy=AntiCopyConfig(history_dropout=..., change_weight=..., ablation="none"), # against copying
+        anti_copy=AntiCopyConfig(history_dropout=..., change_weight=..., keyframe_weight=..., ...), # against copying
         epochs=4, seed=0,
     )
 
@@ -80,12 +80,18 @@ class AntiCopyConfig:
     zeros, which no real action is), so the model must also predict from the frames alone;
     ``change_weight``: the loss weight of a training window whose target differs from the previous action
     (the others weigh 1; the loss is the weighted mean), the "keyframe" weighting of Wen et al. 2021;
+    ``keyframe_weight``, ``keyframe_share``: the loss weight of the keyframes, the ``keyframe_share`` of the training
+    windows on which the transformer's history-only ablation errs most (its per-window CE, in the same grid), the
+    weighting of Wen et al., "Keyframe-Focused Visual Imitation Learning" (ICML 2021), whose numbers (the top 10%
+    weigh 5x) they are; 1: off (:mod:`jaxadapter.training.keyframes`); it multiplies ``change_weight``'s;
     ``ablation``: ``"none"``, ``"history-only"`` (every frame feature replaced by a constant, in training
     and evaluation) or ``"vision-only"`` (the action history replaced by zeros) — the baselines that say
     what an adapter takes from each input (:func:`jaxadapter.data.sampling.withhold`)."""
 
     history_dropout: float = 0.0
     change_weight: float = 2.0  # measured: README "Does the adapter see?"
+    keyframe_weight: float = 1.0
+    keyframe_share: float = 0.1
     ablation: str = "none"
 
     def __post_init__(self):
@@ -94,6 +100,11 @@ class AntiCopyConfig:
         if not (isinstance(self.change_weight, (int, float)) and math.isfinite(self.change_weight)
                 and self.change_weight > 0):
             raise TrainError(f"change_weight must be a positive number, got {self.change_weight!r}")
+        if not (isinstance(self.keyframe_weight, (int, float)) and math.isfinite(self.keyframe_weight)
+                and self.keyframe_weight > 0):
+            raise TrainError(f"keyframe_weight must be a positive number, got {self.keyframe_weight!r}")
+        if not (isinstance(self.keyframe_share, (int, float)) and 0 < self.keyframe_share < 1):
+            raise TrainError(f"keyframe_share is a fraction in (0, 1), got {self.keyframe_share!r}")
         if self.ablation not in ABLATIONS:
             raise TrainError(f"ablation must be one of {', '.join(ABLATIONS)}, got {self.ablation!r}")
 

@@ -122,12 +122,14 @@ def prepare_data(cache, cfg: TrainConfig) -> Data:
 
 
 def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=jax.device_put,
-               anti_copy: AntiCopyConfig | None = None, keep_history=None) -> tuple[dict, int]:
+               anti_copy: AntiCopyConfig | None = None, keep_history=None, keyframes=None) -> tuple[dict, int]:
     """The batch of windows ``idx`` on the device(s), and how many of its rows are real.
 
     ``{"feats" [B, T, D], "prev" [B, T-1, 42], "button" [B], "camera" [B], "prev_button" [B],
     "prev_camera" [B]}`` (:func:`sampling.gather`) and ``"weight" [B]``, each window's loss weight:
-    ``anti_copy.change_weight`` where the target differs from the previous action, 1 elsewhere. The
+    ``anti_copy.change_weight`` where the target differs from the previous action, 1 elsewhere, times
+    ``anti_copy.keyframe_weight`` where ``keyframes [len(windows)]`` (bool, :mod:`jaxadapter.training.keyframes`) marks
+    the window. The
     ``anti_copy.ablation``'s input is withheld (:func:`sampling.withhold`); ``keep_history [len(idx)]`` bool,
     in training: the windows whose action history is kept, the others' is zeroed (history dropout).
     With ``pad_to``, a shorter ``idx`` is padded to that size by repeating its first window. ``put`` places
@@ -147,6 +149,8 @@ def make_batch(windows: sampling.Windows, idx, pad_to: int | None = None, put=ja
         b["prev"] *= keep[:, None, None]
     chg = sampling.changed(b["button"], b["camera"], b["prev_button"], b["prev_camera"])
     b["weight"] = np.where(chg, np.float32(anti_copy.change_weight), np.float32(1.0))
+    if keyframes is not None:
+        b["weight"] *= np.where(np.asarray(keyframes)[idx], np.float32(anti_copy.keyframe_weight), np.float32(1.0))
     return put(b), n
 
 
@@ -478,6 +482,7 @@ class RunPlan:
     mesh: object  # the 1-D "data" mesh over every device of every process
     rows: slice  # the rows of each batch this process gathers
     write: bool  # only process 0 writes the run folder
+    keyframes: np.ndarray | None = None  # bool [training windows]: weighed anti_copy.keyframe_weight (train's keyframes)
 
 
 @dataclass
@@ -620,7 +625,7 @@ def _train_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig
     with progress_bar(plan.steps_per_epoch * plan.batch, f"[{run.name}] epoch {epoch}/{cfg.epochs}",
                       unit="samples") as bar, Prefetcher(plan.data.train, list(zip(order[:, plan.rows], keep[:, plan.rows])),
                                            cfg.data.prefetch, put=lambda b: distributed.put_batch(b, plan.mesh, plan.batch),
-                                           anti_copy=cfg.anti_copy) as batches:
+                                           anti_copy=cfg.anti_copy, keyframes=plan.keyframes) as batches:
         log = _LossLog(run, state, plan, cfg, epoch, bar)
         compiling = not compiled_yet(train_step)
         if compiling:  # the first step waits for XLA; the bar says so, and counts its rate after it
@@ -680,7 +685,7 @@ def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfi
 
 
 def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, writer=None,
-          last_curves: bool = True, backbone_path=None, placed_at=None) -> dict:
+          last_curves: bool = True, backbone_path=None, placed_at=None, keyframes=None) -> dict:
     """Train ``cfg.adapter`` on ``cache`` into ``run_dir``; returns the run's record.
 
     ``{"backbone": label, "adapter": kind, "params", "epochs": [{"epoch", "train_loss", "val_ce",
@@ -694,11 +699,20 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, wri
     folder is in place). ``backbone_path``: the backbone folder the cache was made with, as run.json records it
     (default: the one the cache's manifest names); ``placed_at``: where the run folder will be once in place, if
     it trains elsewhere (an ``--overwrite`` trains under ``.overwrite/``), for run.json's relative paths.
+    ``keyframes``: bool ``[training windows]``, the windows that weigh ``cfg.anti_copy.keyframe_weight`` in the loss
+    (:func:`jaxadapter.training.keyframes.mark`).
     """
     if not isinstance(cfg, TrainConfig):
         raise TrainError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
     run = RunFiles(Path(run_dir))
     plan = plan_run(cache, cfg, log, run.name, backbone_path, placed_at or run.dir)
+    if keyframes is not None:
+        if np.shape(keyframes) != (len(plan.data.train),):
+            raise TrainError(f"[{run.name}] keyframes mark {np.shape(keyframes)} windows, the run has "
+                             f"{len(plan.data.train)} training windows")
+        plan.keyframes = np.asarray(keyframes, bool)
+        log(f"[{run.name}] keyframes: {int(plan.keyframes.sum())} of {plan.keyframes.size} training windows weigh "
+            f"{cfg.anti_copy.keyframe_weight:g}x")
     tx, train_step, eval_step = _compiled(cfg.adapter, cfg.optim, plan.total_steps, plan.mesh)
     n_params = adapters.param_count(cfg.adapter)
     adapters.check_budget(n_params, plan.backbone["num_params"], log=lambda m: log(f"[{run.name}] {m}"))

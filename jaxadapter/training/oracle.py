@@ -46,7 +46,7 @@ from ..data import contractor, sampling, synthetic
 from ..utils import atomic_write_bytes
 from .baselines import score
 
-K_DRAWS = 32  # draws per target; the CE's Monte Carlo error is stated with it (val_ce_se)
+K_DRAWS = 256  # draws per target: on the demo 0.03 nats of CE above 2048 draws' (README), val_ce_se 0.01
 PRIOR_DRAWS = 1.0  # pseudo-draws spread as the training prior (the smoothing)
 BOOTSTRAP = 50  # resamples of the draws for the standard errors
 FORMAT = "jaxadapter.oracle/1"
@@ -295,7 +295,7 @@ def evaluate(cache, train: sampling.Windows, val: sampling.Windows, data_dir=Non
     out = score_draws(val, draws, lb, lc)
     out["seconds"] = time.perf_counter() - t0
     log(f"oracle: the floor from the scripted player's own decisions, {k} draws at each of {len(val)} targets "
-        f"({'kept in ' + str(path) if cached else 'drawn'}, {out['seconds']:.1f} s): val CE {out['val_ce']:.4f} "
+        f"({'read from ' + str(path) if cached else 'drawn' + (', kept in ' + str(path) if path else '')}, {out['seconds']:.1f} s): val CE {out['val_ce']:.4f} "
         f"± {out['val_ce_se']:.4f} (Monte Carlo), on change steps {out['val_ce_change']:.4f}")
     return out, None
 

@@ -5,8 +5,8 @@ for one run: the train loss as it was logged (fractional epochs), validation CE 
 epoch over all windows and over the change steps (the target differs from the previous action; thinner
 lines), and the class-prior baseline as a dashed line. :func:`comparison` (``runs/NAME/compare.png``): val
 CE, val MAE, button accuracy and button accuracy on change steps of every run of a grid, one colour per
-backbone, the transformer adapter solid, FiLM dashed, the ablations dotted; the prior dashed gray and
-"repeat the previous action" dotted black.
+backbone, the transformer adapter solid, FiLM dashed, the ablations dotted; the prior dashed gray,
+"repeat the previous action" dotted black and the floor (``oracle``, the player's own odds) dotted green.
 
 Legends sit below the axes so that they never hide a line (the prior line included); the y axes get
 4-7 round ticks whatever the range, the epoch axes integer ticks. The figures are built on
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
 
 PRIOR_STYLE = {"color": "0.35", "linestyle": (0, (5, 3)), "linewidth": 1.6, "zorder": 3}
 COPY_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.8, "zorder": 3}
+ORACLE_STYLE = {"color": "tab:green", "linestyle": (0, (1, 1.5)), "linewidth": 2.2, "zorder": 3}
 PALETTE = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
@@ -157,7 +158,8 @@ def comparison(path, summary: dict, title: str = "") -> Path:
         for ax, (key, _, _) in zip(axes, panels):
             x, y = _points(ep, [e.get(key) for e in run["epochs"]])
             ax.plot(x, y, style, color=color, linewidth=1.2 if ablated else 1.8, markersize=5, label=label, zorder=4)
-    for name, style, label in (("prior", PRIOR_STYLE, "class prior"), ("copy", COPY_STYLE, "repeat previous action")):
+    for name, style, label in (("prior", PRIOR_STYLE, "class prior"), ("copy", COPY_STYLE, "repeat previous action"),
+                               ("oracle", ORACLE_STYLE, "floor: the player's own odds")):
         b = summary.get("baselines", {}).get(name) or {}
         for ax, (key, _, _) in zip(axes, panels):
             _prior_line(ax, b.get(key), label, style)
