@@ -462,8 +462,9 @@ def score_line(name: str, s: dict, width: int) -> str:
 
 
 def _is_agent(run: dict) -> bool:
-    """A grid's run whose agent is played: not an ablation (its input is withheld: not an agent to ship)."""
-    return run.get("ablation", "none") == "none"
+    """A grid's run whose agent is played: not an ablation (its input is withheld: not an agent to ship), and not
+    one on the truth backbone (it reads the recording's simulation, not frames: nothing to play online with)."""
+    return run.get("ablation", "none") == "none" and run.get("backbone") != "truth"
 
 
 class Stopped(Exception):
