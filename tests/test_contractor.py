@@ -307,6 +307,11 @@ def test_bad_input_messages(tmp_path):
     mp4 = tmp_path / "no-moov.mp4"
     mp4.write_bytes(struct.pack(">I4s", 16, b"ftyp") + b"isom\0\0\0\0" + struct.pack(">I4s", 12, b"mdat") + b"abcd")
     assert C.video_problem(mp4).startswith("no 'moov' box")
+    # a recording stopped before it wrote anything: said so, not "does not start with an 'ftyp' box"
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    (tmp_path / "stub.mp4").write_bytes(b"\0\0\0")
+    assert C.video_problem(tmp_path / "empty.mp4") == "empty: the file has 0 bytes"
+    assert C.video_problem(tmp_path / "stub.mp4") == "truncated: the file has only 3 bytes"
     msg, (mp4, jsonl) = err("more_lines")
     assert str(mp4) in msg and "6 frames" in msg and "8 lines" in msg and "--frame-slack 2" in msg
     msg, (mp4, jsonl) = err("fewer_lines", frames=True)

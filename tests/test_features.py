@@ -233,7 +233,7 @@ def test_corrupt_episode_is_skipped_and_counted(work, siglip_bb, data_dir, capsy
     # The command line says so with exit 1 (not 0, not 2), after the summary; the good episodes stay.
     argv = ["--backbone", str(work / "siglip-demo"), "--data", str(bad), "--out", str(out), "--no-progress"]
     assert main(argv) == 1
-    assert "2 skipped (already cached), 1 failed" in capsys.readouterr().out
+    assert "extract: 0 episodes done, 2 already cached, 1 failed, 0 file(s) without a pair; " in capsys.readouterr().out
     assert [e.name for e in open_cache(out).episodes] == [eps[0].name, eps[2].name]
 
 
@@ -280,7 +280,7 @@ def test_missing_pair_is_counted_and_the_bar_total_does_not_move(work, siglip_bb
     assert tree_bytes(out / "episodes") == tree_bytes(siglip_cache[0] / "episodes")
     argv = ["--backbone", str(work / "siglip-demo"), "--out", str(out), "--no-progress", "--data"]
     assert main(argv + [str(data)]) == 1
-    assert "1 skipped: no pair" in capsys.readouterr().out
+    assert "episodes done, 3 already cached, 0 failed, 1 file(s) without a pair; " in capsys.readouterr().out
     assert main(argv + [str(data_dir)]) == 0  # everything there, nothing unpaired
 
 

@@ -381,6 +381,8 @@ def video_problem(mp4) -> str:
     path = Path(mp4)
     try:
         size = path.stat().st_size
+        if size < 8:  # not even one box header: the recorder was stopped before it wrote anything
+            return "empty: the file has 0 bytes" if size == 0 else f"truncated: the file has only {size} bytes"
         with open(path, "rb") as f:
             if f.read(8)[4:] != b"ftyp":
                 return "not an mp4: it does not start with an 'ftyp' box"

@@ -635,8 +635,8 @@ def summarise(tally: Tally, seconds: float, log=print) -> dict:
     }
     summary["ok"] = summary["failed"] == 0 and summary["no_pair"] == 0
     log(
-        f"extract: {summary['done']} episodes done, {summary['skipped']} skipped (already cached), "
-        f"{summary['failed']} failed, {summary['no_pair']} skipped: no pair; {summary['frames']} frames, "
+        f"extract: {summary['done']} episodes done, {summary['skipped']} already cached, "
+        f"{summary['failed']} failed, {summary['no_pair']} file(s) without a pair; {summary['frames']} frames, "
         f"{summary['null_dropped']} null frames dropped; {summary['seconds']:.1f}s -> {p.cache_dir}"
     )
     return summary
