@@ -260,6 +260,12 @@ def test_checkpoint_round_trip_and_what_does_not_fit(tmp_path):
     save_tensors(tensors, str(tmp_path / "v1.safetensors"), metadata={**meta, "format": "jaxadapter.train/1"})
     with pytest.raises(TrainError, match=r"v1.safetensors: .*format 'jaxadapter.train/1'.*older version"):
         checkpoint.load(tmp_path / "v1.safetensors")
+    # a file cut short (a copy that did not finish): refused with the way out
+    (tmp_path / "cut.safetensors").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    for read in (checkpoint.load, checkpoint.read_config):
+        with pytest.raises(TrainError, match=r"cut.safetensors: unreadable checkpoint, damaged or cut short \(.*\); "
+                                             r"it cannot be resumed: train the run again with train.py --overwrite"):
+            read(tmp_path / "cut.safetensors")
 
 
 def test_nan_loss_stops_and_keeps_the_last_checkpoint(tmp_path):

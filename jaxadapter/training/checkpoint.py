@@ -115,7 +115,7 @@ def read_config(path) -> TrainConfig:
         with safe_open(str(path), framework="numpy") as f:
             meta = f.metadata() or {}
     except (SafetensorError, OSError, ValueError) as e:
-        raise TrainError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+        raise _unreadable(path, e) from None
     _check_format(path, meta)
     return _config(path, meta)
 
@@ -167,9 +167,16 @@ def _read(path: Path) -> tuple[dict, dict]:
             meta = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError) as e:
-        raise TrainError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
+        raise _unreadable(path, e) from None
     _check_format(path, meta)
     return meta, tensors
+
+
+def _unreadable(path: Path, e: Exception) -> TrainError:
+    """A file cut short or damaged (a copy that did not finish, a full disk elsewhere): ours are written whole,
+    so nothing in it can be trusted to resume from."""
+    return TrainError(f"{path}: unreadable checkpoint, damaged or cut short ({type(e).__name__}: {e}); it cannot "
+                      f"be resumed: train the run again with train.py --overwrite (or remove the run folder)")
 
 
 def _check_format(path: Path, meta: dict) -> None:
