@@ -46,7 +46,7 @@ from ..data import contractor, sampling, synthetic
 from ..utils import atomic_write_bytes
 from .baselines import score
 
-K_DRAWS = 256  # draws per target: on the demo its CE is 0.004 above 512 draws (0.10 at 32), val_ce_se 0.013
+K_DRAWS = 256  # per target; demo CE 0.350 (chg 1.210) against 0.308 (chg 1.032) at 2048 draws: biased up, see README
 PRIOR_DRAWS = 1.0  # pseudo-draws spread as the training prior (the smoothing)
 BOOTSTRAP = 50  # resamples of the draws for the standard errors
 FORMAT = "jaxadapter.oracle/1"
