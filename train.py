@@ -9,7 +9,9 @@
 Features are extracted into the cache first when missing (resuming a partial cache); every run writes
 ``runs/NAME/summary.json`` and per-run ``metrics.jsonl``, ``curves.png`` and checkpoints. An existing
 ``runs/NAME`` is refused unless ``--resume`` (continue it, with its recorded configuration) or
-``--overwrite`` (replace it). Nothing is written before the data and backbone folders are checked.
+``--overwrite`` (replace its runs' training files; what else is in the folders is kept), and so is one
+another train.py is writing. Nothing is written before the data and backbone folders are checked. Exit 1:
+trained, but some episodes could not be read (listed at the end; ``--skip-bad``: exit 0).
 """
 
 from __future__ import annotations
@@ -41,10 +43,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", type=Path, action="append", help="converted backbone folder (repeat with --compare)")
     p.add_argument("--adapter", choices=["transformer", "film"], default="transformer")
     p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
-    p.add_argument("--name", help="run name under runs/ (default: from backbone and adapter, or 'compare')")
+    p.add_argument("--name", help="run name under runs/ (default: DATA-BACKBONE-ADAPTER, or DATA-compare, from the "
+                   "folder names; the demo's: 'default')")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written")
     p.add_argument("--cache", type=Path, help="feature cache folder, for one backbone (default: cache/<data>-<backbone>-<hash>)")
     p.add_argument("--dtype", choices=A.FEATURE_DTYPES, default="float16", help="feature cache dtype")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="episodes that cannot be read (a damaged video, a malformed .jsonl line, a file without its "
+                        "pair) are left out of the training and listed at the end, exit 0 (without: exit 1)")
     t = p.add_argument_group("training (given with --resume, an option overrides the resumed run's)")
     t.add_argument("--epochs", type=A.positive_int, help="passes over the training windows (default 4)")
     t.add_argument("--batch", type=A.positive_int, help="windows per step, over all devices (default 64)")
@@ -73,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="withhold a training window's whole action history with probability P (default 0)")
     c.add_argument("--change-weight", type=A.positive_float, metavar="W",
                    help="loss weight of the windows whose target differs from the previous action (default 2)")
+    c.add_argument("--keyframe-weight", type=A.positive_float, metavar="W",
+                   help="loss weight of the keyframes, the training windows the history-only ablation predicts worst "
+                        "(Wen et al. 2021: 5; the grid trains that ablation first; default 1: off)")
+    c.add_argument("--keyframe-share", type=A.fraction, metavar="S",
+                   help="the share of the training windows that are keyframes (default 0.1)")
     c.add_argument("--copy-residual", action="store_true", default=None,
                    help="add a learned per-class 'stay' logit for the previous action's class to the heads (off by default)")
     c.add_argument("--no-ablations", action="store_true",
@@ -105,14 +116,15 @@ start(__name__, lambda: parse_args(sys.argv[1:]))  # --help and bad flags answer
 import jax  # noqa: E402
 
 import jaxadapter.distributed as distributed  # noqa: E402
-from jaxadapter.backbones import resolve_precision, siglip, vpt  # noqa: E402
+from jaxadapter import probe  # noqa: E402
+from jaxadapter.backbones import resolve_precision, siglip, truth, vpt  # noqa: E402
 from jaxadapter.backbones.checkpoints import save_converted  # noqa: E402
 from jaxadapter.data import contractor, synthetic  # noqa: E402
 from jaxadapter.errors import JaxAdapterError  # noqa: E402
 from jaxadapter.rollout import OnlinePlayer  # noqa: E402
 from jaxadapter.training import adapters, experiment  # noqa: E402
 from jaxadapter.training.config import TrainConfig  # noqa: E402
-from jaxadapter.utils import print_above_bars  # noqa: E402
+from jaxadapter.utils import atomic_write_json, print_above_bars  # noqa: E402
 
 ADAPTER_CONFIGS = {"transformer": adapters.TransformerAdapterConfig, "film": adapters.FilmAdapterConfig}
 
@@ -141,7 +153,9 @@ def train_config_factory(args, precision: str | None = None):
                                                             balance_power=args.balance_power)),
             optim=dataclasses.replace(recorded.optim, **given(lr=args.lr)),
             anti_copy=dataclasses.replace(recorded.anti_copy, **given(history_dropout=args.history_dropout,
-                                                                      change_weight=args.change_weight)),
+                                                                      change_weight=args.change_weight,
+                                                                      keyframe_weight=args.keyframe_weight,
+                                                                      keyframe_share=args.keyframe_share)),
             **given(epochs=args.epochs, seed=args.seed),
         )
 
@@ -170,12 +184,32 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
     return data_dir, tuple(paths)
 
 
+def prepare_truth(weights_dir: Path = DEMO_WEIGHTS) -> Path:
+    """The truth backbone's folder (no network: the synthetic world's own state), made once."""
+    out = weights_dir / "demo-truth"
+    if not (out / "config.json").is_file():
+        truth.save_folder(out)
+    return out
+
+
+def demo_probes(summary: dict, run_dir: Path, log=print) -> list[dict]:
+    """Linear probes of every backbone's cache in the grid and of their controls (other random weights, raw
+    pixels): one line each, kept in ``summary["probes"]`` (summary.json) and drawn in ``probes.png``."""
+    results = probe.probe_all(list(summary.get("caches", {}).values()), controls=True, log=log)
+    summary["probes"] = results
+    if distributed.is_main():
+        atomic_write_json(run_dir / "summary.json", summary)
+        log(f"probes: {probe.figure(results, run_dir / 'probes.png')}")
+    return results
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     if args.overwrite:  # --resume would be refused beside --overwrite, and the runs not yet replaced are whole
         hint = ("the runs not trained again yet are kept as they were (a run is replaced only once its new training "
-                "is complete); run the same command again to replace them")
+                "is complete); run the same command again to go on: the runs it replaced are not trained again, "
+                "and the one it was training resumes from its last finished epoch")
     else:
         hint = f"run {_command_with(argv, '--resume')} to continue"
     return run(lambda: _train_everywhere(args), resume_hint=hint)
@@ -210,11 +244,14 @@ def _train(args) -> int:
         if not args.overwrite:  # refuse before making the demo's data (run_grid removes the old run otherwise)
             experiment.claim_run_dir(args.runs / (args.name or "default"), args.resume, overwrite=False)
         data, backbones = prepare_demo()
+        backbones = (prepare_truth(), *backbones)  # first: the table reads truth -> VPT / SigLIP2 -> history-only
         kinds, name = ("transformer", "film"), args.name or "default"
     else:  # check_args made sure of --data with --backbone, --compare with several, no --cache with several
         data, backbones = args.data, tuple(args.backbone)
         kinds = ("transformer", "film") if args.compare else (args.adapter,)
-        name = args.name or ("compare" if args.compare else f"{backbones[0].name}-{args.adapter}")
+        # the data folder in the name: a second dataset on the same backbone and adapter is a new run, not a clash
+        data_name = data.resolve().name or "data"
+        name = args.name or (f"{data_name}-compare" if args.compare else f"{data_name}-{backbones[0].name}-{args.adapter}")
     if not data.is_dir():
         raise JaxAdapterError(f"{data}: no such data folder")
     options = contractor.ReaderOptions(
@@ -228,7 +265,8 @@ def _train(args) -> int:
         raise JaxAdapterError(f"{data}: no episodes found (expected NAME.mp4 + NAME.jsonl pairs)")
     spec = experiment.GridSpec(data, backbones, kinds, args.runs / name, args.cache, args.dtype, args.resume,
                                args.overwrite, options, precision=args.precision,
-                               ablations=(demo or args.compare) and not args.no_ablations)
+                               ablations=(demo or args.compare) and not args.no_ablations,
+                               transformer_only=("truth",) if demo else ())
     n_rollouts = args.rollouts if args.rollouts is not None else (DEMO_ROLLOUTS if demo else 0)
     # the online column: every run's agent plays the synthetic world, in a thread beside the next run's training
     player = (OnlinePlayer(spec.run_dir, n_rollouts, ROLLOUT_FRAMES, temperature=ROLLOUT_TEMPERATURE, log=print_above_bars)
@@ -239,6 +277,9 @@ def _train(args) -> int:
         print()
         print(experiment.format_table(summary))
         print()
+        if demo:  # what each backbone's features carry, beside its controls (python -m jaxadapter.probe)
+            demo_probes(summary, spec.run_dir)
+            print()
         if player:
             print(player.table(summary))
             print()
@@ -247,7 +288,26 @@ def _train(args) -> int:
         print(f"curves: {spec.run_dir / r.get('same_as', r['name']) / 'curves.png'}{same}")
     print(f"comparison: {spec.run_dir / 'compare.png'}")
     print(f"summary: {spec.run_dir / 'summary.json'}  ({time.perf_counter() - start:.0f} s)")
-    return 0
+    return _left_out(data, problems + summary.get("left_out", []), args.skip_bad)
+
+
+EXIT_INCOMPLETE = 1  # trained, but some episodes could not be read (as python -m jaxadapter.extract)
+
+
+def _left_out(data: Path, problems: list[str], skip_bad: bool) -> int:
+    """After the table: the episodes that could not be used (each message names its file and why); exit 1 unless
+    ``--skip-bad`` accepted them left out."""
+    if not problems:
+        return 0
+    print(f"warning: {len(problems)} episode file(s) in {data} could not be used and were left out of every run:",
+          file=sys.stderr)
+    for p in problems:
+        print(f"  {p}", file=sys.stderr)
+    if skip_bad:
+        return 0
+    print("the runs trained on the other episodes; fix or remove these files and train again with --overwrite, or "
+          "pass --skip-bad to accept them left out (exit 0)", file=sys.stderr)
+    return EXIT_INCOMPLETE
 
 
 if __name__ == "__main__":

@@ -167,9 +167,25 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     resumed = json.loads((runs / "r" / "summary.json").read_text())
     assert resumed["runs"][0]["epochs"] == first["runs"][0]["epochs"]
 
+    # one train.py at a time on a run folder, whatever the flags: the second is refused with one line
+    with train.experiment.locked_run_dir(runs / "r"):
+        for flag in ("--resume", "--overwrite"):
+            assert train.main(argv + [flag]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and f"{runs / 'r'}: in use by another train.py (process" in err, err
+
+    # what the user (predict, rollout) wrote in a run folder and in the grid's is kept by --overwrite, and named
+    mine = runs / "r" / first["runs"][0]["name"]
+    (mine / "predictions").mkdir()
+    (mine / "predictions" / "x.jsonl").write_text("{}\n")
+    (mine / "rollouts-4x600").mkdir()
+    (mine / "rollouts-4x600" / "seed-1000.mp4").write_bytes(b"a video")
     assert train.main(argv + ["--overwrite", "--seed", "1"]) == 0  # trained again, with the option given
-    capsys.readouterr()
-    assert not (runs / "r" / "stale.txt").exists()
+    out = capsys.readouterr().out
+    assert (runs / "r" / "stale.txt").read_text() == "from before" and f"kept {runs / 'r' / 'stale.txt'}" in out
+    assert (mine / "predictions" / "x.jsonl").read_text() == "{}\n"
+    assert (mine / "rollouts-4x600" / "seed-1000.mp4").read_bytes() == b"a video"
+    assert "kept there: predictions/, rollouts-4x600/" in out and not (runs / "r" / ".overwrite").exists()
     again = json.loads((runs / "r" / "summary.json").read_text())
     assert [e["epoch"] for e in again["runs"][0]["epochs"]] == [1, 2]
     assert json.loads((runs / "r" / again["runs"][0]["name"] / "run.json").read_text())["train_config"]["seed"] == 1
@@ -210,7 +226,9 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     assert err.startswith("interrupted; ") and "run the same command again" in err and "--resume" not in err
     # its rollouts and figures stopped with the rest: no thread left playing or drawing, nothing half-written
     assert not [t for t in threading.enumerate() if t.name.startswith(("jaxadapter-rollouts", "jaxadapter-figures"))]
-    assert not (tmp_path / "grid" / "vpt-transformer" / "rollouts" / "summary.json").exists()
+    # (the old run's rollouts are kept beside the new training, as everything --overwrite does not write is)
+    played_before = (root / "runs" / "grid" / "vpt-transformer" / "rollouts" / "summary.json").read_bytes()
+    assert (tmp_path / "grid" / "vpt-transformer" / "rollouts" / "summary.json").read_bytes() == played_before
     after = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir()
              if p.is_dir() and not p.name.startswith(".")}
     assert trained == ["vpt-transformer"] and set(after) == set(before)
@@ -225,3 +243,76 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     assert err.startswith("interrupted; run python ") and err.endswith(" --resume to continue")
     hinted = shlex.split(err[len("interrupted; run python "):-len(" to continue")])
     assert hinted[0].endswith("train.py") and train.parse_args(hinted[1:]).resume
+
+
+def test_an_interrupted_overwrite_run_again_takes_up_where_it_stopped(demo, grid, monkeypatch, capsys, tmp_path):
+    """The same --overwrite again after Ctrl-C: the run it had replaced is not trained again, the run it was
+    training resumes from its last finished epoch (README: "run the same command again")."""
+    train, root, data, (vpt_bb, siglip_bb) = demo
+    monkeypatch.chdir(tmp_path)
+    argv = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2]), "--compare", "--no-ablations",
+            "--epochs", "2", "--runs", str(tmp_path), "--name", "g"]  # the grid's options: its compiled steps
+    assert train.main(argv) == 0
+    real, epochs = train.experiment.training._train_epoch, []
+
+    def interrupted(run, state, plan, cfg, epoch, step):
+        if run.name == "siglip2-film" and epoch == 2 and stop:
+            raise KeyboardInterrupt
+        epochs.append((run.name, epoch))
+        return real(run, state, plan, cfg, epoch, step)
+
+    monkeypatch.setattr(train.experiment.training, "_train_epoch", interrupted)
+    stop = True
+    assert train.main(argv + ["--overwrite", "--seed", "1"]) == 130
+    capsys.readouterr()
+    assert epochs == [("siglip2-transformer", 1), ("siglip2-transformer", 2), ("siglip2-film", 1)]
+    replaced = (tmp_path / "g" / "siglip2-transformer" / "metrics.jsonl").read_bytes()
+    assert train.experiment.checkpoint.read_config(tmp_path / "g" / ".overwrite" / "siglip2-film" /
+                                                   "checkpoint.safetensors").seed == 1
+
+    epochs.clear()
+    stop = False
+    assert train.main(argv + ["--overwrite", "--seed", "1"]) == 0
+    out = capsys.readouterr().out
+    assert epochs == [("siglip2-film", 2)], epochs  # nothing trained twice
+    assert "replaced already by this --overwrite" in out and "taking up the training" in out
+    assert (tmp_path / "g" / "siglip2-transformer" / "metrics.jsonl").read_bytes() == replaced
+    summary = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert [[e["epoch"] for e in r["epochs"]] for r in summary["runs"]] == [[1, 2], [1, 2]]
+    for r in summary["runs"]:
+        assert json.loads((tmp_path / "g" / r["name"] / "run.json").read_text())["train_config"]["seed"] == 1
+    assert not (tmp_path / "g" / ".overwrite").exists()
+
+
+def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(demo, grid, monkeypatch, capsys,
+                                                                             tmp_path):
+    """A malformed .jsonl line: the others train, the end of the output names the file and why, exit 1 (0 with
+    --skip-bad). The default run name has the data folder in it, so a second dataset is not refused."""
+    train, root, data, (vpt_bb, siglip_bb) = demo
+    monkeypatch.chdir(tmp_path)
+    runs = tmp_path / "runs"
+    common = ["--backbone", str(siglip_bb), "--epochs", "2", "--runs", str(runs)]
+    assert train.main(["--data", str(data), "--cache", str(grid[2])] + common) == 0
+    assert (runs / f"{data.name}-{siglip_bb.name}-transformer" / "summary.json").is_file()
+    capsys.readouterr()
+
+    second = tmp_path / "second"
+    shutil.copytree(data, second)
+    jsonl = sorted(second.rglob("*.jsonl"))[-1]
+    lines = jsonl.read_text().splitlines()
+    lines[5] = lines[5][:-7]  # a torn line
+    jsonl.write_text("\n".join(lines) + "\n")
+    argv = ["--data", str(second), "--cache", str(tmp_path / "cache")] + common
+    assert train.main(argv) == 1
+    err = capsys.readouterr().err
+    end = err[err.index("warning: 1 episode file(s)"):]
+    assert str(jsonl) in end and "--skip-bad" in end, end
+    run = runs / f"second-{siglip_bb.name}-transformer"
+    summary = json.loads((run / "summary.json").read_text())
+    assert len(summary["left_out"]) == 1 and str(jsonl) in summary["left_out"][0]
+    split = json.loads((run / "siglip2-transformer" / "run.json").read_text())["split"]
+    assert len(split["train"]) + len(split["val"]) == 3
+
+    assert train.main(argv + ["--resume", "--skip-bad"]) == 0  # accepted: still said, exit 0
+    err = capsys.readouterr().err
+    assert "warning: 1 episode file(s)" in err and str(jsonl) in err and "--skip-bad to accept" not in err

@@ -12,12 +12,15 @@ the next epochs train.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import shutil
+import socket
 import time
 from pathlib import Path
 
@@ -28,7 +31,7 @@ from ..data import features
 from ..data.extract import cache_for, extract
 from ..errors import TrainError
 from ..utils import Background, atomic_write_json
-from . import checkpoint, plots
+from . import checkpoint, keyframes, oracle, plots
 from . import loop as training
 from .loop import backbone_label
 
@@ -47,6 +50,8 @@ class GridSpec:
     precision: str = "fp32"  # the backbones' compute precision for extraction: "fp32", "bf16" or "auto" (the
     # machine's, or that of a cache already made: data.extract.cache_for)
     ablations: bool = False  # also train the transformer adapter history-only and vision-only
+    transformer_only: tuple[str, ...] = ()  # backbone labels given the transformer adapter alone, no FiLM and no
+    # ablation (the demo's truth backbone: its point is one number, and history-only is the same on every backbone)
 
 
 ABLATED = ("history-only", "vision-only")
@@ -55,8 +60,11 @@ COMPARE_EVERY_S = 60.0  # compare.png after a backbone that is not the last, onc
 
 def _ablated(cfg, ablation: str):
     """``cfg`` with one input withheld; without history dropout, which would only blind the history-only
-    ablation further (the vision-only one has no history to drop)."""
-    return dataclasses.replace(cfg, anti_copy=dataclasses.replace(cfg.anti_copy, ablation=ablation, history_dropout=0.0))
+    ablation further (the vision-only one has no history to drop); the history-only one without keyframe
+    weighting, whose keyframes it marks (:mod:`jaxadapter.training.keyframes`)."""
+    extra = {"keyframe_weight": 1.0} if ablation == "history-only" else {}
+    return dataclasses.replace(cfg, anti_copy=dataclasses.replace(cfg.anti_copy, ablation=ablation, history_dropout=0.0,
+                                                                  **extra))
 
 
 def is_run_folder(path: Path) -> bool:
@@ -68,60 +76,191 @@ def is_run_folder(path: Path) -> bool:
 
 
 OVERWRITE = ".overwrite"  # run_dir/.overwrite/<run>: a run trained again for --overwrite, until it is complete
+REPLACED = "replaced.json"  # run_dir/.overwrite/replaced.json: the runs this unfinished --overwrite has replaced
+LOCK = ".lock"  # run_dir/.lock: held by the one train.py that writes the run folder
+# What a training writes in a run folder, and a grid in its folder: all that --overwrite replaces or removes.
+# Anything else there (predictions/, rollouts-4x600/, a user's notes) is kept.
+RUN_OWNED = (training.RUN_JSON, training.CHECKPOINT, training.METRICS, training.CURVES)
+GRID_OWNED = ("summary.json", "compare.png")
+
+
+def _owned(name: str, owned) -> bool:
+    """One of ``owned``, or the temporary file of an atomic write of one (``.NAME.XXXX.tmp``)."""
+    return name in owned or any(name.startswith(f".{o}.") and name.endswith(".tmp") for o in owned)
+
+
+def remove_owned(folder: Path, owned=RUN_OWNED) -> list[str]:
+    """Remove what a training wrote in ``folder`` (``owned``), and the folder once empty; returns the sorted names
+    of what is left there (a folder's with a ``/``): nothing a user or another command put there is removed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    for p in folder.iterdir():
+        if _owned(p.name, owned):
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    left = sorted(p.name + ("/" if p.is_dir() else "") for p in folder.iterdir())
+    if not left:
+        folder.rmdir()
+    return left
+
+
+class RunDirBusy(TrainError):
+    """Another process holds the run folder's lock."""
+
+
+@contextlib.contextmanager
+def locked_run_dir(run_dir: Path):
+    """Hold ``run_dir/.lock`` (``fcntl.flock``, as the feature cache does) while a grid writes the folder; a second
+    ``train.py`` on the same folder, whatever its flags, is refused with :class:`RunDirBusy` instead of writing
+    beside the first. A folder this made and nothing else filled is removed again on the way out."""
+    run_dir = Path(run_dir)
+    made = not run_dir.exists()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = run_dir / LOCK
+    with open(lock, "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip() or "another process"
+            raise RunDirBusy(f"{run_dir}: in use by another train.py ({who}); wait for it to end, or give another "
+                             f"--name or --runs") from None
+        try:
+            f.seek(0)
+            f.truncate()
+            f.write(f"process {os.getpid()} on {socket.gethostname()}\n")
+            f.flush()
+            yield
+        finally:
+            if made and [p.name for p in run_dir.iterdir()] == [LOCK]:
+                lock.unlink()
+                run_dir.rmdir()
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 def claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """Refuse to mix a new grid into an existing run folder unless asked to resume it or to replace it.
 
     With ``overwrite`` the old folder must be a run folder (a mistyped ``--runs`` or ``--name`` must not
-    delete someone's data); its runs are replaced one by one as their new trainings complete
-    (:func:`replace_run`), and what the new grid did not write is removed at its end (:func:`finish_overwrite`).
-    Nothing is created or removed here.
+    touch someone's data); its runs are replaced one by one as their new trainings complete
+    (:func:`replace_run`), and what the old grid wrote that the new one did not is removed at its end
+    (:func:`finish_overwrite`); what the grids did not write is kept. Nothing is created or removed here.
     """
     run_dir = Path(run_dir)
     if not run_dir.exists() or resume:
         return
     if not run_dir.is_dir():
         raise TrainError(f"{run_dir}: exists and is not a folder; give another --name or --runs")
-    if not any(run_dir.iterdir()):
+    if not [p for p in run_dir.iterdir() if p.name != LOCK]:
         return
     if not overwrite:
         raise TrainError(f"{run_dir}: a run of this name exists already; continue it with --resume, or start it "
                          f"again with --overwrite (or give another --name)")
     if not is_run_folder(run_dir):
         raise TrainError(f"{run_dir}: is not a training run folder (no summary.json or run.json in it); "
-                         f"not removing it for --overwrite: give another --name or --runs")
+                         f"not touching it for --overwrite: give another --name or --runs")
 
 
 def staging_dir(run_dir: Path, name: str, overwrite: bool) -> Path:
-    """Where run ``name`` trains: in place, or for ``overwrite`` under ``run_dir/.overwrite/`` (made afresh)."""
+    """Where run ``name`` trains: in place, or for ``overwrite`` under ``run_dir/.overwrite/`` (started afresh:
+    an earlier overwrite's training files there are removed; anything else is kept, and moves in with the run)."""
     if not overwrite:
         return run_dir / name
     stage = run_dir / OVERWRITE / name
-    if stage.exists():
-        shutil.rmtree(stage)  # an earlier overwrite, interrupted: started again
+    remove_owned(stage)
     return stage
 
 
-def replace_run(run_dir: Path, name: str, stage: Path) -> None:
-    """Put the complete run at ``stage`` in place of ``run_dir/name`` (a rename; the old one is removed after)."""
+def _same_run(folder: Path, cfg, cache) -> bool:
+    """Whether ``folder`` holds a run of configuration ``cfg`` on ``cache``'s backbone and episodes, with a
+    checkpoint to resume from (what an interrupted --overwrite left, to be taken up, not trained again)."""
+    ck, info = folder / training.CHECKPOINT, folder / training.RUN_JSON
+    if not (ck.is_file() and info.is_file()):
+        return False
+    try:
+        run = json.loads(info.read_text())
+        same_cfg = checkpoint.read_config(ck).to_dict() == cfg.to_dict()
+    except (TrainError, OSError, ValueError):  # unreadable: trained again
+        return False
+    split = run.get("split") or {}
+    names = sorted([*split.get("train", []), *split.get("val", [])])
+    return (same_cfg and str((run.get("backbone") or {}).get("identity")) == str(getattr(cache, "identity", None))
+            and names == sorted(e.name for e in cache.episodes))
+
+
+def overwrite_place(run_dir: Path, name: str, cfg, cache, replaced: set[str], write: bool = True) -> tuple[Path, bool]:
+    """Where an ``--overwrite`` trains run ``name``, and whether it resumes there. An earlier try of the same
+    overwrite, interrupted, is taken up: a run it already replaced stays in place, not trained again; one it
+    had staged (complete or half trained) resumes from its checkpoint; both only for the same configuration on
+    the same backbone and episodes. Anything else trains afresh in ``run_dir/.overwrite/name``."""
+    target, stage = run_dir / name, run_dir / OVERWRITE / name
+    if name in replaced and _same_run(target, cfg, cache):
+        return target, True
+    if _same_run(stage, cfg, cache):
+        return stage, True
+    return staging_dir(run_dir, name, write), False
+
+
+def read_replaced(run_dir: Path) -> set[str]:
+    """The runs an earlier, unfinished ``--overwrite`` of ``run_dir`` replaced (``.overwrite/replaced.json``)."""
+    try:
+        return set(json.loads((run_dir / OVERWRITE / REPLACED).read_text()).get("runs", []))
+    except (OSError, ValueError, AttributeError):
+        return set()
+
+
+def replace_run(run_dir: Path, name: str, stage: Path, log=print) -> list[str]:
+    """Put the complete run at ``stage`` in place of ``run_dir/name``; returns what was kept of the old folder.
+
+    The old folder's training files (:data:`RUN_OWNED`) are replaced; everything else in it (predictions,
+    rollouts, a user's files) is moved into the new one first, and the log line names it. Each move is a
+    rename: interrupted, nothing is lost (what had moved waits in the stage, and moves in with it next time).
+    """
     target = run_dir / name
     if stage == target:
-        return
+        return []
     old = run_dir / OVERWRITE / f"{name}.old"
-    if old.exists():
-        shutil.rmtree(old)
-    if target.exists():
+    stage.mkdir(parents=True, exist_ok=True)
+    for src in (old, target):  # ``old``: left by a replacement interrupted between its renames
+        if src.is_dir():
+            for p in sorted(src.iterdir()):
+                if not _owned(p.name, RUN_OWNED) and not (stage / p.name).exists():
+                    os.replace(p, stage / p.name)
+    if remove_owned(old):  # a name in both (made since): kept where it is, the old folder under another name
+        old = old.with_name(f"{name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+    existed = target.exists()
+    if existed:
         os.replace(target, old)
     os.replace(stage, target)
-    shutil.rmtree(old, ignore_errors=True)
+    left = remove_owned(old)
+    kept = sorted(p.name + ("/" if p.is_dir() else "") for p in target.iterdir() if not _owned(p.name, RUN_OWNED))
+    if existed:
+        log(f"[{name}] replaced {target}'s {', '.join(RUN_OWNED)} with the new training's"
+            + (f"; kept there: {', '.join(kept)} (made before, with the replaced adapter)" if kept else ""))
+    if left:
+        log(f"[{name}] kept in {old}: {', '.join(left)} (the new run folder has its own of that name)")
+    return kept
 
 
-def finish_overwrite(run_dir: Path, kept: set[str]) -> None:
-    """The whole grid was trained again: remove what is left of the old one (runs not in the new grid, files)."""
-    for p in run_dir.iterdir():
-        if p.name not in kept:
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+def finish_overwrite(run_dir: Path, kept: set[str], log=print) -> None:
+    """The whole grid was trained again: remove what is left of the old one (the runs the new grid has not, the
+    staging folder). Only what a grid wrote is removed (:func:`remove_owned`); the rest is kept and named."""
+    for p in sorted(run_dir.iterdir()):
+        if p.name in kept or p.name == LOCK:
+            continue
+        if p.name == OVERWRITE:
+            (p / REPLACED).unlink(missing_ok=True)
+            left = [f"{q.name}/{n}" for q in sorted(p.iterdir()) if q.is_dir() for n in remove_owned(q)]
+            if not any(p.iterdir()):
+                p.rmdir()
+            elif left:
+                log(f"kept in {p}: {', '.join(left)}")
+        elif p.is_dir() and any((p / n).exists() for n in RUN_OWNED):  # a run of the old grid only
+            left = remove_owned(p)
+            log(f"removed {p}, a run of the old grid that the new one does not have"
+                + (f" (its training files; kept there: {', '.join(left)})" if left else ""))
+        elif not _owned(p.name, GRID_OWNED):
+            log(f"kept {p} (not written by train.py)")
 
 
 def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
@@ -134,7 +273,10 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
     the run's rollouts there, played while the next run trains).
     Runs land in ``run_dir/<backbone>-<adapter>/``. Every backbone is loaded and every configuration made
     before anything is written, so a wrong path leaves no run folder behind; an existing run folder is
-    refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`).
+    refused unless ``spec.resume`` or ``spec.overwrite`` (:func:`claim_run_dir`), and one another process is
+    writing is refused whatever the flags (:func:`locked_run_dir`). An ``--overwrite`` run again after an
+    interruption takes up where it stopped (:func:`overwrite_place`). The summary's ``left_out`` lists the
+    episodes extraction could not read (each message names the file and why), left out of every run.
     """
     precision, why = resolve_precision(spec.precision)
     log(f"precision: {precision} ({why})")
@@ -143,9 +285,16 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
         for adapter in spec.adapters:
             train_cfg_for(adapter, int(backbone.feature_dim), None)
     write = distributed.is_main()  # with several processes, process 0 alone writes the run folder
-    if write:
-        claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
-    summary = {"runs": [], "baselines": {}}
+    with locked_run_dir(spec.run_dir) if write else contextlib.nullcontext():
+        if write:  # under the lock: another train.py may have written the folder since this one was started
+            claim_run_dir(spec.run_dir, spec.resume, spec.overwrite)
+        return _train_grid(spec, loaded, train_cfg_for, write, log, on_run)
+
+
+def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, on_run) -> dict:
+    """:func:`run_grid`'s work once the run folder is claimed: ``loaded``, the ``(path, backbone)`` pairs."""
+    summary = {"runs": [], "baselines": {}, "left_out": []}
+    replaced = read_replaced(spec.run_dir) if spec.overwrite else set()  # by an earlier try, interrupted
     # checkpoints and figures are written in a thread of their own while the training goes on (a figure is
     # 0.3-0.8 s of Python, a checkpoint 50 ms: 8 figures and 28 checkpoints in the demo); it is drained
     # before a run's folder is renamed and before run_grid returns
@@ -159,12 +308,19 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
                                                  auto=spec.precision == "auto")
             log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
                 f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
-            extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+            done = extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+            for msg in done.get("failures", []):  # the same unreadable file fails for every backbone: said once
+                if msg not in summary["left_out"]:
+                    summary["left_out"].append(msg)
             del backbone
             cache = features.open_cache(cache_dir)
             label = backbone_label(cache.kind)
+            summary.setdefault("caches", {})[label] = str(cache_dir)  # for what reads the features after (probes)
             base_cfg = None
-            for adapter, ablation in _runs(spec):
+            weigh_keyframes = any(train_cfg_for(a, int(cache.feature_dim), None).anti_copy.keyframe_weight != 1
+                                  for a in spec.adapters)
+            history_dir = None  # the history-only run of this backbone, once trained: it marks the keyframes
+            for adapter, ablation in _runs(spec, weigh_keyframes, label):
                 name = f"{label}-{adapter}" + ("" if ablation == "none" else f"-{ablation}")
                 names_seen[name] = names_seen.get(name, 0) + 1
                 if names_seen[name] > 1:
@@ -181,25 +337,53 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
                         f"configuration), not trained again")
                     summary["runs"].append({**twin, "backbone": label, "backbone_path": str(bb_path), "name": name,
                                             "same_as": twin["name"]})
+                    history_dir = twin["run_dir"]
                     continue
+                marks = None
+                if cfg.anti_copy.keyframe_weight != 1:
+                    if history_dir is None:
+                        raise TrainError(f"[{name}] keyframe weighting needs the history-only run, trained first")
+                    marks = keyframes.keyframes_for(history_dir, cache, cfg)
                 what = "" if ablation == "none" else f" ({ablation} ablation)"
+                resume = spec.resume
+                if spec.overwrite:
+                    stage, resume = overwrite_place(spec.run_dir, name, cfg, cache, replaced, write)
+                    if resume and stage == spec.run_dir / name:
+                        log(f"[{name}] replaced already by this --overwrite, before it was interrupted: not trained again")
+                    elif resume:
+                        log(f"[{name}] taking up the training this --overwrite had begun in {stage}")
+                else:
+                    stage = staging_dir(spec.run_dir, name, False)
                 log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
-                stage = staging_dir(spec.run_dir, name, spec.overwrite and write)
-                record = training.train(cache, stage, cfg, resume=spec.resume, log=log, writer=writer,
-                                        last_curves=False)
+                record = training.train(cache, stage, cfg, resume=resume, log=log, writer=writer,
+                                        last_curves=False, backbone_path=bb_path, placed_at=spec.run_dir / name,
+                                        keyframes=marks)
                 if write:
                     writer.wait()  # nothing is writing into the folder while it moves
-                    replace_run(spec.run_dir, name, stage)
+                    replace_run(spec.run_dir, name, stage, log=log)
+                    if spec.overwrite and name not in replaced:
+                        replaced.add(name)
+                        atomic_write_json(spec.run_dir / OVERWRITE / REPLACED, {"runs": sorted(replaced)})
                     writer.submit(training.draw_curves, spec.run_dir / name)
                 record.update({"backbone": label, "backbone_path": str(bb_path), "adapter": adapter, "name": name,
                                "ablation": ablation, "run_dir": str(spec.run_dir / name)})
                 summary["runs"].append(record)
                 if blind is not None:
                     blind_runs[blind] = record
+                if ablation == "history-only":
+                    history_dir = record["run_dir"]
                 if on_run is not None:
                     on_run(record)
             for key, value in training.baselines(cache, base_cfg).items():
                 summary["baselines"].setdefault(key, value)
+            if "oracle" not in summary["baselines"] and "oracle_absent" not in summary:
+                floor, why = floor_baseline(cache, base_cfg, spec.data_dir, spec.options, log)
+                if floor is None:
+                    summary["oracle_absent"] = why
+                    log(f"oracle: no floor: {why}")
+                else:
+                    summary["baselines"]["oracle"] = floor
+            add_gap_closed(summary)
             if write:
                 atomic_write_json(spec.run_dir / "summary.json", summary)
                 # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
@@ -207,17 +391,57 @@ def run_grid(spec: GridSpec, train_cfg_for, log=print, on_run=None) -> dict:
                     writer.submit(plots.comparison, spec.run_dir / "compare.png", copy.deepcopy(summary),
                                    title=f"{spec.run_dir.name}: backbones x adapters")
     if write and spec.overwrite:
-        finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | {"summary.json", "compare.png"})
+        finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | set(GRID_OWNED), log=log)
     return summary
 
 
-def _runs(spec: GridSpec) -> list[tuple[str, str]]:
+def _runs(spec: GridSpec, weigh_keyframes: bool = False, label: str | None = None) -> list[tuple[str, str]]:
     """``(adapter, ablation)`` of every run per backbone: each adapter, then the transformer's ablations (the
-    agents first: each one's rollouts play while the runs after it train, an ablation's are not played)."""
+    agents first: each one's rollouts play while the runs after it train, an ablation's are not played). With
+    ``weigh_keyframes`` the history-only ablation comes first, in the grid or not: it marks the keyframes."""
     out = [(adapter, "none") for adapter in spec.adapters]
     if spec.ablations and "transformer" in spec.adapters:
         out += [("transformer", a) for a in ABLATED]
+    if weigh_keyframes:
+        out = [("transformer", "history-only")] + [r for r in out if r != ("transformer", "history-only")]
+    if label in spec.transformer_only:  # backbone ``label`` gets the transformer alone (and the keyframes' run)
+        out = [r for r in out if r == ("transformer", "none") or (weigh_keyframes and r == ("transformer", "history-only"))]
     return out
+
+
+def floor_baseline(cache, cfg, data_dir, options, log=print) -> tuple[dict | None, str | None]:
+    """The floor on ``cfg``'s validation windows (:func:`jaxadapter.training.oracle.evaluate`: the scripted player's
+    own distribution at each target), or ``(None, why)`` where the recordings have no simulation behind them."""
+    data = training.prepare_data(cache, cfg)
+    return oracle.evaluate(cache, data.train, data.val, data_dir, options, log=log)
+
+
+GAP = "val_gap_closed_change"
+
+
+def gap_closed(ce_history, ce, ce_floor) -> float | None:
+    """``(CE_history-only - CE) / (CE_history-only - CE_floor)``: the share of the way from what the past actions
+    alone give to the floor that a model goes (1: the floor; 0: no better than history-only; < 0: worse)."""
+    if ce_history is None or ce is None or ce_floor is None or not ce_history - ce_floor:
+        return None
+    return (ce_history - ce) / (ce_history - ce_floor)
+
+
+def add_gap_closed(summary: dict) -> None:
+    """Every epoch record of every run and every baseline gains :data:`GAP`: :func:`gap_closed` on the change steps,
+    against the last epoch of the history-only ablation (of the run's backbone; it sees no frame, so any backbone's
+    for a baseline) and the floor (the ``oracle`` baseline). Nothing without both."""
+    floor = summary["baselines"].get("oracle")
+    hist = {b: e.get("val_ce_change") for b, e in _last_epochs(summary, "history-only").get("transformer", {}).items()}
+    if floor is None or not hist:
+        return
+    any_hist = next(iter(hist.values()))
+    for run in summary["runs"]:
+        ref = hist.get(run["backbone"], any_hist)
+        for e in run["epochs"]:
+            e[GAP] = gap_closed(ref, e.get("val_ce_change"), floor.get("val_ce_change"))
+    for b in summary["baselines"].values():
+        b[GAP] = gap_closed(any_hist, b.get("val_ce_change"), floor.get("val_ce_change"))
 
 
 def _fmt(x) -> str:
@@ -226,13 +450,14 @@ def _fmt(x) -> str:
 
 COLUMNS = (("val CE", "val_ce"), ("val MAE", "val_mae"), ("acc btn", "val_acc_buttons"), ("acc cam", "val_acc_camera"),
            ("CE chg", "val_ce_change"), ("MAE chg", "val_mae_change"), ("btn chg", "val_acc_buttons_change"),
-           ("cam chg", "val_acc_camera_change"))
+           ("cam chg", "val_acc_camera_change"), ("gap chg", GAP))
 
 
 def format_table(summary: dict) -> str:
     """The seed-style table: per run and epoch, val CE, MAE and accuracies, over all windows and over the
-    change steps (``chg``: the target differs from the previous action); then the baselines, the backbone
-    deltas and what the transformer adapter gains over its ablations and over copying."""
+    change steps (``chg``: the target differs from the previous action) and the gap closed there (``gap chg``,
+    :func:`add_gap_closed`); then the baselines (the floor, ``oracle``, or a line saying why there is none), the
+    backbone deltas and what the transformer adapter gains over its ablations and over copying."""
     head = f"{'run':<34} {'epoch':>5} {'train loss':>10} " + " ".join(f"{c:>8}" for c, _ in COLUMNS)
     lines = [head]
     for run in summary["runs"]:
@@ -242,6 +467,12 @@ def format_table(summary: dict) -> str:
     for name, b in summary["baselines"].items():
         cells = " ".join(f"{_fmt(b.get(k)):>8}" for _, k in COLUMNS)
         lines.append(f"{'baseline: ' + name:<34} {'':>5} {'':>10} {cells}")
+    floor = summary["baselines"].get("oracle")
+    if floor:
+        lines.append(f"floor (oracle): the scripted player's own odds, {floor.get('draws')} draws a target; Monte Carlo "
+                     f"error of its CE {_fmt(floor.get('val_ce_se'))}, on change steps {_fmt(floor.get('val_ce_change_se'))}")
+    elif summary.get("oracle_absent"):
+        lines.append(f"floor (oracle): none, {summary['oracle_absent']}")
     lines.extend(backbone_deltas(summary))
     lines.extend(copy_margins(summary))
     return "\n".join(lines)
@@ -288,6 +519,8 @@ def copy_margins(summary: dict) -> list[str]:
             parts.append(f"CE {_rel(d_ce) if d_ce is not None else '—'} than history-only; change-step accuracy "
                          f"{_fmt(e.get('val_acc_buttons_change'))} / {_fmt(e.get('val_acc_camera_change'))} against "
                          f"history-only's {_fmt(h.get('val_acc_buttons_change'))} / {_fmt(h.get('val_acc_camera_change'))}")
+        if e.get(GAP) is not None:
+            parts.append(f"gap to the floor closed on change steps {_fmt(e.get(GAP))}")
         if parts:
             out.append(f"{backbone}-transformer: " + "; ".join(parts))
     return out
