@@ -82,7 +82,8 @@ def test_writers_side_by_side_write_the_same_bytes(small, tmp_path, capsys):
     two = S.write_dataset(tmp_path / "a", episodes=2, frames=60, seed=3, progress=True, workers=2)
     assert files_digest(two) == files_digest(eps)
     assert "120/120" in capsys.readouterr().err  # the bar counts every episode's frames, written elsewhere
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(p.name for e in eps for p in e.segments[0])
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(
+        [S.ORIGINS] + [p.name for e in eps for p in e.segments[0]])
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / ".partial").write_text("a file where the writers want a folder")
     with pytest.raises(OSError, match=r"writing the synthetic episodes failed: .*\.partial"):
@@ -101,7 +102,7 @@ def test_idempotent_and_rewrites_half_written(tmp_path):
     S.write_dataset(tmp_path, episodes=2, frames=30, seed=1, progress=False)
     assert files_digest(eps) == before
     assert not (tmp_path / ".partial").exists() and sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        p.name for e in eps for p in e.segments[0]
+        [S.ORIGINS] + [p.name for e in eps for p in e.segments[0]]
     )
 
 
