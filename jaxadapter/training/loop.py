@@ -71,7 +71,7 @@ from ..utils import (
 from . import adapters, checkpoint, losses
 from . import baselines as baseline_scores
 from .config import AntiCopyConfig, DataConfig, OptimConfig, TrainConfig
-from .plots import training_curves
+from .plots import train_loss_label, training_curves
 
 CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
@@ -659,7 +659,10 @@ def draw_curves(run_dir) -> Path:
     epochs = [r for r in records if r.get("kind") == "epoch"]
     points = [(r["epoch_frac"], r["loss"]) for r in records if r.get("kind") == "train" and r.get("loss") is not None]
     title = f"{run.name}: {info['train_config']['adapter']['kind']} adapter on {info['backbone']['label']}"
-    return training_curves(run.curves, epochs, points, info.get("prior_baseline"), title=title)
+    anti_copy = info["train_config"].get("anti_copy", {})
+    label = train_loss_label(anti_copy.get("change_weight", 1.0), anti_copy.get("keyframe_weight", 1.0),
+                             info["train_config"].get("log_every") if points else None)
+    return training_curves(run.curves, epochs, points, info.get("prior_baseline"), title=title, train_label=label)
 
 
 def _record_epoch(run: RunFiles, state: RunState, plan: RunPlan, cfg: TrainConfig, rec: dict, log, writer=None,
