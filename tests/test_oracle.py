@@ -1,6 +1,7 @@
 """The floor (jaxadapter.training.oracle): the scripted player's own distribution at each validation target."""
 
 import json
+import math
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -163,3 +164,21 @@ def test_absent_without_a_simulation(tmp_path):
     (tmp_path / synthetic.ORIGINS).unlink()
     out, why = oracle.evaluate(cache, train, val, data_dir=tmp_path, k=2, store=None, log=lambda m: None)
     assert out is None and "real data" in why
+
+
+@pytest.mark.parametrize("n", [1, 7, 256])
+def test_the_ce_estimate_is_unbiased_up_to_a_tail_that_only_lowers_it(n):
+    """E over Binomial(n, p) hits of oracle.neg_log_p equals sum_{j<=n} (1-p)^j / j exactly, which is -log p
+    less a tail within (1-p)^(n+1) / ((n+1) p): the floor's CE is low, never high, in expectation; the
+    smoothed plug-in CE it replaces is high at every p here."""
+    ks = np.arange(n + 1)
+    est = oracle.neg_log_p(np.full(n + 1, n), ks)
+    for p in (0.9, 0.5, 0.1, 0.02):
+        pmf = np.exp([math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+                      + k * math.log(p) + (n - k) * math.log1p(-p) for k in ks])
+        truncated = sum((1 - p) ** j / j for j in range(1, n + 1))
+        assert abs(pmf @ est - truncated) <= 1e-9 * max(1.0, truncated)
+        assert 0 <= -math.log(p) - pmf @ est <= (1 - p) ** (n + 1) / ((n + 1) * p) + 1e-12
+        plugin = -np.log((ks + p) / (n + 1))  # one pseudo-draw spread as a prior that gives the target p
+        if n > 1:
+            assert pmf @ plugin > -math.log(p)

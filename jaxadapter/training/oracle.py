@@ -14,10 +14,15 @@ the floor is the player's distribution *given* that it did something.
 
 The distribution of each head is the draws' counts plus one pseudo-draw spread as the training-set prior
 (:func:`jaxadapter.data.sampling.prior_log_probs`): ``p(c) = (n_c + prior(c)) / (n + 1)`` (the camera head over
-the camera-on draws), so that a class no draw hit keeps a finite CE. It is scored with
-:func:`jaxadapter.training.baselines.score` like every baseline: CE, MAE (the binary marginals of the two
-heads), accuracy of the argmax, overall and on the change steps. ``val_ce_se`` / ``val_ce_change_se`` are the
-Monte Carlo standard errors of those CEs (a bootstrap over each target's draws).
+the camera-on draws); its MAE (the binary marginals of the two heads) and the accuracy of its argmax are
+scored with :func:`jaxadapter.training.baselines.score` like every baseline, overall and on the change steps.
+Its CE is not the plug-in ``-log p(target)`` of those counts, which finite draws bias *up* (Jensen: the demo's
+floor read 0.35 nats at 256 draws and 0.31 at 2048): with ``k`` of ``n`` draws hitting the target,
+``sum_{j=1..n-k} (1/j) C(n-k, j) / C(n, j)`` is an unbiased estimate of ``sum_{j=1..n} (1-p)^j / j``, which
+is ``-log p`` less a tail that is never negative, so the estimate is low only where ``p`` is below about
+``1/n`` and the floor stays a lower bound in expectation (:func:`neg_log_p`; a head with no draw falls back to
+the prior). ``val_ce_se`` / ``val_ce_change_se`` are the Monte Carlo standard errors of those CEs (a bootstrap
+over each target's draws); ``val_ce_plugin`` / ``val_ce_change_plugin`` the smoothed plug-in CEs, for reference.
 
 What it is: a lower bound that knows the player's hidden plan and timers (its mode, target, turn and sprint
 counters, the keys it holds for a few more frames), which no model of the frames and past actions can
@@ -46,7 +51,7 @@ from ..data import contractor, sampling, synthetic
 from ..utils import atomic_write_bytes
 from .baselines import score
 
-K_DRAWS = 256  # per target; demo CE 0.350 (chg 1.210) against 0.308 (chg 1.032) at 2048 draws: biased up, see README
+K_DRAWS = 256  # per target (the module docstring says what the CE's estimate leaves out)
 PRIOR_DRAWS = 1.0  # pseudo-draws spread as the training prior (the smoothing)
 BOOTSTRAP = 50  # resamples of the draws for the standard errors
 FORMAT = "jaxadapter.oracle/1"
@@ -161,17 +166,35 @@ def distributions(draws: Draws, log_prior_b, log_prior_c, prior_draws: float = P
     return (np.log(cb) - np.log(cb.sum(1, keepdims=True)), np.log(cc) - np.log(cc.sum(1, keepdims=True)))
 
 
-def _target_ce(draws: Draws, val, pb, pc, prior_draws: float, weight):
-    """Per-window ``(ce_b, ce_c)`` of the smoothed distributions at the targets only (what the bootstrap needs)."""
+def neg_log_p(n, k) -> np.ndarray:
+    """Per target, the estimate of ``-log p`` from ``k [N]`` hits in ``n [N]`` draws (integers, ``k <= n``):
+    ``sum_{j=1..n-k} (1/j) prod_{i<j} (n-k-i) / (n-i)``, unbiased for ``sum_{j=1..n} (1-p)^j / j`` (module
+    docstring); 0 where every draw hit."""
+    n, k = np.asarray(n, np.float64), np.asarray(k, np.float64)
+    out, term = np.zeros_like(n), np.ones_like(n)
+    for j in range(1, int((n - k).max(initial=0)) + 1):
+        term = term * np.clip(n - k - (j - 1), 0, None) / np.maximum(n - (j - 1), 1)
+        out += term / j
+    return out
+
+
+def _target_ce(draws: Draws, val, pb, pc, prior_draws: float, weight, plugin: bool = False):
+    """Per-window ``(ce_b, ce_c)`` at the targets only (what the bootstrap needs): :func:`neg_log_p` of the
+    target's hits (the smoothed distribution's where a head has no draw), or with ``plugin`` the smoothed
+    distribution's own ``-log p``."""
     tb, tc = val.target_button.astype(np.int64), val.target_camera.astype(np.int64)
     on = CAMERA_ON_TABLE[tb]
     w = draws.kept * weight
     w_on = w * CAMERA_ON_TABLE[draws.button]
     hit_b = (w * (draws.button == tb[:, None])).sum(1)
     hit_c = (w_on * (draws.camera == tc[:, None])).sum(1)
-    ce_b = -np.log((hit_b + prior_draws * pb[tb]) / (w.sum(1) + prior_draws))
-    ce_c = -np.log((hit_c + prior_draws * pc[tc]) / (w_on.sum(1) + prior_draws)) * on
-    return ce_b, ce_c
+    n_b, n_c = w.sum(1), w_on.sum(1)
+    ce_b = -np.log((hit_b + prior_draws * pb[tb]) / (n_b + prior_draws))
+    ce_c = -np.log((hit_c + prior_draws * pc[tc]) / (n_c + prior_draws))
+    if not plugin:
+        ce_b = np.where(n_b > 0, neg_log_p(n_b, hit_b), ce_b)
+        ce_c = np.where(n_c > 0, neg_log_p(n_c, hit_c), ce_c)
+    return ce_b, ce_c * on
 
 
 def score_draws(val: sampling.Windows, draws: Draws, log_prior_b, log_prior_c, prior_draws: float = PRIOR_DRAWS,
@@ -189,16 +212,18 @@ def score_draws(val: sampling.Windows, draws: Draws, log_prior_b, log_prior_c, p
         pred.append(binary_marginals_numpy(lb, lc))
         hit_b.append(lb.argmax(1) == t_b)
         hit_c.append(lc.argmax(1) == t_c)
-    out = score(val, *(np.concatenate(x) for x in (ce_b, ce_c, pred, hit_b, hit_c)))
     pb, pc = np.exp(np.asarray(log_prior_b, np.float64)), np.exp(np.asarray(log_prior_c, np.float64))
+    ones = np.ones(draws.button.shape)
+    plugin = score(val, *(np.concatenate(x) for x in (ce_b, ce_c, pred, hit_b, hit_c)))
+    out = score(val, *_target_ce(draws, val, pb, pc, prior_draws, ones), np.concatenate(pred),
+                np.concatenate(hit_b), np.concatenate(hit_c))
+    out["val_ce_plugin"], out["val_ce_change_plugin"] = plugin["val_ce"], plugin.get("val_ce_change")
     chg = sampling.changed(tb, tc, val.prev_button, val.prev_camera)
     rng = np.random.default_rng(seed)
     n, k = draws.button.shape
     ces = []
     for _ in range(bootstrap):
-        pick = rng.integers(0, k, (n, k))
-        weight = np.zeros((n, k))
-        np.add.at(weight, (np.repeat(np.arange(n), k), pick.ravel()), 1.0)
+        weight = rng.multinomial(k, np.full(k, 1.0 / k), size=n).astype(np.float64)  # each draw's multiplicity
         b, c = _target_ce(draws, val, pb, pc, prior_draws, weight)
         ces.append(((b + c).mean(), (b + c)[chg].mean() if chg.any() else np.nan))
     se = np.std(np.array(ces), axis=0, ddof=1) if bootstrap > 1 else (np.nan, np.nan)
@@ -300,4 +325,4 @@ def evaluate(cache, train: sampling.Windows, val: sampling.Windows, data_dir=Non
     return out, None
 
 
-__all__ = ["Draws", "K_DRAWS", "PRIOR_DRAWS", "distributions", "draw", "evaluate", "score_draws", "targets"]
+__all__ = ["Draws", "K_DRAWS", "PRIOR_DRAWS", "distributions", "draw", "evaluate", "neg_log_p", "score_draws", "targets"]
