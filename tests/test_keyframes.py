@@ -1,18 +1,16 @@
 """jaxadapter.training.keyframes: the windows a history-only model predicts worst, and their loss weight."""
 
-import dataclasses
 
 import jax
 import numpy as np
 import pytest
+from test_training import CFG, make_standin
 
 from jaxadapter import actions
-
 from jaxadapter.data import sampling
 from jaxadapter.training import adapters, keyframes
 from jaxadapter.training import loop as training
 from jaxadapter.training.config import AntiCopyConfig
-from test_training import CFG, make_standin
 
 
 def test_mark_takes_the_top_share():

@@ -91,8 +91,10 @@ def _decisions(sim, k: int, rng: np.random.Generator) -> list:
     return out
 
 
-def draw(sim, starts, frames, k: int, options: contractor.ReaderOptions = contractor.ReaderOptions(),
-         seed=(0,)) -> Draws:
+_READER = contractor.ReaderOptions()
+
+
+def draw(sim, starts, frames, k: int, options: contractor.ReaderOptions = _READER, seed=(0,)) -> Draws:
     """Replay ``sim`` (a fresh :class:`~jaxadapter.data.synthetic.Simulation` or one with its interface) and draw
     its player's decision ``k`` times at each of ``frames`` (simulation frames, any order; the rows of the result
     follow it). ``starts``: the simulation frames where a recording file begins (the reader's line context
