@@ -330,7 +330,7 @@ def figure(results: list[dict], path) -> Path:
     import matplotlib.pyplot as plt
 
     fields = _order({f for r in results for f in r["fields"]})
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(fields), 3.6))
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(fields), 4.2))
     width = 0.8 / max(len(results), 1)
     for i, r in enumerate(results):
         xs = [j + i * width for j, f in enumerate(fields) if f in r["fields"]]
@@ -344,7 +344,7 @@ def figure(results: list[dict], path) -> Path:
     ax.set_ylabel("balanced accuracy (validation)")
     ax.set_ylim(0, 1.02)
     ax.set_title("linear probes of the frame features (dotted: the majority class)")
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
