@@ -4,8 +4,15 @@
 from; its identity is checked against the run) and the run's last checkpoint. ``act(frame_rgb)`` encodes
 the frame with the backbone's stream (VPT keeps its transformer state across calls, as during
 extraction), appends the feature to the agent's own window of the last T frames, runs the adapter on that
-window and the agent's own last T-1 actions, picks an action (argmax, or a sample with ``sample=True``),
-remembers it for the next step and returns it as a MineRL env action dict.
+window and the agent's own last T-1 actions, picks an action (argmax, or a sample with ``sample=True`` or
+a ``temperature``), remembers it for the next step and returns it as a MineRL env action dict. ``act`` takes
+the frame or MineRL's observation dict (its ``"pov"``).
+
+``get_action(minerl_obs)`` is OpenAI's ``MineRLAgent.get_action`` (Video-Pre-Training ``agent.py``): the 20
+policy buttons and ``camera``, 21 keys (no ``ESC``, ``pickItem``, ``swapHands``), each value with a batch
+dimension of 1 (``forward: int64 [1]``, ``camera: float64 [1, 2]``); the same values as ``act``'s. OpenAI's
+agent always samples; ours takes the argmax unless told to sample: :class:`MineRLAgent` is the agent with
+OpenAI's default (``sample=True``).
 
 Until T frames have been seen the window is padded on the left with copies of the first frame's features
 and null actions (no button, camera still). Training never sees such windows (they start at every
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import functools
 from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 
 import jax
@@ -39,14 +47,23 @@ _NULL_BINARY = actions.binary_vector(*actions.classes_to_factored([0], [actions.
 
 
 class Agent:
-    """``Agent(backbone_path, run_path, sample=False, seed=0)``; ``reset()``; ``act(frame_rgb) -> dict``.
+    """``Agent(backbone_path, run_path, sample=None, seed=0, temperature=None)``; ``reset()``;
+    ``act(frame_rgb or obs) -> dict``; ``get_action(obs) -> dict`` (OpenAI's format).
 
     ``backbone_path`` None takes the backbone folder recorded in the run's ``run.json``, found as
     :func:`jaxadapter.training.loop.recorded_folder` says (absolute, then relative to the run folder).
-    ``temperature`` divides the logits when sampling.
+    ``temperature`` divides the logits when sampling; given, it implies ``sample=True``; with
+    ``sample=False`` only 1 (which changes nothing) is accepted, any other would be ignored.
     """
 
-    def __init__(self, backbone_path, run_path, sample: bool = False, seed: int = 0, temperature: float = 1.0):
+    def __init__(self, backbone_path, run_path, sample: bool | None = None, seed: int = 0,
+                 temperature: float | None = None):
+        if temperature is not None and not float(temperature) > 0:
+            raise AgentError(f"temperature must be > 0, got {temperature}")
+        if sample is False and temperature not in (None, 1):  # argmax: a temperature cannot change it
+            raise AgentError(f"temperature={temperature} acts only when sampling, and sample=False takes the argmax: "
+                             f"pass sample=True (or leave sample out), or no temperature")
+        sample = temperature is not None if sample is None else sample
         loaded = training.load_run(run_path)
         self.run = loaded["run"]
         self.run_path = Path(run_path)
@@ -73,9 +90,7 @@ class Agent:
                 f"{backbone_path}: is backbone {str(self.backbone.identity)[:8]}… ({self.backbone.kind}), but the "
                 f"adapter in {run_path} was trained on features of {str(want)[:8]}… ({recorded.get('kind')})"
             )
-        if temperature <= 0:
-            raise AgentError(f"temperature must be > 0, got {temperature}")
-        self.sample, self.seed, self.temperature = bool(sample), int(seed), float(temperature)
+        self.sample, self.seed, self.temperature = bool(sample), int(seed), float(temperature or 1.0)
         self._logits = _logits_fn(self.config, loaded["config"].anti_copy.ablation)
         self.reset()
 
@@ -97,6 +112,11 @@ class Agent:
     def _prepare(self, frame_rgb) -> np.ndarray:
         import cv2
 
+        if isinstance(frame_rgb, Mapping):  # a MineRL observation: the frame is its point of view
+            if "pov" not in frame_rgb:
+                raise AgentError(f"frame {self.steps}: the observation has no 'pov' (it has "
+                                 f"{', '.join(map(repr, frame_rgb)) or 'no key'}); pass obs['pov'] or the frame")
+            frame_rgb = frame_rgb["pov"]
         f = np.asarray(frame_rgb)
         if f.ndim != 3 or f.shape[2] != 3 or f.dtype != np.uint8:
             raise AgentError(f"frame {self.steps}: expected uint8 RGB [H, W, 3], got {f.dtype} {tuple(f.shape)}")
@@ -154,10 +174,24 @@ class Agent:
         self.steps += 1
 
     def act(self, frame_rgb) -> dict:
-        """One step: frame ``uint8 [H, W, 3]`` RGB -> MineRL env action dict (see ``actions.ENV_KEYS``)."""
+        """One step: frame ``uint8 [H, W, 3]`` RGB, or a MineRL observation dict (its ``"pov"``) -> MineRL env
+        action dict (all ``actions.ENV_KEYS``, no batch dimension)."""
         p = self.predict(frame_rgb)
         self.record(p["button_class"], p["camera_class"])
         return to_env(p["button_class"], p["camera_class"])
+
+    def get_action(self, minerl_obs) -> dict:
+        """OpenAI's ``MineRLAgent.get_action``: one step on a MineRL observation (or frame) -> the action as
+        their agent returns it (:func:`to_minerl_agent`: 21 keys, a batch dimension of 1 on each value)."""
+        return to_minerl_agent(self.act(minerl_obs))
+
+
+class MineRLAgent(Agent):
+    """:class:`Agent` with the default of OpenAI's ``MineRLAgent``: it samples (``sample=True``, temperature 1)
+    unless told ``sample=False``; ``get_action(obs)`` as theirs."""
+
+    def __init__(self, backbone_path, run_path, sample: bool = True, seed: int = 0, temperature: float | None = None):
+        super().__init__(backbone_path, run_path, sample=sample, seed=seed, temperature=temperature)
 
 
 @functools.lru_cache(maxsize=8)
@@ -181,9 +215,18 @@ def to_env(button_class: int, camera_class: int) -> dict:
     return actions.factored_to_env(buttons, actions.bins_to_camera(bins))[0]
 
 
+def to_minerl_agent(env_action: Mapping) -> dict:
+    """An env action dict (``act``'s) -> OpenAI's ``MineRLAgent.get_action`` form: the 20 policy buttons
+    (``actions.BUTTONS``, their ``Buttons.ALL`` order) as ``int64 [1]`` and ``camera`` as ``float64 [1, 2]``;
+    ``ESC``, ``pickItem`` and ``swapHands``, which the policy has not, are left out as theirs leaves them."""
+    out = {k: np.array([int(env_action[k])], np.int64) for k in actions.BUTTONS}
+    out["camera"] = np.asarray(env_action["camera"], np.float64).reshape(1, 2)
+    return out
+
+
 def _softmax(logp: np.ndarray) -> np.ndarray:
     p = np.exp(logp - logp.max())
     return p / p.sum()
 
 
-__all__ = ["Agent", "AgentError", "TrainError", "to_env"]
+__all__ = ["Agent", "AgentError", "MineRLAgent", "TrainError", "to_env", "to_minerl_agent"]

@@ -210,3 +210,50 @@ def test_siglip_has_no_zero_shot_action_heads(trained):
     with pytest.raises(BackboneError, match=r"bb: a siglip backbone has no action heads; .* only for VPT backbones"):
         bb.action_log_probs(_frames(2, size=(32, 32)))
     assert issubclass(BackboneError, JaxAdapterError)
+
+
+def test_a_temperature_samples_and_one_that_would_be_ignored_is_refused(trained):
+    root, _ = trained
+    assert Agent(None, root / "run", temperature=0.5).sample  # it used to take the argmax without a word
+    assert not Agent(None, root / "run").sample and not Agent(None, root / "run", sample=False, temperature=1).sample
+    with pytest.raises(AgentError, match=r"temperature=0.5 acts only when sampling, and sample=False takes the argmax"):
+        Agent(None, root / "run", sample=False, temperature=0.5)
+    with pytest.raises(AgentError, match=r"temperature must be > 0, got 0"):
+        Agent(None, root / "run", temperature=0)
+
+
+def test_the_minerl_loop_an_observation_dict_and_openais_get_action(trained):
+    """``obs = env.reset(); while ...: obs, ... = env.step(agent.get_action(obs))`` as with OpenAI's MineRLAgent."""
+    from jaxadapter.agent import MineRLAgent, to_env, to_minerl_agent
+
+    root, _ = trained
+    frames = _frames(5, seed=2, size=(360, 640))
+    obs = [{"pov": f, "inventory": {"dirt": 0}} for f in frames]  # what MineRL's env.step returns
+    agent = Agent(None, root / "run")
+    by_frame = [agent.act(f) for f in frames]
+    agent.reset()
+    by_obs = [agent.act(o) for o in obs]
+    assert json.dumps(by_obs, default=lambda x: x.tolist()) == json.dumps(by_frame, default=lambda x: x.tolist())
+    agent.reset()
+    theirs = [agent.get_action(o) for o in obs]
+    for ours, got in zip(by_frame, theirs):
+        assert list(got) == [*actions.BUTTONS, "camera"]  # 21 keys: no ESC, pickItem, swapHands
+        assert all(got[k].shape == (1,) and got[k].dtype == np.int64 for k in actions.BUTTONS)
+        assert got["camera"].shape == (1, 2) and got["camera"].dtype == np.float64
+        assert {k: v[0].tolist() for k, v in got.items()} == {k: np.asarray(ours[k]).tolist() for k in got}
+    with pytest.raises(AgentError, match=r"frame 5: the observation has no 'pov' \(it has 'inventory'\)"):
+        agent.get_action({"inventory": {}})
+    # OpenAI's agent samples: MineRLAgent does unless told otherwise, as Agent(sample=True) does with its seed
+    m, a = MineRLAgent(None, root / "run", seed=5), Agent(None, root / "run", sample=True, seed=5)
+    assert m.sample and not MineRLAgent(None, root / "run", sample=False).sample
+    drawn = [m.get_action(o) for o in obs]
+    assert json.dumps(drawn, default=lambda x: x.tolist()) == json.dumps(
+        [to_minerl_agent(a.act(o)) for o in obs], default=lambda x: x.tolist())
+    # the same values as act's for every button class and every camera class
+    on = next(b for b in range(actions.N_BUTTON_CLASSES) if actions.CAMERA_ON_TABLE[b])
+    pairs = [(b, actions.CAMERA_NULL_CLASS) for b in range(actions.N_BUTTON_CLASSES)]
+    pairs += [(on, c) for c in range(actions.N_CAMERA_CLASSES)]
+    for b, c in pairs:
+        env = to_env(b, c)
+        got = to_minerl_agent(env)
+        assert all(got[k][0] == env[k] for k in actions.BUTTONS) and np.array_equal(got["camera"][0], env["camera"])
