@@ -81,7 +81,7 @@ LOCK = ".lock"  # run_dir/.lock: held by the one train.py that writes the run fo
 # What a training writes in a run folder, and a grid in its folder: all that --overwrite replaces or removes.
 # Anything else there (predictions/, rollouts-4x600/, a user's notes) is kept.
 RUN_OWNED = (training.RUN_JSON, training.CHECKPOINT, training.METRICS, training.CURVES)
-GRID_OWNED = ("summary.json", "compare.png")
+GRID_OWNED = ("summary.json", "compare.png", "probes.png")  # probes.png: the demo's (train.py)
 
 
 def _owned(name: str, owned) -> bool:
