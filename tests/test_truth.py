@@ -121,3 +121,52 @@ def test_real_recordings_are_refused_with_their_name(tmp_path):
         extract(bb, real, tmp_path / "cache", progress=False, log=lambda *a: None)
     with pytest.raises(BackboneError, match="not frames"):
         bb.stream().encode(np.zeros((1, 90, 160, 3), np.uint8))
+
+
+def test_the_plan_variant_is_the_players_own_hidden_state(tmp_path):
+    """``plan: true``: dims 0:192 are the plain features, dims 192:256 the scripted player's state before it
+    decides at that frame (mode, timer, overlay counters, sprint/look/cooldown counters, jitter, target)."""
+    sim = S.Simulation(0, 1)
+    seen = {"overlay": 0, "target": 0, "modes": set()}
+    for i in range(400):
+        sim.observe(render=False)
+        p, w = sim.player, sim.world
+        f = truth.encode_plan(p, w)
+        assert f.shape == (truth.PLAN_WIDTH - truth.WIDTH,) and f.dtype == np.float32 and 0 <= f.min() and f.max() <= 1
+
+        def dims(name):
+            lo, n = truth.PLAN_LAYOUT[name]
+            return f[lo - truth.WIDTH : lo - truth.WIDTH + n]
+
+        assert truth.MODES[int(np.argmax(dims("mode")))] == p.mode and dims("mode").sum() == 1
+        assert dims("timer")[2] == (p.timer <= 1) and dims("timer")[1] == pytest.approx(min(max(p.timer, 0), 40) / 40)
+        for k, v in zip(truth.OVERLAY_KEYS, dims("overlay")):
+            assert v == pytest.approx(1 / max(p.overlay[k], 1) if k in p.overlay else 0.0)
+        assert set(p.overlay) <= set(truth.OVERLAY_KEYS)  # every counter the player keeps has its dim
+        assert dims("sprint")[0] == (p.sprint_left > 0) and dims("look")[0] == (p.look_left > 0)
+        assert dims("cooldown")[0] == (p.cooldown > 0)
+        assert dims("jitter")[0] == pytest.approx(min(max(p.jx / 24 + 0.5, 0), 1), abs=1e-6)
+        assert dims("target")[0] == (p.target is not None)
+        seen["overlay"] += bool(p.overlay)
+        seen["target"] += p.mode == "target"
+        seen["modes"].add(p.mode)
+        sim.step(sim.decide())
+    assert seen["overlay"] and seen["target"] and len(seen["modes"]) >= 4  # the episode exercises them
+
+    data = tmp_path / "data"
+    S.write_dataset(data, 1, 60, 7, progress=False)
+    bb = load_backbone(truth.save_folder(tmp_path / "truth-plan", plan=True))
+    assert bb.feature_dim == truth.PLAN_WIDTH
+    assert bb.identity != load_backbone(truth.save_folder(tmp_path / "truth")).identity
+    extract(bb, data, tmp_path / "cache", progress=False, log=lambda *a: None)
+    cache = F.open_cache(tmp_path / "cache")
+    assert cache.feature_dim == truth.PLAN_WIDTH
+    ep = cache.episodes[0]
+    o = S.origin(data, ep.name)
+    sim, want = S.Simulation(o.seed, o.index), {}
+    for i in range(60):
+        sim.observe(render=False)
+        want[i] = np.concatenate([truth.encode_frame(sim.world, sim.rays), truth.encode_plan(sim.player, sim.world)])
+        sim.step(sim.decide())
+    expect = np.stack([want[int(k)] for k in np.asarray(ep.array("frame"))]).astype(np.float16)
+    assert np.array_equal(np.asarray(ep.features), expect)

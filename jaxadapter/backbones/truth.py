@@ -34,6 +34,14 @@ dims                  n     what
 ``191``               1     0 (reserved)
 ====================  ====  ===========================================================================
 
+With ``plan: true`` in its config (``width`` 256, :data:`PLAN_ENCODING`; :func:`save_folder` with ``plan=True``) the
+backbone is the *control* that knows what no frame shows: dims ``0:192`` as above, then the scripted player's
+hidden state before it decides at that frame (:func:`encode_plan`, dims ``192:256``, layout :data:`PLAN_LAYOUT`):
+its mode, the mode timer, each overlay key's frames left (as ``1 / left``: 1 on its last frame), the sprint,
+look and target-cooldown counters, the AR(1) mouse jitter ``jx, jy``, the target's bearing and distance, the
+``lost`` / ``still`` counters, the GUI plan's step, and the player's per-episode traits. An adapter that closes
+the gap to the floor on these features and not on the plain ones shows that the gap is the hidden plan.
+
 Beside the features the cache gets, per row, the :data:`LABELS` a probe is asked to read
 (:func:`frame_labels`: the crosshair block and reach, the nearest target block's screen third, a wall close
 ahead), so that :mod:`jaxadapter.probe` needs no second replay.
@@ -66,6 +74,28 @@ CROSSHAIR = GROUPS * GROUP_DIMS  # 160
 REACH, GUI, HOTBAR, PITCH = CROSSHAIR + len(KINDS), CROSSHAIR + len(KINDS) + 1, CROSSHAIR + len(KINDS) + 2, 180
 CRACK, JUMP, SNEAK, SPRINT, AHEAD, LEFT, RIGHT, CURSOR_X, CURSOR_Y, HELD = range(181, 191)
 ENCODING = "jaxadapter.truth/1"  # changes whenever the layout above does (it is part of the identity)
+PLAN_ENCODING = "jaxadapter.truth-plan/1"  # the same, for the plan variant's dims 192:256
+PLAN_WIDTH = 256
+MODES = ("idle", "explore", "turn", "target", "linger")
+# the keys and buttons a Player holds through its overlay counters (Player._rand_key_overlays, _explore, _gui)
+OVERLAY_KEYS = (S.KEY_SPACE, S.KEY_A, S.KEY_D, S.KEY_S, S.KEY_SHIFT, S.KEY_Q, 1, *S.UNMAPPED_KEYS, S.KEY_F,
+                *S.KEY_DIGITS, "wheel", S.KEY_E, S.KEY_ESC)
+GUI_STEPS = ("none", "wait", "move", "click", "close")
+PLAN_LAYOUT = {  # name -> (first dim, dims); encode_plan's order
+    "mode": (192, len(MODES)),  # one-hot
+    "timer": (197, 3),  # timer / 400, min(timer, 40) / 40, timer <= 1 (the mode's timer runs out in this decision)
+    "overlay": (200, len(OVERLAY_KEYS)),  # 1 / frames left, 0 where the key has no overlay
+    "sprint": (224, 2),  # sprint_left > 0, sprint_left / 80
+    "look": (226, 3),  # look_left > 0, look_left / 14, (turn_rate + 16) / 32
+    "cooldown": (229, 2),  # cooldown > 0, cooldown / 150
+    "jitter": (231, 3),  # jx / 24 + 0.5, jy / 24 + 0.5, the player's jitter scale / 3
+    "target": (234, 4),  # a target is set, (sin, cos of its bearing from the view) / 2 + 0.5, distance / 24
+    "lost_still": (238, 2),  # lost / 16, still / 26
+    "gui": (240, 11),  # GUI_STEPS one-hot, gui_t / (the wait's length or 80), the wait ends now, E still held / 3,
+    # the move's slot relative to the cursor (x / 1280 + 0.5, y / 720 + 0.5), plan steps left / 14
+    "flags": (251, 2),  # timer_fwd (walk while turning), linger_attack
+    "traits": (253, 3),  # pitch_pref / 14, turn_gain / 0.5, max_rate / 16
+}
 assert S.BLOCKS[1][0] == KINDS[1] and S.BLOCKS[S.BEDROCK][0] == KINDS[-1] and HOTBAR + 9 == PITCH
 
 
@@ -112,6 +142,51 @@ def encode_frame(world: S.World, rays: S.Rays) -> np.ndarray:
     if world.gui_open:
         out[CURSOR_X], out[CURSOR_Y] = world.cursor[0] / 1280.0, world.cursor[1] / 720.0
         out[HELD] = world.held is not None
+    return out
+
+
+def _unit(x: float) -> float:
+    return float(min(max(x, 0.0), 1.0))
+
+
+def encode_plan(player: S.Player, world: S.World) -> np.ndarray:
+    """float32 ``[64]``: the hidden state of ``player`` before it decides at the frame ``world`` is observed at
+    (dims ``192:256`` of the plan variant; :data:`PLAN_LAYOUT`), every value in [0, 1]."""
+    out = np.zeros(PLAN_WIDTH - WIDTH, np.float32)
+
+    def put(name: str, values) -> None:
+        lo, n = PLAN_LAYOUT[name]
+        values = np.asarray(values, np.float32).ravel()
+        assert values.size == n, (name, values.size, n)
+        out[lo - WIDTH : lo - WIDTH + n] = values
+
+    p = player
+    put("mode", [p.mode == m for m in MODES])
+    put("timer", [_unit(p.timer / 400), _unit(p.timer / 40), p.timer <= 1])
+    put("overlay", [1.0 / max(p.overlay[k], 1) if k in p.overlay else 0.0 for k in OVERLAY_KEYS])
+    put("sprint", [p.sprint_left > 0, _unit(p.sprint_left / 80)])
+    put("look", [p.look_left > 0, _unit(p.look_left / 14), _unit((p.turn_rate + 16) / 32)])
+    put("cooldown", [p.cooldown > 0, _unit(p.cooldown / 150)])
+    put("jitter", [_unit(p.jx / 24 + 0.5), _unit(p.jy / 24 + 0.5), _unit(p.jitter / 3)])
+    tgt = [0.0, 0.5, 0.5, 0.0]
+    if p.target is not None:
+        tx, ty = p.target
+        err = math.radians((math.degrees(math.atan2(ty + 0.5 - world.y, tx + 0.5 - world.x)) - world.yaw + 180) % 360 - 180)
+        tgt = [1.0, math.sin(err) / 2 + 0.5, math.cos(err) / 2 + 0.5, _unit(math.hypot(tx + 0.5 - world.x, ty + 0.5 - world.y) / 24)]
+    put("target", tgt)
+    put("lost_still", [_unit(p.lost / 16), _unit(p.still / 26)])
+    step, arg = p.gui_plan[0] if p.gui_plan else ("none", None)
+    gui = [step == g for g in GUI_STEPS]
+    length = arg if step == "wait" else 80
+    ex = ey = 0.0
+    if step == "move":
+        fx, fy = S.slot_center(arg)
+        ex, ey = fx * 2 - world.cursor[0], fy * 2 - world.cursor[1]
+    gui += [_unit(p.gui_t / max(length, 1)), step == "wait" and p.gui_t + 1 >= arg, _unit(p.gui_hold_e / 3),
+            _unit(ex / 1280 + 0.5), _unit(ey / 720 + 0.5), _unit(len(p.gui_plan) / 14)]
+    put("gui", gui)
+    put("flags", [p.timer_fwd, p.linger_attack])
+    put("traits", [_unit(p.pitch_pref / 14), _unit(p.turn_gain / 0.5), _unit(p.max_rate / 16)])
     return out
 
 
@@ -183,7 +258,8 @@ class TruthStream:
     """The features of one episode's cached rows in order: :meth:`encode` takes the next ``len(frames)`` rows
     (the frames themselves are not looked at)."""
 
-    def __init__(self, ep, rows: dict, origin: S.Origin):
+    def __init__(self, ep, rows: dict, origin: S.Origin, plan: bool = False):
+        self.plan = plan
         offsets = segment_offsets(ep)
         segment = np.asarray(rows.get("segment", np.zeros(len(rows["frame"]), np.int64)))
         self.frames = origin.first_frame + np.asarray(offsets)[segment] + np.asarray(rows["frame"])
@@ -194,7 +270,8 @@ class TruthStream:
     def _row(self, sim) -> np.ndarray:
         for k, v in frame_labels(sim.world, sim.rays).items():
             self.labels[k].append(v)
-        return encode_frame(sim.world, sim.rays)
+        f = encode_frame(sim.world, sim.rays)
+        return np.concatenate([f, encode_plan(sim.player, sim.world)]) if self.plan else f
 
     def encode(self, frames) -> np.ndarray:
         t = len(frames)
@@ -226,13 +303,16 @@ class TruthBackbone:
     params: dict = {}
 
     def __init__(self, config: dict, path: str | None = None):
-        width = config.get("width", WIDTH)
-        if width != WIDTH or config.get("encoding", ENCODING) != ENCODING:
-            raise CheckpointError(f"{path}/config.json: a truth backbone is {ENCODING} at width {WIDTH}, not "
-                                  f"{config.get('encoding')} at width {width}")
-        self.config = {"width": WIDTH, "encoding": ENCODING}
+        self.plan = bool(config.get("plan", False))
+        want_width, want_encoding = (PLAN_WIDTH, PLAN_ENCODING) if self.plan else (WIDTH, ENCODING)
+        width = config.get("width", want_width)
+        if width != want_width or config.get("encoding", want_encoding) != want_encoding:
+            raise CheckpointError(f"{path}/config.json: a truth backbone{' with plan' if self.plan else ''} is "
+                                  f"{want_encoding} at width {want_width}, not {config.get('encoding')} at width {width}")
+        # the plain config stays as it was (its identity, hence the demo's cache folder, is unchanged)
+        self.config = {"width": want_width, "encoding": want_encoding, **({"plan": True} if self.plan else {})}
         self.path = path
-        self.feature_dim = WIDTH
+        self.feature_dim = want_width
         self.input_size = (S.RH, S.RW)  # the ray caster's resolution: one ray per column
         self.identity = hashlib.sha256(json.dumps(self.config, sort_keys=True).encode()).hexdigest()
         self.preprocessing = {"reader": "jaxadapter.data.synthetic.Simulation replayed (no pixels)", "encoding": ENCODING}
@@ -250,7 +330,7 @@ class TruthBackbone:
                 f"{ep.segments[0][1]}: recording {ep.name!r} is not a synthetic one (no synthetic.json entry beside "
                 f"it names its simulation); the truth backbone encodes only recordings written by "
                 f"python -m jaxadapter.synthetic")
-        return TruthStream(ep, rows, found)
+        return TruthStream(ep, rows, found, self.plan)
 
     def stream(self, pad_to: int | None = None) -> _NoPixels:
         return _NoPixels()
@@ -259,10 +339,13 @@ class TruthBackbone:
         return _NoPixels().encode(frames)
 
 
-def save_folder(out_dir: str | os.PathLike) -> Path:
-    """Write a truth backbone folder (``config.json`` and an empty ``params.safetensors``)."""
-    return save_converted(out_dir, KIND, {"width": WIDTH, "encoding": ENCODING}, {},
-                          source={"truth": "the synthetic world's own state, replayed"})
+def save_folder(out_dir: str | os.PathLike, plan: bool = False) -> Path:
+    """Write a truth backbone folder (``config.json`` and an empty ``params.safetensors``); with ``plan`` the
+    variant that also encodes the player's hidden state (module docstring)."""
+    config = {"width": PLAN_WIDTH, "encoding": PLAN_ENCODING, "plan": True} if plan else {"width": WIDTH, "encoding": ENCODING}
+    source = "the synthetic world's own state and its player's hidden state, replayed" if plan else \
+        "the synthetic world's own state, replayed"
+    return save_converted(out_dir, KIND, config, {}, source={"truth": source})
 
 
-__all__ = ["KINDS", "LABELS", "WIDTH", "frame_labels", "TruthBackbone", "encode_frame", "column_kinds", "crosshair_kind", "save_folder"]
+__all__ = ["KINDS", "LABELS", "OVERLAY_KEYS", "PLAN_LAYOUT", "PLAN_WIDTH", "WIDTH", "encode_plan", "frame_labels", "TruthBackbone", "encode_frame", "column_kinds", "crosshair_kind", "save_folder"]
