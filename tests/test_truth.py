@@ -128,7 +128,7 @@ def test_the_plan_variant_is_the_players_own_hidden_state(tmp_path):
     decides at that frame (mode, timer, overlay counters, sprint/look/cooldown counters, jitter, target)."""
     sim = S.Simulation(0, 1)
     seen = {"overlay": 0, "target": 0, "modes": set()}
-    for i in range(400):
+    for _ in range(400):
         sim.observe(render=False)
         p, w = sim.player, sim.world
         f = truth.encode_plan(p, w)
