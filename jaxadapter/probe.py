@@ -65,13 +65,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from .backbones import load_backbone, pixels  # noqa: E402
+from .backbones import load_backbone, pixels, siglip, vpt  # noqa: E402
 from .backbones import truth as truth_bb  # noqa: E402
 from .backbones.checkpoints import load_converted, save_converted  # noqa: E402
 from .data import contractor, features, sampling, synthetic  # noqa: E402
+from .data.extract import extract  # noqa: E402
 from .errors import JaxAdapterError  # noqa: E402
 from .training.config import DataConfig, TrainConfig  # noqa: E402
-
+from .utils import atomic_write_json  # noqa: E402
 
 # ------------------------------------------------------------------------------------------ labels
 
@@ -243,8 +244,6 @@ def _order(fields) -> list[str]:
 
 def random_twin(backbone_path, seed: int = 1) -> Path:
     """``<backbone>-random<seed>``: the backbone's configuration with weights from its kind's ``init`` (made once)."""
-    from .backbones import siglip, vpt
-
     backbone_path = Path(backbone_path)
     out = backbone_path.parent / f"{backbone_path.name}-random{seed}"
     if (out / "config.json").is_file():
@@ -273,8 +272,6 @@ def pixels_folder(root: Path, width: int) -> Path:
 
 def _extract_control(folder: Path, like, data_dir: Path) -> Path:
     """The cache of control backbone ``folder`` over ``data_dir``, made as ``like``'s was (extracted where missing)."""
-    from .data.extract import extract
-
     fields = {f.name for f in dataclasses.fields(contractor.ReaderOptions)}
     options = contractor.ReaderOptions(**{k: v for k, v in like.manifest.get("reader_options", {}).items() if k in fields})
     bb = load_backbone(folder, precision=like.manifest.get("precision", "fp32"))
@@ -361,8 +358,6 @@ def main(argv=None) -> int:
 def _main(args) -> int:
     results = probe_all(args.cache, args.data, args.truth, args.controls)
     if args.json:
-        from .utils import atomic_write_json
-
         atomic_write_json(args.json, {"probes": results})
     if args.figure:
         print(f"figure: {figure(results, args.figure)}")

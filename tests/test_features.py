@@ -528,7 +528,7 @@ def test_two_processes_fill_the_cache_of_one(work, siglip_cache, data_dir):
     port = _free_port()
     argv = [sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
             str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress", "--coordinator",
-            f"127.0.0.1:{port}", "--num-processes", "2"]
+            f"127.0.0.1:{port}", "--num-processes", "2", "--precision", "fp32"]  # the fixture's (auto: bf16 on AMX)
     procs = [subprocess.Popen(argv + ["--process-id", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]
     try:
@@ -551,7 +551,7 @@ def test_four_devices_side_by_side_fill_the_cache_of_one(work, siglip_cache, dat
     flags = [f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f]
     env["XLA_FLAGS"] = " ".join(flags + ["--xla_force_host_platform_device_count=4"])
     p = subprocess.run([sys.executable, "-m", "jaxadapter.extract", "--backbone", str(work / "siglip-demo"), "--data",
-                        str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress"],
+                        str(data_dir), "--out", str(out), "--chunk", str(CHUNK), "--no-progress", "--precision", "fp32"],
                        env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "on 4 devices" in p.stdout and "3 episodes done" in p.stdout

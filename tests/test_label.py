@@ -29,6 +29,9 @@ def idm_dir(tmp_path_factory):
     return save_converted(d / "idm-tiny", "idm", cfg, params)
 
 
+FP32 = ["--precision", "fp32"]  # the reference below is fp32; auto would take bf16 on a CPU with bf16 units
+
+
 def _read(jsonl, **options):
     return C.read_episode_actions(jsonl, C.ReaderOptions(**options))
 
@@ -64,7 +67,7 @@ def test_label_command(idm_dir, tmp_path, capsys):
     (videos / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 40)
     out = tmp_path / "labelled"
 
-    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress"]) == 1
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress", *FP32]) == 1
     cap = capsys.readouterr()
     assert "broken.mp4" in cap.err and "cannot open the video" in cap.err
     assert "2 videos labelled, 0 labelled before, 1 recordings left alone, 1 failed" in cap.out
@@ -95,7 +98,7 @@ def test_label_command(idm_dir, tmp_path, capsys):
 
     # resumable: a rerun labels nothing again; without the bad video it exits 0
     (videos / "broken.mp4").unlink()
-    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress"]) == 0
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--out", str(out), "--no-progress", *FP32]) == 0
     assert "0 videos labelled, 2 labelled before" in capsys.readouterr().out
 
 

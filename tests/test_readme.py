@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import shlex
 from pathlib import Path
@@ -55,7 +56,13 @@ def demo_layout(tmp_path_factory):
     cache.kind, cache.identity = bb.kind, bb.identity
     rel = (train.DEMO_WEIGHTS / "demo-vpt").as_posix()  # as the demo records it: relative to the repository
     cache.manifest = {**cache.manifest, "kind": bb.kind, "identity": bb.identity, "backbone_path": rel}
-    training.train(cache, root / "runs" / "default" / "vpt-transformer", dataclasses.replace(CFG, epochs=1), log=lambda m: None)
+    here = os.getcwd()
+    os.chdir(root)  # the demo trains where its relative weights/ path holds (run.json records it absolute too)
+    try:
+        training.train(cache, root / "runs" / "default" / "vpt-transformer", dataclasses.replace(CFG, epochs=1),
+                       log=lambda m: None)
+    finally:
+        os.chdir(here)
     return root, ep
 
 

@@ -304,14 +304,7 @@ def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, o
         blind_runs: dict[str, dict] = {}  # history-only runs by configuration: the backbone cannot change them
         while loaded:
             bb_path, backbone = loaded.pop(0)  # dropped after its extraction: one backbone in memory at a time
-            backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
-                                                 auto=spec.precision == "auto")
-            log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
-                f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
-            done = extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
-            for msg in done.get("failures", []):  # the same unreadable file fails for every backbone: said once
-                if msg not in summary["left_out"]:
-                    summary["left_out"].append(msg)
+            cache_dir = _extract(spec, bb_path, backbone, summary, log)
             del backbone
             cache = features.open_cache(cache_dir)
             label = backbone_label(cache.kind)
@@ -345,15 +338,7 @@ def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, o
                         raise TrainError(f"[{name}] keyframe weighting needs the history-only run, trained first")
                     marks = keyframes.keyframes_for(history_dir, cache, cfg)
                 what = "" if ablation == "none" else f" ({ablation} ablation)"
-                resume = spec.resume
-                if spec.overwrite:
-                    stage, resume = overwrite_place(spec.run_dir, name, cfg, cache, replaced, write)
-                    if resume and stage == spec.run_dir / name:
-                        log(f"[{name}] replaced already by this --overwrite, before it was interrupted: not trained again")
-                    elif resume:
-                        log(f"[{name}] taking up the training this --overwrite had begun in {stage}")
-                else:
-                    stage = staging_dir(spec.run_dir, name, False)
+                stage, resume = _stage(spec, name, cfg, cache, replaced, write, log)
                 log(f"[{name}] training the {adapter} adapter{what} on {bb_path.name} features")
                 record = training.train(cache, stage, cfg, resume=resume, log=log, writer=writer,
                                         last_curves=False, backbone_path=bb_path, placed_at=spec.run_dir / name,
@@ -374,16 +359,7 @@ def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, o
                     history_dir = record["run_dir"]
                 if on_run is not None:
                     on_run(record)
-            for key, value in training.baselines(cache, base_cfg).items():
-                summary["baselines"].setdefault(key, value)
-            if "oracle" not in summary["baselines"] and "oracle_absent" not in summary:
-                floor, why = floor_baseline(cache, base_cfg, spec.data_dir, spec.options, log)
-                if floor is None:
-                    summary["oracle_absent"] = why
-                    log(f"oracle: no floor: {why}")
-                else:
-                    summary["baselines"]["oracle"] = floor
-            add_gap_closed(summary)
+            _score_baselines(spec, summary, cache, base_cfg, log)
             if write:
                 atomic_write_json(spec.run_dir / "summary.json", summary)
                 # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
@@ -393,6 +369,48 @@ def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, o
     if write and spec.overwrite:
         finish_overwrite(spec.run_dir, {r["name"] for r in summary["runs"]} | set(GRID_OWNED), log=log)
     return summary
+
+
+def _extract(spec: GridSpec, bb_path: Path, backbone, summary: dict, log) -> Path:
+    """Extract ``backbone``'s features of the grid's data (what is cached already is kept); its cache folder.
+    An unreadable file goes into ``summary["left_out"]`` once (it fails for every backbone)."""
+    backbone, cache_dir, why = cache_for(backbone, spec.data_dir, spec.cache_dir, spec.options, spec.dtype,
+                                         auto=spec.precision == "auto")
+    log(f"[{bb_path.name}] {backbone.kind} backbone, {backbone.num_params:,} parameters, "
+        f"features {backbone.feature_dim}-d, {backbone.precision}{f' ({why})' if why else ''}; cache {cache_dir}")
+    done = extract(backbone, spec.data_dir, cache_dir, options=spec.options, dtype=spec.dtype, log=log)
+    for msg in done.get("failures", []):
+        if msg not in summary["left_out"]:
+            summary["left_out"].append(msg)
+    return cache_dir
+
+
+def _stage(spec: GridSpec, name: str, cfg, cache, replaced: set, write: bool, log) -> tuple[Path, bool]:
+    """``(the folder run name trains in, whether it resumes there)``: with ``--overwrite`` its staging folder
+    (or its final one, where an interrupted ``--overwrite`` replaced it already), else the run folder."""
+    if not spec.overwrite:
+        return staging_dir(spec.run_dir, name, False), spec.resume
+    stage, resume = overwrite_place(spec.run_dir, name, cfg, cache, replaced, write)
+    if resume and stage == spec.run_dir / name:
+        log(f"[{name}] replaced already by this --overwrite, before it was interrupted: not trained again")
+    elif resume:
+        log(f"[{name}] taking up the training this --overwrite had begun in {stage}")
+    return stage, resume
+
+
+def _score_baselines(spec: GridSpec, summary: dict, cache, base_cfg, log) -> None:
+    """The baselines of ``cache``'s validation windows (the first backbone's are kept), the floor where a
+    simulation is behind the data (or why not, once), and every run's gap closed, into ``summary``."""
+    for key, value in training.baselines(cache, base_cfg).items():
+        summary["baselines"].setdefault(key, value)
+    if "oracle" not in summary["baselines"] and "oracle_absent" not in summary:
+        floor, why = floor_baseline(cache, base_cfg, spec.data_dir, spec.options, log)
+        if floor is None:
+            summary["oracle_absent"] = why
+            log(f"oracle: no floor: {why}")
+        else:
+            summary["baselines"]["oracle"] = floor
+    add_gap_closed(summary)
 
 
 def _runs(spec: GridSpec, weigh_keyframes: bool = False, label: str | None = None) -> list[tuple[str, str]]:
