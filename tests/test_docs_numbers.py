@@ -7,8 +7,8 @@ or the ``Source:`` line before it down to itself, and for a results file it name
 * every number outside code (a decimal, an integer, ``1.4e-05``) equals, at the precision quoted, a number of one of
   its files: ``1,189`` stands for 1189.10, ``0.83×`` for 0.83x, ``≥ 0.95`` for a test's bound of 0.95;
 * a fenced ``text`` block is output, copied: its lines appear in one of its files as they are. The README's demo
-  table is that of its ``demo.txt`` exactly: the lines from the first that starts ``run `` to the last before
-  ``curves:`` (the file is ``python train.py``'s output, as ``benchmarks/record.py demo -- python train.py``
+  table is that of its ``demo.txt`` exactly, each run's last epoch: the lines from the first that starts ``run `` to the
+  last before ``curves:`` (the file is ``python train.py``'s output, as ``benchmarks/record.py demo -- python train.py``
   records it, or that table alone under the same ``#`` header).
 
 Outside such text no measured number may appear: no decimal, no number with a unit of time, rate, size, share or
@@ -68,11 +68,17 @@ def _file_numbers(path: Path) -> list[float]:
 
 
 def demo_table(text: str) -> str:
-    """The demo's printed tables (offline, then online) from its output or a results file of it."""
+    """The demo's printed tables (offline, then online) from its output or a results file of it, each run's
+    last epoch only (the table prints every epoch of every run)."""
     lines = text.splitlines()
     start = next(i for i, x in enumerate(lines) if x.startswith("run "))
     end = next((i for i in range(start, len(lines)) if lines[i].startswith(("curves:", "comparison:"))), len(lines))
-    return "\n".join(lines[start:end]).strip("\n")
+    rows = lines[start:end]
+    first_baseline = next((i for i, x in enumerate(rows) if x.startswith("baseline: ")), len(rows))
+    epochs = rows[1:first_baseline]  # "<run> <epoch> ..." per run and epoch
+    last = {x.split()[0]: x for x in epochs if x.split()}
+    return "\n".join([rows[0], *(x for x in epochs if last.get(x.split()[0] if x.split() else None) == x),
+                      *rows[first_baseline:]]).strip("\n")
 
 
 class Page:
