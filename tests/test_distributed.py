@@ -192,6 +192,8 @@ def test_two_processes_train_as_one_and_resume_after_one_is_killed(tmp_path, one
             died = time.monotonic()
         time.sleep(0.1)
     ended = time.monotonic()
+    if died is None and procs[1].poll() is not None:  # both ended within one poll: process 0 noticed at once
+        died = ended
     (_, err), _ = _finish(procs, timeout=10)
     assert procs[1].returncode == -signal.SIGKILL and died is not None
     assert procs[0].returncode == 2 and ended - died < 60, (procs[0].returncode, ended - died, err[-2000:])
