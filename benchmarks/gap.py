@@ -26,8 +26,8 @@ minutes with the data already written (writing the 80 episodes took another 1.5 
 run, 40-115 s a 38-episode run, seconds for the caches, the floor's draws and the causes. A second run reuses
 the data, the caches, the floor's draws and the finished runs (``--fresh`` trains them again). The runs are
 not bitwise repeatable across processes on a busy CPU: the history-only runs at 38 episodes have read up to
-0.06 nats apart on the change steps between runs of the same script; truth and truth+plan repeated exactly. Everything lands under ``DIR``: the data
-(``data/``), the feature caches and the floor's draws (``cache/``), the runs (``runs/``) and ``gap.json``.
+0.06 nats apart on the change steps between runs of the same script; truth and truth+plan repeated exactly.
+Everything lands under ``DIR``: the data (``data/``), the feature caches and the floor's draws (``cache/``), the runs (``runs/``) and ``gap.json``.
 """
 
 from __future__ import annotations
