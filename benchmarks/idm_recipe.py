@@ -2,11 +2,15 @@
 transformer adapter trained on its labels is compared with one trained on the true labels.
 
     python benchmarks/idm_recipe.py --out /tmp/recipe [--train 12] [--held-out 12] [--frames 400]
-        [--idm-epochs 8] [--adapter-epochs 4] [--seed 0]
+        [--idm-epochs 8] [--adapter-epochs 4] [--seed 0] [--labels sample|argmax] [--hold 4]
 
 What it does and writes is :mod:`jaxadapter.recipe`'s: ``OUT/idm`` (the IDM), ``OUT/labelled`` (its labels),
 ``OUT/runs/{truth,idm}`` (the two adapter runs, validated on the same episodes with their true labels) and
-``OUT/recipe.json``; the table is printed. A rerun with the same ``--out`` resumes every stage.
+``OUT/recipe.json``; the table is printed. A rerun with the same ``--out`` resumes every stage. The labels are
+drawn from the IDM's distribution (``--labels sample``, :func:`jaxadapter.label.draw_labels`) into
+``OUT/labelled-sample-holdH-seedS`` (and ``OUT/runs/idm-sample-…``, ``OUT/recipe-sample-….json``); ``--labels
+argmax`` (OpenAI's labelling) writes ``OUT/labelled``, ``OUT/runs/idm`` and ``OUT/recipe.json`` beside them, sharing
+the world, the IDM and the true-labelled run.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxadapter.args import int_at_least, nonneg_int, positive_int, probability  # noqa: E402
+from jaxadapter.args import at_least, int_at_least, nonneg_int, positive_int, probability  # noqa: E402
 from jaxadapter.cli import run  # noqa: E402
 
 
@@ -34,6 +38,10 @@ def main() -> int:
     ap.add_argument("--val-fraction", type=probability, default=0.25,
                     help="of the held-out episodes (by name) that validate both adapter runs")
     ap.add_argument("--seed", type=nonneg_int, default=0)
+    ap.add_argument("--labels", default="sample", choices=("sample", "argmax"),
+                    help="the IDM's labels: draws from its distribution, or its most likely action (OpenAI's)")
+    ap.add_argument("--hold", type=at_least(1.0), default=4.0,
+                    help="with --labels sample: frames a head keeps its random number on average")
     args = ap.parse_args()
 
     from jaxadapter import recipe  # noqa: E402  (after argparse: --help answers before jax is imported)
@@ -41,7 +49,8 @@ def main() -> int:
     d = recipe.RecipeConfig()
     cfg = dataclasses.replace(d, train=args.train, held_out=args.held_out, frames=args.frames,
                               idm=dataclasses.replace(d.idm, epochs=args.idm_epochs, seed=args.seed),
-                              adapter_epochs=args.adapter_epochs, val_fraction=args.val_fraction, seed=args.seed)
+                              adapter_epochs=args.adapter_epochs, val_fraction=args.val_fraction, seed=args.seed,
+                              labels=args.labels, hold=args.hold)
 
     def go() -> int:
         result = recipe.run(args.out, cfg, log=lambda s: print(s, file=sys.stderr))

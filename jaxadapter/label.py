@@ -1,7 +1,7 @@
 """Command line of the labeller: VPT's inverse dynamics model writes the actions of unlabelled gameplay videos.
 
     python -m jaxadapter.label --idm weights/idm-4x --videos DIR [--out DIR] [--precision auto|fp32|bf16]
-        [--tail overlap|short] [--no-progress]
+        [--tail overlap|short] [--labels argmax|sample] [--hold FRAMES] [--seed N] [--no-progress]
 
 For every ``NAME.mp4`` under ``--videos`` (recursively, hidden entries skipped) that has no ``NAME.jsonl`` beside
 it, the IDM (:mod:`jaxadapter.backbones.idm`) labels every frame, 128-frame window after window, and
@@ -19,6 +19,13 @@ tracked from the predicted hotbar keys (0 until the first). What it cannot know:
 player's pose, inventory and ticks; on line 0 ``newButtons`` is empty (a button already down when the video
 starts is not taken for the recorder's stuck attack).
 
+Which action a frame gets: ``--labels argmax`` (the default, OpenAI's ``deterministic=True``) the most likely one
+of every head; ``--labels sample`` one drawn from the IDM's distribution (:func:`jaxadapter.backbones.idm.sample`,
+seeded by ``--seed`` and the video's name, each head keeping its random number ``--hold`` frames on average), so
+that the labels carry the actions in the proportions the IDM believes in. An adapter trained on argmax labels
+puts almost no mass on the actions the argmax never picks (an IDM that is unsure of a turn labels no turn), and
+its CE on true actions explodes where they happen; the sidecar records which.
+
 Resumable and atomic per video: the sidecar and then the ``.jsonl`` are renamed into place once the whole video
 is labelled, so a rerun skips what is done and redoes what was interrupted. A video that cannot be read is
 named and skipped. Exit status as ``python -m jaxadapter.extract``'s: 0 every video labelled (now or before),
@@ -33,8 +40,10 @@ import os
 import sys
 from pathlib import Path
 
-from .args import PRECISION_CHOICES, HelpFormatter, describe
+from .args import PRECISION_CHOICES, HelpFormatter, at_least, describe, nonneg_int
 from .cli import run, start
+
+LABEL_CHOICES = ("argmax", "sample")  # how a frame's action is taken from the IDM's distribution (draw_labels)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -47,17 +56,24 @@ def parser() -> argparse.ArgumentParser:
                     help="IDM compute precision; auto: bf16 where the machine has bfloat16 units, else fp32")
     ap.add_argument("--tail", default="overlap", choices=("overlap", "short"),
                     help="the last frames: the video's last full window (overlap) or a short window (OpenAI's demo)")
+    ap.add_argument("--labels", default="argmax", choices=LABEL_CHOICES,
+                    help="argmax: the most likely action of every head (OpenAI's); sample: drawn from the IDM's distribution")
+    ap.add_argument("--hold", type=at_least(1.0), default=1.0,
+                    help="with --labels sample: frames a head keeps its random number on average (1: independent draws)")
+    ap.add_argument("--seed", type=nonneg_int, default=0, help="with --labels sample: the draws' seed")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap
 
 
 start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
 
+import zlib  # noqa: E402
+
 import numpy as np  # noqa: E402
 
 from .actions import BUTTONS, CAMERA_NULL_BIN, N_CAMERA_BINS, bins_to_camera, camera_to_bins  # noqa: E402
 from .backbones import load_idm, resolve_precision  # noqa: E402
-from .backbones.idm import predict, windows  # noqa: E402
+from .backbones.idm import predict, sample, windows  # noqa: E402
 from .data.contractor import CAMERA_SCALER, KEYBOARD_BUTTON_MAPPING, LABELS_SUFFIX, video_frame_count  # noqa: E402
 from .errors import EpisodeError, JaxAdapterError  # noqa: E402
 from .utils import atomic_write_bytes, atomic_write_json, progress_bar  # noqa: E402
@@ -167,9 +183,22 @@ def stream_windows(frames, size: int, tail: str = "overlap"):
             yield rest, len(rest)
 
 
-def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress: bool = True) -> int:
+def draw_labels(log_probs: dict, labels: str = "argmax", seed: int = 0, hold: float = 1.0, name: str = "") -> dict:
+    """The actions of a video's log-probs: the argmax (:func:`jaxadapter.backbones.idm.predict`) or a draw
+    (:func:`jaxadapter.backbones.idm.sample`) seeded by ``(seed, crc32(name))``, so that a video's draws do not
+    depend on which other videos are labelled or in what order."""
+    if labels == "argmax":
+        return predict(log_probs)
+    if labels != "sample":
+        raise ValueError(f"labels must be one of {', '.join(LABEL_CHOICES)}, got {labels!r}")
+    return sample(log_probs, np.random.default_rng([seed, zlib.crc32(name.encode())]), hold)
+
+
+def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress: bool = True, labels: str = "argmax",
+                seed: int = 0, hold: float = 1.0) -> int:
     """Label one video into ``target`` (``.jsonl``) and its sidecar, atomically; returns the frame count.
-    The video is decoded window by window (memory stays at two windows, whatever its length)."""
+    The video is decoded window by window (memory stays at two windows, whatever its length); ``labels``,
+    ``seed``, ``hold``: :func:`draw_labels`."""
     total = video_frame_count(mp4)  # an EpisodeError naming the file when it cannot be opened
     parts = {"buttons": [], "camera": []}
     with progress_bar(total, desc=mp4.name, unit="frame", leave=False, disable=not progress) as bar:
@@ -179,7 +208,7 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
             bar.update(keep)
     if not parts["buttons"]:
         raise EpisodeError(f"{mp4}: no frame could be decoded (corrupt or truncated video)")
-    out = predict({k: np.concatenate(v) for k, v in parts.items()})
+    out = draw_labels({k: np.concatenate(v) for k, v in parts.items()}, labels, seed, hold, mp4.stem)
     n = len(out["buttons"])
     lines = action_lines(out["buttons"], out["camera_bins"])
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -188,6 +217,7 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
         "idm": {"path": str(model.path), "identity": model.identity, "precision": model.precision,
                 "source": model.source},
         "windows": {"size": model.window, "tail": tail, "count": len(windows(n, model.window, tail))},
+        "actions": {"argmax": True} if labels == "argmax" else {"sample": True, "seed": seed, "hold": hold},
         "unknown": list(UNKNOWN_FIELDS),
     }
     atomic_write_json(target.with_suffix(LABELS_SUFFIX), sidecar)
@@ -199,8 +229,11 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
 
 
 def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str = "overlap",
-                 progress: bool = True, log=print) -> dict:
-    """Label every unlabelled video of a folder; returns ``{"labelled", "before", "recorded", "failed": [...], "ok"}``."""
+                 progress: bool = True, log=print, labels: str = "argmax", seed: int = 0, hold: float = 1.0) -> dict:
+    """Label every unlabelled video of a folder; returns ``{"labelled", "before", "recorded", "failed": [...], "ok"}``.
+    ``labels``, ``seed``, ``hold``: :func:`draw_labels`."""
+    if labels not in LABEL_CHOICES:
+        raise EpisodeError(f"labels must be one of {', '.join(LABEL_CHOICES)}, got {labels!r}")
     videos = Path(videos)
     if not videos.is_dir():
         raise EpisodeError(f"{videos}: no such folder of videos")
@@ -212,7 +245,7 @@ def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str 
     labelled, failed = 0, []
     for mp4, target in todo:
         try:
-            n = label_video(model, mp4, target, tail, progress)
+            n = label_video(model, mp4, target, tail, progress, labels, seed, hold)
             labelled += 1
             log(f"{mp4}: {n} frames labelled -> {target}")
         except JaxAdapterError as e:
@@ -231,7 +264,8 @@ def main(argv=None) -> int:
         precision, why = resolve_precision(args.precision)
         if args.precision == "auto":
             print(f"label: precision {precision} ({why})", file=sys.stderr)
-        summary = label_folder(args.idm, args.videos, args.out, precision, args.tail, not args.no_progress)
+        summary = label_folder(args.idm, args.videos, args.out, precision, args.tail, not args.no_progress,
+                               labels=args.labels, seed=args.seed, hold=args.hold)
         return 0 if summary["ok"] else EXIT_INCOMPLETE
 
     return run(go)

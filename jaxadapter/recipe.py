@@ -6,8 +6,9 @@ video with it, and train the policy on those labels. Here, in miniature (:func:`
 1. ``N + M`` synthetic episodes are written (:func:`jaxadapter.data.synthetic.write_dataset`); the first ``N``
    keep their actions (``OUT/idm-train``), the other ``M`` are only videos (``OUT/videos``);
 2. a tiny IDM (:func:`jaxadapter.training.idm.tiny_config`) is fitted to the ``N`` (``OUT/idm``) and labels
-   the ``M`` (:func:`jaxadapter.label.label_folder`, ``OUT/labelled``); its labels are scored against the
-   true actions, per head, overall and on change steps, beside the all-null labelling (:func:`idm_scores`);
+   the ``M`` (:func:`jaxadapter.label.label_folder`, ``OUT/labelled{TAG}``: by default actions drawn from its
+   distribution, not its argmax, :attr:`RecipeConfig.labels`); its labels are scored against the true actions,
+   per head, overall and on change steps, beside the all-null labelling (:func:`idm_scores`);
 3. the transformer adapter is trained twice on the ``M`` episodes' features (the grid of
    :func:`jaxadapter.training.experiment.run_grid`, one backbone, one adapter): once on a folder whose
    training episodes carry the IDM's labels (``OUT/data-idm``) and once on the same episodes with their true
@@ -39,7 +40,7 @@ from .data import contractor as C
 from .data import sampling
 from .data.synthetic import write_dataset
 from .errors import TrainError
-from .label import label_folder
+from .label import LABEL_CHOICES, label_folder
 from .training import experiment
 from .training import idm as T
 from .training.adapters import TransformerAdapterConfig
@@ -61,11 +62,25 @@ class RecipeConfig:
     adapter_window: int = 16
     val_fraction: float = 0.25
     seed: int = 0
+    # how the IDM labels (jaxadapter.label.draw_labels): draws from its distribution, each head keeping its random
+    # number 4 frames on average (measured at the default size: val CE 1.898 against 1.766 true-labelled; hold 1,
+    # 8, 32: 2.941, 1.989, 2.271; the argmax, OpenAI's labelling: 12.747, its labels hold 3 button classes, no turn)
+    labels: str = "sample"
+    hold: float = 4.0
 
     def __post_init__(self):
         if self.train < 1 or self.held_out < 2 or self.frames < max(self.idm.window, self.adapter_window) + 1:
             raise TrainError(f"the recipe needs >= 1 IDM episode, >= 2 held-out episodes and more frames per episode "
                              f"than a window; got train={self.train}, held_out={self.held_out}, frames={self.frames}")
+        if self.labels not in LABEL_CHOICES or self.hold < 1.0:
+            raise TrainError(f"labels must be one of {', '.join(LABEL_CHOICES)} and hold >= 1 frame; got "
+                             f"labels={self.labels!r}, hold={self.hold}")
+
+    @property
+    def tag(self) -> str:
+        """The labelling's part of the folder names: ``""`` for the argmax, ``-sample-holdH-seedS`` for draws, so
+        that runs with other labels share one ``OUT`` (its world, IDM and true-labelled run)."""
+        return "" if self.labels == "argmax" else f"-sample-hold{self.hold:g}-seed{self.seed}"
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -103,24 +118,26 @@ def idm_scores(held: list, labelled: Path) -> dict:
     return {"idm": T.head_accuracy(guess, b, c), "all_null": T.head_accuracy(null, b, c)}
 
 
-def adapter_folders(out: Path, held: list, labelled: Path, val_fraction: float, seed: int) -> tuple[Path, Path, list]:
+def adapter_folders(out: Path, held: list, labelled: Path, val_fraction: float, seed: int,
+                    tag: str = "") -> tuple[Path, Path, list]:
     """``OUT/data-truth`` (every held-out video with its true actions) and ``OUT/data-idm`` (the same videos; the
     training episodes with the IDM's labels, the validation episodes with their true actions); the validation
     names are those :func:`jaxadapter.data.sampling.split_episodes` gives both folders."""
     names = [ep.name for ep in held]
     _, val = sampling.split_episodes(names, val_fraction, seed)
+    idm = f"data-idm{tag}"
     for ep in held:
         (mp4, jsonl), = ep.segments
-        for folder in ("data-truth", "data-idm"):
+        for folder in ("data-truth", idm):
             _link(mp4, out / folder / mp4.name)
         _link(jsonl, out / "data-truth" / jsonl.name)
         if ep.name in val:
-            _link(jsonl, out / "data-idm" / jsonl.name)
+            _link(jsonl, out / idm / jsonl.name)
         else:
             ours = labelled / jsonl.name
-            _link(ours, out / "data-idm" / jsonl.name)
-            _link(ours.with_suffix(C.LABELS_SUFFIX), out / "data-idm" / ours.with_suffix(C.LABELS_SUFFIX).name)
-    return out / "data-truth", out / "data-idm", val
+            _link(ours, out / idm / jsonl.name)
+            _link(ours.with_suffix(C.LABELS_SUFFIX), out / idm / ours.with_suffix(C.LABELS_SUFFIX).name)
+    return out / "data-truth", out / idm, val
 
 
 def demo_backbone(path: Path) -> Path:
@@ -165,7 +182,8 @@ def summarise(scores: dict, truth: dict, idm: dict, val: list) -> dict:
 
 
 def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progress: bool = True) -> dict:
-    """The whole recipe into ``out`` (each stage resumes what a previous call left); writes ``OUT/recipe.json``.
+    """The whole recipe into ``out`` (each stage resumes what a previous call left); writes
+    ``OUT/recipe{TAG}.json`` (:attr:`RecipeConfig.tag`).
     ``progress``: bars on stderr for the world, the IDM's epochs and the labelling (the adapter runs have theirs)."""
     out, t0 = Path(out), time.perf_counter()
     _, held = split_world(out, cfg, progress)
@@ -173,12 +191,14 @@ def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progr
     T.fit(out / "idm-train", out / "idm", T.tiny_config(img=cfg.idm_img, window=cfg.idm.window), cfg.idm,
           resume=True, progress=progress, log=log)
     t_idm = time.perf_counter() - t0
-    label_folder(out / "idm", out / "videos", out / "labelled", precision="fp32", progress=progress, log=log)
-    scores = idm_scores(held, out / "labelled")
-    truth_dir, idm_dir, val = adapter_folders(out, held, out / "labelled", cfg.val_fraction, cfg.seed)
+    labelled = out / f"labelled{cfg.tag}"
+    label_folder(out / "idm", out / "videos", labelled, precision="fp32", progress=progress, log=log,
+                 labels=cfg.labels, seed=cfg.seed, hold=cfg.hold)
+    scores = idm_scores(held, labelled)
+    truth_dir, idm_dir, val = adapter_folders(out, held, labelled, cfg.val_fraction, cfg.seed, cfg.tag)
     backbone = Path(backbone) if backbone is not None else demo_backbone(out / "backbone")
     truth = train_adapter(truth_dir, backbone, out, "truth", cfg, log)
-    idm = train_adapter(idm_dir, backbone, out, "idm", cfg, log)
+    idm = train_adapter(idm_dir, backbone, out, f"idm{cfg.tag}", cfg, log)
     for summary in (truth, idm):
         got = sorted(json.loads((Path(summary["runs"][0]["run_dir"]) / "run.json").read_text())["split"]["val"])
         if got != sorted(val):
@@ -186,7 +206,7 @@ def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progr
     result = summarise(scores, truth, idm, val)
     result["seconds"] = {"idm_training": round(t_idm, 1), "total": round(time.perf_counter() - t0, 1)}
     result["config"] = dataclasses.asdict(cfg)
-    atomic_write_json(out / "recipe.json", result)
+    atomic_write_json(out / f"recipe{cfg.tag}.json", result)
     return result
 
 

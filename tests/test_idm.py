@@ -207,3 +207,32 @@ def test_bf16_is_close_to_fp32(small):
 def load_idm_pair(mp, wp, precision):
     cfg_json, params, _ = idm.convert_checkpoint(mp, wp)
     return idm.InverseDynamicsModel.from_converted(cfg_json, params, precision=precision)
+
+
+@pytest.mark.parametrize("hold", [1.0, 8.0])
+def test_sampled_labels_follow_the_idms_distribution(hold):
+    """Every frame's draw has the IDM's law, whatever ``hold``; a longer ``hold`` only makes draws persist."""
+    rng = np.random.default_rng(0)
+    t = 40000
+    pb = np.array([0.9, 0.3, 0.02])  # three buttons' "pressed" probabilities, the same on every frame
+    pc = rng.dirichlet(np.ones(11), 2)  # pitch, yaw
+    lp = {"buttons": np.log(np.broadcast_to(np.stack([1 - pb, pb], -1), (t, 3, 2))),
+          "camera": np.log(np.broadcast_to(pc, (t, 2, 11)))}
+    s = idm.sample(lp, np.random.default_rng(1), hold)
+    assert s["buttons"].dtype == np.uint8 and s["camera_bins"].shape == (t, 2)
+    assert np.abs(s["buttons"].mean(0) - pb).max() < 0.02 * hold ** 0.5
+    for axis in range(2):
+        freq = np.bincount(s["camera_bins"][:, axis], minlength=11) / t
+        assert np.abs(freq - pc[axis]).max() < 0.02 * hold ** 0.5
+    flips = np.mean(s["buttons"][1:, 1] != s["buttons"][:-1, 1])  # independent draws: 2 p (1 - p) = 0.42
+    assert flips == pytest.approx(0.42 / hold, rel=0.15)
+    assert np.array_equal(idm.predict(lp)["camera_bins"][0], np.argmax(pc, -1))  # the argmax is the other labelling
+
+
+def test_sampling_a_certain_idm_is_its_argmax():
+    lp = {"buttons": np.log(np.array([[[1.0, 0.0], [0.0, 1.0]]] * 5) + 1e-30),
+          "camera": np.log(np.eye(11)[[[5, 7]] * 5] + 1e-30)}
+    s, p = idm.sample(lp, np.random.default_rng(0), 3.0), idm.predict(lp)
+    assert all(np.array_equal(s[k], p[k]) for k in ("buttons", "camera_bins"))
+    with pytest.raises(ValueError, match="hold"):
+        idm.sample(lp, np.random.default_rng(0), 0.5)

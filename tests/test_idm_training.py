@@ -1,5 +1,6 @@
 """jaxadapter.training.idm: an IDM fitted to synthetic recordings through the project's data path; the trained
-folder labels videos; an interrupted run resumed gives the uninterrupted run's parameters exactly."""
+folder labels videos; an interrupted run resumed gives the uninterrupted run's parameters exactly; in a world where
+the camera is the only thing that moves the image, the recipe's IDM learns the camera (a known answer)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import json
 import numpy as np
 import pytest
 
+from jaxadapter.actions import CAMERA_NULL_BIN, N_BUTTONS, N_CAMERA_BINS
 from jaxadapter.backbones import idm as I
 from jaxadapter.backbones import load_idm
 from jaxadapter.data.synthetic import write_dataset
 from jaxadapter.errors import TrainError
+from jaxadapter.label import action_lines
 from jaxadapter.training import idm as T
 from jaxadapter.utils import flatten
 
@@ -59,3 +62,59 @@ def test_fit_resume_and_label(data, tmp_path):
     fa, fb = flatten(a.params), flatten(b.params)
     assert fa.keys() == fb.keys() and all(np.array_equal(fa[k], fb[k]) for k in fa)
     assert a.window == 8 and a.input_size == (32, 32)
+
+
+def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: int = 64, px_per_bin: int = 2,
+                       panorama: int = 256, grain: int = 16) -> list[np.ndarray]:
+    """A world where only the camera moves the image: each frame is a ``size``-pixel view of a smooth random
+    texture on a torus (``panorama`` pixels a side; random colours every ``grain`` pixels, cubic-interpolated, so
+    that a move of a few pixels is seen as one), and frame ``t + 1`` is frame ``t``'s view moved by
+    ``(bin - 5) * px_per_bin`` pixels per axis of action ``t``'s camera bins (pitch down the rows, yaw along the
+    columns), as a recording's line ``t`` acts between frames ``t`` and ``t + 1``. No button is ever pressed. The
+    bins are held 1-5 frames, null 30% of the time, else uniform over the 11. ``NAME.mp4`` (mp4v, 20 fps) +
+    ``NAME.jsonl`` (:func:`jaxadapter.label.action_lines`, so the reader's camera bins are the written ones);
+    returns the bins ``[T, 2]`` of every episode."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, 256, (panorama // grain, panorama // grain, 3), dtype=np.uint8)
+    texture = cv2.resize(noise, (panorama, panorama), interpolation=cv2.INTER_CUBIC)
+    out = []
+    for e in range(episodes):
+        bins, t = np.full((frames, 2), CAMERA_NULL_BIN, np.int64), 0
+        while t < frames:
+            hold = int(rng.integers(1, 6))
+            bins[t : t + hold] = rng.integers(0, N_CAMERA_BINS, 2) if rng.random() < 0.7 else CAMERA_NULL_BIN
+            t += hold
+        moves = np.cumsum((bins[:-1] - CAMERA_NULL_BIN) * px_per_bin, axis=0)
+        offsets = np.concatenate([np.zeros((1, 2), np.int64), moves]) + rng.integers(0, panorama, 2)
+        vw = cv2.VideoWriter(str(folder / f"pan{e}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 20, (size, size))
+        for y, x in offsets:
+            view = texture[np.arange(y, y + size) % panorama][:, np.arange(x, x + size) % panorama]
+            vw.write(np.ascontiguousarray(view[..., ::-1]))
+        vw.release()
+        lines = action_lines(np.zeros((frames, N_BUTTONS), np.uint8), bins)
+        (folder / f"pan{e}.jsonl").write_text("".join(json.dumps(ln) + "\n" for ln in lines))
+        out.append(bins)
+    return out
+
+
+# Measured (2 shared cores, about 3 min): after 6 epochs (216 steps, lr 3e-3; also 15 epochs at lr 1e-2) the recipe's
+# IDM labels every validation frame's camera null (camera 0.2688 = the null share, camera_change 0.2320): it learns
+# the bins' prior and no motion, although the view moves 1-5 pixels per frame and nothing else changes. That is
+# issue 31 item 2 (an IDM that sees turns); strict, so that the IDM that does see them turns this test into a pass.
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="the tiny IDM does not learn image motion yet (issue 31 item 2)")
+def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image(tmp_path):
+    written = write_camera_world(tmp_path, episodes=8, frames=160, seed=0)
+    episodes = T.load_labelled(tmp_path, (32, 32))
+    assert all(np.array_equal(e[3], b) for e, b in zip(episodes, written))  # the reader's bins are the world's
+    tc = T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=6, lr=3e-3, val_fraction=0.25)
+    last = T.fit(tmp_path, tmp_path / "idm", T.tiny_config(img=32, window=8), tc, progress=False, log=lambda s: None)
+    val = last["val"]
+    _, held = T.split([e[0] for e in episodes], tc.val_fraction, tc.seed)
+    null = float(np.mean(np.concatenate([written[i] for i in held]) == CAMERA_NULL_BIN))
+    # at 32x32 one bin moves the view 1 pixel; the 2 validation episodes are views the IDM was not trained on
+    assert val["frames"] == 2 * 160 and val["buttons"] == 1.0
+    assert val["camera"] >= 0.9 and val["camera_change"] >= 0.9, (val, null)
+    assert null < 0.5  # "always null" is far below

@@ -470,6 +470,35 @@ def predict(log_probs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {"buttons": buttons, "camera_bins": bins, "camera": bins_to_camera(bins)}
 
 
+def sample(log_probs: dict[str, np.ndarray], rng: np.random.Generator, hold: float = 1.0) -> dict[str, np.ndarray]:
+    """Actions drawn from the IDM's distribution (same form as :func:`predict`): frame ``t``'s draw of every head
+    is the inverse CDF of its ``[T, .., K]`` probabilities at a uniform ``u_t``, so each frame's labels are
+    distributed exactly as the IDM says, whatever ``hold``.
+
+    ``hold`` (>= 1): how many frames a head keeps its uniform on average (it is redrawn with probability
+    ``1 / hold`` each frame; a kept uniform is still uniform, so the per-frame law is unchanged). ``hold=1``
+    draws frames independently, which makes an uncertain head flicker frame by frame; a longer ``hold`` makes
+    the draws change only where the IDM's probabilities move across the kept uniform or it is redrawn, as a
+    player's held keys do. Why sampled labels: an adapter trained on the argmax keeps almost no mass on the
+    actions the argmax never picks (README, "Labelling video")."""
+    if hold < 1.0:
+        raise ValueError(f"hold must be >= 1 frame, got {hold}")
+    out = {}
+    for k in ("buttons", "camera"):
+        p = np.exp(np.asarray(log_probs[k], np.float64))  # [T, heads, K]
+        t, h, _ = p.shape
+        u = rng.random((t, h))
+        if hold > 1.0 and t:
+            fresh = rng.random((t, h)) < 1.0 / hold
+            fresh[0] = True
+            idx = np.maximum.accumulate(np.where(fresh, np.arange(t)[:, None], 0), axis=0)
+            u = np.take_along_axis(u, idx, 0)
+        cdf = np.cumsum(p, -1)
+        out[k] = np.minimum((cdf < (u * cdf[..., -1])[..., None]).sum(-1), p.shape[-1] - 1)
+    bins = out["camera"].astype(np.int64)
+    return {"buttons": out["buttons"].astype(np.uint8), "camera_bins": bins, "camera": bins_to_camera(bins)}
+
+
 def flops_per_frame(cfg: IDMConfig) -> float:
     """Multiply-adds x 2 of one frame in a full window (for the benchmark's GFLOP/s)."""
     n = cfg.net
@@ -489,5 +518,6 @@ def flops_per_frame(cfg: IDMConfig) -> float:
 __all__ = [
     "IDMConfig", "WINDOW", "IDM_ACTION_TRANSFORMER", "released_4x_kwargs", "small_config", "param_spec", "init",
     "abstract", "param_shapes", "with_precision", "conv3d", "encode_window", "transformer", "heads",
-    "forward_window", "windows", "convert_checkpoint", "InverseDynamicsModel", "predict", "flops_per_frame",
+    "forward_window", "windows", "convert_checkpoint", "InverseDynamicsModel", "predict", "sample",
+    "flops_per_frame",
 ]
