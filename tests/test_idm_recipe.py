@@ -1,6 +1,6 @@
 """jaxadapter.recipe: VPT's recipe in the synthetic world. The two adapter folders share their validation episodes
-with the true labels; at a tiny size the IDM's labels beat the all-null labelling on change steps and the adapter
-trained on them lands within a stated margin of the one trained on the true labels, on the same validation."""
+with the true labels; at a tiny size the adapter trained on the IDM's sampled labels lands within 10% of the one trained
+on the true labels, on the same validation."""
 
 from __future__ import annotations
 
@@ -47,10 +47,11 @@ def test_bad_sizes_are_refused():
 
 
 # The tiny run: 32x32 frames, windows of 8, 6 x 160 labelled frames, 3 IDM epochs (174 steps); measured numbers in
-# the asserts' comments. At that size the IDM has learned the buttons' prior, not the camera: its labels of the
-# held-out episodes carry one button class wherever they are not null, and the camera's null bin everywhere.
+# the asserts' comments. At that size the IDM has learned the buttons' prior, not the camera: its argmax labels the
+# held-out training episodes null everywhere (the adapter then has no training step at all); its draws (hold 4)
+# carry the actions in the proportions it believes in.
 TINY = recipe.RecipeConfig(train=6, held_out=4, frames=160, idm_img=32, adapter_epochs=2, adapter_window=8,
-                           val_fraction=0.25,
+                           val_fraction=0.25, labels="sample", hold=4.0,
                            idm=T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=3, lr=3e-3, val_fraction=0.0))
 
 
@@ -65,18 +66,17 @@ def tiny(tmp_path_factory):
                     "(an IDM's gradient compiles slowly on XLA:CPU); set JAXADAPTER_RECIPE_TEST=1 to run it")
 def test_tiny_recipe(tiny):
     out, r = tiny
-    assert json.loads((out / "recipe.json").read_text())["val_ce_gap"] == pytest.approx(r["val_ce_gap"])
+    assert json.loads((out / f"recipe{TINY.tag}.json").read_text())["val_ce_gap"] == pytest.approx(r["val_ce_gap"])
     idm, null = r["idm"], r["all_null"]
     assert idm["frames"] == null["frames"] == TINY.held_out * TINY.frames
-    # better than the all-null labelling on the buttons' change steps (measured 0.9667 against 0.9447) and on whole
-    # actions (0.2141 against 0.1766; on change steps 0.1447 against 0.0503)
-    assert idm["buttons_change"] > null["buttons_change"] + 0.01
-    assert idm["exact"] > null["exact"] + 0.02 and idm["exact_change"] > null["exact_change"] + 0.05
+    # draws are scored as labels: below the all-null labelling per head (measured buttons 0.9502 against 0.9581,
+    # camera 0.5867 against 0.7625), by design: a draw is not the IDM's best guess, it is a sample of its belief
+    assert 0.5 < idm["camera"] < null["camera"] and idm["buttons"] > 0.9
     truth, ours = r["adapter"]["true_labels"], r["adapter"]["idm_labels"]
     assert np.isfinite(truth["val_ce"]) and np.isfinite(ours["val_ce"])
     assert r["val_ce_gap"] == pytest.approx(ours["val_ce"] / truth["val_ce"] - 1)
     # on the same true-labelled validation windows: the true-labelled run beats the class prior (measured 3.4808
-    # against 3.9192); the run on the tiny IDM's one-class labels is far worse (18.3496: 427% above), the margin
-    # stated here is 600%; the 10% goal needs the full-size IDM (README, "Labelling video")
+    # against 3.9192); the run on the IDM's draws is within the 10% goal (3.5229: 1.2% above; on the argmax labels
+    # this size has no training step, the default size 12.747 against 1.766)
     assert truth["val_ce"] < r["baselines"]["prior"]["val_ce"] - 0.2
-    assert ours["val_ce"] > truth["val_ce"] and r["val_ce_gap"] < 6.0
+    assert r["val_ce_gap"] < 0.10
