@@ -105,37 +105,35 @@ def parser() -> argparse.ArgumentParser:
 
 start(__name__, lambda: parser().parse_args())  # --help and bad flags answer here, before jax is imported
 
+from .backbones.vpt import demo_config  # noqa: E402
+from .data.contractor import ReaderOptions  # noqa: E402
+from .errors import TrainError  # noqa: E402
+from .training import pretrain_siglip, pretrain_vpt  # noqa: E402
+
 
 def _run_vpt(args: argparse.Namespace) -> int:
-    from .data.contractor import ReaderOptions
-    from .errors import TrainError
-    from .training import pretrain_vpt as P
-
-    tc = P.PretrainConfig(batch=args.batch, epochs=args.epochs, lr=args.lr, seed=args.seed, val_fraction=args.val_fraction)
+    tc = pretrain_vpt.PretrainConfig(batch=args.batch, epochs=args.epochs, lr=args.lr, seed=args.seed,
+                                     val_fraction=args.val_fraction)
     cfg = None
     if args.init is not None and args.size is not None:
         raise TrainError("--size shapes a new tower; the one --init names keeps its own frame size")
     if args.init is None:
-        from .backbones.vpt import demo_config
-
-        cfg = P.tiny_config() if args.model == "tiny" else demo_config()
+        cfg = pretrain_vpt.tiny_config() if args.model == "tiny" else demo_config()
         if args.size:
-            cfg = P.with_size(cfg, args.size)
+            cfg = pretrain_vpt.with_size(cfg, args.size)
     options = ReaderOptions(drop_null=not args.keep_null, truncate_camera=not args.float_camera,
                             join_segments=args.join_segments, frame_slack=args.frame_slack)
-    P.fit(args.data, args.out, cfg, tc, init=args.init, resume=args.resume, overwrite=args.overwrite, options=options,
-          progress=not args.no_progress)
+    pretrain_vpt.fit(args.data, args.out, cfg, tc, init=args.init, resume=args.resume, overwrite=args.overwrite,
+                     options=options, progress=not args.no_progress)
     return 0
 
 
 def _run_siglip2(args: argparse.Namespace) -> int:
-    from .training import pretrain_siglip as P
-
-    cfg = P.PretrainConfig(epochs=args.epochs, batch_size=args.batch, learning_rate=args.lr, stride=args.stride,
-                           val_fraction=args.val_fraction, seed=args.seed, positives=args.positives,
-                           text_layers=args.text_layers)
-    P.pretrain(args.data, args.out, cfg, init=args.init, resume=args.resume, overwrite=args.overwrite,
-               progress=not args.no_progress)
+    cfg = pretrain_siglip.PretrainConfig(epochs=args.epochs, batch_size=args.batch, learning_rate=args.lr,
+                                         stride=args.stride, val_fraction=args.val_fraction, seed=args.seed,
+                                         positives=args.positives, text_layers=args.text_layers)
+    pretrain_siglip.pretrain(args.data, args.out, cfg, init=args.init, resume=args.resume, overwrite=args.overwrite,
+                             progress=not args.no_progress)
     return 0
 
 

@@ -5,6 +5,7 @@ the camera is the only thing that moves the image, the recipe's IDM learns the c
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -104,6 +105,8 @@ def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: 
 # the bins' prior and no motion, although the view moves 1-5 pixels per frame and nothing else changes. That is
 # issue 31 item 2 (an IDM that sees turns); strict, so that the IDM that does see them turns this test into a pass.
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 50 s for an expected failure; "
+                    "set JAXADAPTER_RECIPE_TEST=1 to run it with the recipe's test")
 @pytest.mark.xfail(strict=True, reason="the tiny IDM does not learn image motion yet (issue 31 item 2)")
 def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image(tmp_path):
     written = write_camera_world(tmp_path, episodes=8, frames=160, seed=0)

@@ -485,21 +485,9 @@ def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: st
         log(_line(history[0], cfg.epochs))
     while epoch < cfg.epochs:
         epoch += 1
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
-        losses = []
-        ebar = progress_bar(steps_per_epoch, f"epoch {epoch}/{cfg.epochs}", unit="step", disable=not progress)
-        try:
-            for i in range(steps_per_epoch):
-                idx = np.sort(order[i * cfg.batch_size : (i + 1) * cfg.batch_size])
-                params, opt_state, loss = train_step(params, opt_state, train.x[idx], train.ids[idx], table, pos_weights)
-                losses.append(loss)
-                step += 1
-                ebar.update(1)
-                if on_step is not None:
-                    on_step(epoch, step)
-        finally:
-            ebar.close()
-        record = {"epoch": epoch, "train_loss": float(np.mean(jax.device_get(losses))),
+        params, opt_state, step, loss = _epoch(train_step, params, opt_state, train, table, pos_weights, cfg, epoch,
+                                               step, steps_per_epoch, progress, on_step)
+        record = {"epoch": epoch, "train_loss": loss,
                   **evaluate(params, vcfg, tcfg, val, table, pos_weights, eval_fn, cfg, seen)}
         history.append(record)
         # the checkpoint first: a run cut between the two writes resumes from it and writes the folder again
@@ -510,6 +498,27 @@ def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: st
         log(f"{out}: already pretrained ({cfg.epochs} epochs); nothing to do")
         _save_folder(out, kind, vcfg, pre, tcfg, cfg, params, history, started, data_dir)
     return history[-1]
+
+
+def _epoch(train_step, params, opt_state, train, table, pos_weights, cfg: PretrainConfig, epoch: int, step: int,
+           steps_per_epoch: int, progress: bool, on_step):
+    """One epoch of ``train_step`` over the training pairs in the epoch's order (seeded by ``(seed, epoch)``);
+    ``(params, opt_state, step, mean train loss)``."""
+    order = np.random.default_rng([cfg.seed, epoch]).permutation(len(train))
+    losses = []
+    ebar = progress_bar(steps_per_epoch, f"epoch {epoch}/{cfg.epochs}", unit="step", disable=not progress)
+    try:
+        for i in range(steps_per_epoch):
+            idx = np.sort(order[i * cfg.batch_size : (i + 1) * cfg.batch_size])
+            params, opt_state, loss = train_step(params, opt_state, train.x[idx], train.ids[idx], table, pos_weights)
+            losses.append(loss)
+            step += 1
+            ebar.update(1)
+            if on_step is not None:
+                on_step(epoch, step)
+    finally:
+        ebar.close()
+    return params, opt_state, step, float(np.mean(jax.device_get(losses)))
 
 
 def _line(r: dict, epochs: int) -> str:
