@@ -187,4 +187,25 @@ def _check_format(path: Path, meta: dict) -> None:
         raise TrainError(f"{path}: not a jaxadapter training checkpoint of format {FORMAT} (format {old!r}){hint}")
 
 
-__all__ = ["FORMAT", "Checkpoint", "leaf_name", "load", "named_leaves", "read_config", "restore_tree", "save"]
+def claim_pretrain_dir(out: Path, resume: bool, overwrite: bool) -> bool:
+    """Whether a pretraining run (``python -m jaxadapter.pretrain``) resumes from ``out/train/checkpoint.safetensors``.
+    A folder with a run's files is refused without ``resume`` or ``overwrite`` (``overwrite`` removes them); a
+    folder with a backbone that is no run of ours (a converted checkpoint) is never written into."""
+    ckpt, metrics = out / "train" / "checkpoint.safetensors", out / "train" / "metrics.jsonl"
+    ours = ckpt.is_file() or metrics.is_file()
+    if not ours and (out / "config.json").exists():
+        raise TrainError(f"{out}: holds a backbone that is not a pretraining run (config.json without train/); "
+                         "not writing into it: choose another --out")
+    if ours and overwrite:
+        for p in (ckpt, metrics):
+            p.unlink(missing_ok=True)
+        return False
+    if ours and not resume:
+        raise TrainError(f"{out}: a pretraining run is already there; continue it (--resume), start it again "
+                         "(--overwrite) or choose another --out")
+    return resume and ckpt.is_file()
+
+
+__all__ = ["FORMAT", "Checkpoint", "claim_pretrain_dir", "leaf_name", "load", "named_leaves", "read_config",
+           "restore_tree", "save"]
+

@@ -58,7 +58,7 @@ from ..data import captions as C
 from ..data import contractor
 from ..errors import CheckpointError, TrainError
 from ..utils import atomic_write_bytes, progress_bar
-from .checkpoint import named_leaves, restore_tree
+from .checkpoint import claim_pretrain_dir, named_leaves, restore_tree
 
 FORMAT = "jaxadapter.pretrain-siglip/1"
 POSITIVES = ("diagonal", "caption")
@@ -394,32 +394,13 @@ def _start(init: str | None, seed: int):
     return kind, vcfg, pre, params, (text or None), str(init)
 
 
-def _claim(out: Path, resume: bool, overwrite: bool) -> bool:
-    """Whether to resume from ``out/train/checkpoint.safetensors``. A folder with a run's files is refused
-    without ``resume`` or ``overwrite`` (``overwrite`` removes them); a folder with a backbone that is no run of
-    ours (a converted SigLIP) is never written into."""
-    ckpt, metrics = _checkpoint_path(out), out / "train" / "metrics.jsonl"
-    ours = ckpt.is_file() or metrics.is_file()
-    if not ours and (out / "config.json").exists():
-        raise TrainError(f"{out}: holds a backbone that is not a pretraining run (config.json without train/); "
-                         "not writing into it: choose another --out")
-    if ours and overwrite:
-        for p in (ckpt, metrics):
-            p.unlink(missing_ok=True)
-        return False
-    if ours and not resume:
-        raise TrainError(f"{out}: a pretraining run is already there; continue it (--resume), start it again "
-                         "(--overwrite) or choose another --out")
-    return resume and ckpt.is_file()
-
-
 def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: str | None = None, resume: bool = False,
              overwrite: bool = False, progress: bool = True, log=print, on_step=None) -> dict:
     """Pretrain both towers on the synthetic recordings of ``data_dir`` into the converted folder ``out_dir``
     (see the module docstring); ``init``: a converted SigLIP folder whose vision tower (and text tower, when it
     has one of the same vocabulary) to start from, else a random :func:`~jaxadapter.backbones.siglip.demo_config`
     tower. ``resume`` continues a run of the same options after its last finished epoch, ``overwrite`` starts
-    it again (:func:`_claim`). ``on_step(epoch, step)``
+    it again (:func:`~jaxadapter.training.checkpoint.claim_pretrain_dir`). ``on_step(epoch, step)``
     is called after each step (tests interrupt runs with it). Returns the history's last record."""
     out = Path(out_dir)
     ckpt = _checkpoint_path(out)
@@ -441,7 +422,7 @@ def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: st
            "preprocessing": pre.to_dict(), "text_config": siglip.text_config_to_dict(tcfg), "vocab": list(C.VOCAB),
            "init": started, "train": [e.name for e in train_eps], "val": [e.name for e in val_eps]}
     meta = None
-    if _claim(out, resume, overwrite):
+    if claim_pretrain_dir(out, resume, overwrite):
         meta, tensors = read_checkpoint(ckpt)
         diffs = _differences(meta["run"], run)
         if diffs:

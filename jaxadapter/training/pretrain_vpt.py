@@ -58,7 +58,7 @@ from ..data import contractor as C
 from ..data.sampling import split_episodes
 from ..errors import TrainError
 from ..utils import atomic_write_bytes, compiled_yet, progress_bar, restart_clock
-from .checkpoint import named_leaves, restore_tree
+from .checkpoint import claim_pretrain_dir, named_leaves, restore_tree
 
 FORMAT = "jaxadapter.vpt-pretrain/1"
 VPT_READER = C.ReaderOptions()  # VPT's BC pipeline: null actions dropped, the camera truncated
@@ -316,25 +316,6 @@ def _load_checkpoint(path: Path, params_like, opt_like, meta: dict):
             restore_tree(path, tensors, "opt", opt_like, "the optimiser"), int(md["epoch"]), int(md["step"]))
 
 
-def _claim(out: Path, resume: bool, overwrite: bool) -> bool:
-    """Whether to resume from ``out/train/checkpoint.safetensors``. A folder with a run's files is refused
-    without ``resume`` or ``overwrite`` (``overwrite`` removes them); a folder with a backbone that is no run of
-    ours (a converted VPT) is never written into."""
-    ckpt, metrics = out / "train" / "checkpoint.safetensors", out / "train" / "metrics.jsonl"
-    ours = ckpt.is_file() or metrics.is_file()
-    if not ours and (out / "config.json").exists():
-        raise TrainError(f"{out}: holds a backbone that is not a pretraining run (config.json without train/); "
-                         "not writing into it: choose another --out")
-    if ours and overwrite:
-        for p in (ckpt, metrics):
-            p.unlink(missing_ok=True)
-        return False
-    if ours and not resume:
-        raise TrainError(f"{out}: a pretraining run is already there; continue it (--resume), start it again "
-                         "(--overwrite) or choose another --out")
-    return resume and ckpt.is_file()
-
-
 def _keep_metrics(path: Path, last_epoch: int) -> None:
     """``metrics.jsonl`` without the lines of epochs after ``last_epoch`` (an interrupted epoch's, redone now)."""
     if path.is_file():
@@ -371,7 +352,8 @@ def fit(data_dir, out_dir, cfg: V.VPTConfig | None = None, tc: PretrainConfig = 
     """Pretrain a VPT tower on a folder of recordings; returns the last epoch's record (``metrics.jsonl``).
 
     ``cfg``: a new tower's configuration (default :func:`jaxadapter.backbones.vpt.demo_config`), or ``init``: a
-    VPT folder to start from. ``resume`` / ``overwrite``: see :func:`_claim`."""
+    VPT folder to start from. ``resume`` / ``overwrite``: see
+    :func:`~jaxadapter.training.checkpoint.claim_pretrain_dir`."""
     out = Path(out_dir).resolve()
     if init is not None and Path(init).resolve() == out:
         raise TrainError(f"{out}: --init and --out are the same folder; write the pretrained tower elsewhere")
@@ -388,7 +370,7 @@ def fit(data_dir, out_dir, cfg: V.VPTConfig | None = None, tc: PretrainConfig = 
             "val": val_names}
     ckpt, metrics_path = out / "train" / "checkpoint.safetensors", out / "train" / "metrics.jsonl"
     first_epoch, step = 0, 0
-    if _claim(out, resume, overwrite):
+    if claim_pretrain_dir(out, resume, overwrite):
         params, opt_state, first_epoch, step = _load_checkpoint(ckpt, params, opt_state, meta)
         _keep_metrics(metrics_path, first_epoch)
         log(f"resuming after epoch {first_epoch} (step {step})")
