@@ -46,20 +46,22 @@ TINY_TEXT = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_
 # --------------------------------------------------------------------------------------------- helpers
 
 
-def _randomise(model: torch.nn.Module, seed: int) -> torch.nn.Module:
-    """HF zeroes biases and sets norms to 1; make every tensor random and non-zero so the tests can fail."""
+def _randomise(model: torch.nn.Module, seed: int, scale: float = 0.01, copied=("probe",)) -> torch.nn.Module:
+    """HF zeroes biases and sets norms to 1; make every tensor random and non-zero so the tests can fail. A tensor
+    whose name ends with one of ``copied`` (or starts with it, for a name ending in ``_``) is pure noise; other
+    weights get ``scale`` times noise added."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, p in model.named_parameters():
             noise = torch.randn(p.shape, generator=g)
-            if name.endswith("probe"):
+            if any(name.startswith(c) if c.endswith("_") else name.endswith(c) for c in copied):
                 p.copy_(noise)
             elif "norm" in name and name.endswith("weight"):
                 p.copy_(1.0 + 0.2 * noise)
             elif name.endswith("bias"):
                 p.copy_(0.1 * noise)
             else:
-                p.add_(0.01 * noise)
+                p.add_(scale * noise)
     return model.eval()
 
 

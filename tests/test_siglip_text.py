@@ -20,6 +20,7 @@ import pytest
 import torch
 from conftest import rel_err
 from safetensors.numpy import load_file, save_file
+from test_siglip import _randomise as randomise
 from transformers import Siglip2Config, Siglip2Model, SiglipConfig, SiglipModel, SiglipTextModel, SiglipVisionModel
 from transformers import Siglip2TextConfig as HFSiglip2TextConfig
 from transformers import SiglipTextConfig as HFSiglipTextConfig
@@ -45,19 +46,7 @@ NAFLEX_VISION = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, 
 
 def _randomise(model: torch.nn.Module, seed: int) -> torch.nn.Module:
     """Every tensor random and non-zero (HF zeroes biases, sets norms to 1 and SigLIP2's logit scalars to 0)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            noise = torch.randn(p.shape, generator=g)
-            if name.endswith("probe") or name.endswith("_embedding.weight") or name.startswith("logit_"):
-                p.copy_(noise)
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1.0 + 0.2 * noise)
-            elif name.endswith("bias"):
-                p.copy_(0.1 * noise)
-            else:
-                p.add_(0.02 * noise)
-    return model.eval()
+    return randomise(model, seed, scale=0.02, copied=("probe", "_embedding.weight", "logit_"))
 
 
 def _hf_full(variant: str, seed: int, **text):
