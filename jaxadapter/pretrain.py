@@ -43,6 +43,14 @@ def _fraction(text: str) -> float:
     return x
 
 
+def _add_run_control(p) -> None:
+    """``--resume`` | ``--overwrite`` (jaxadapter.training.checkpoint.claim_pretrain_dir) and ``--no-progress``."""
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue the run in --out after its last finished epoch")
+    again.add_argument("--overwrite", action="store_true", help="start the run in --out again from the beginning")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
 def _add_vpt(sub) -> None:
     """``vpt``: the defaults are :class:`jaxadapter.training.pretrain_vpt.PretrainConfig`'s."""
     p = sub.add_parser("vpt", help="behaviour cloning of VPT's policy (ImpalaCNN, recurrent transformer, action heads)",
@@ -58,15 +66,11 @@ def _add_vpt(sub) -> None:
     p.add_argument("--lr", type=positive_float, default=1e-3, help="peak learning rate (AdamW, warmup then cosine)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the initialisation, split and order")
     p.add_argument("--val-fraction", type=_fraction, default=0.2, help="share of episodes kept for validation")
-    again = p.add_mutually_exclusive_group()
-    again.add_argument("--resume", action="store_true", help="continue the run in --out after its last finished epoch")
-    again.add_argument("--overwrite", action="store_true", help="start the run in --out again from the beginning")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_run_control(p)
     add_reader_arguments(p)
 
 
-# Another tower's subcommand goes here: a _add_NAME(sub) beside _add_vpt, listed in SUBCOMMANDS, and its
-# _run_NAME below in RUNNERS (siglip2: jaxadapter.training.pretrain_siglip).
+# a tower's subcommand: _add_NAME(sub) listed in SUBCOMMANDS, and its _run_NAME below in RUNNERS
 def _add_siglip2(sub) -> None:
     """``siglip2``: the defaults are :class:`jaxadapter.training.pretrain_siglip.PretrainConfig`'s."""
     p = sub.add_parser("siglip2", help="SigLIP's sigmoid loss over (frame, caption) pairs, captions from the world's truth",
@@ -85,10 +89,7 @@ def _add_siglip2(sub) -> None:
                         "captions are the same text")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the initialisation and the batch order")
     p.add_argument("--val-fraction", type=_fraction, default=0.2, help="share of recordings kept for validation")
-    again = p.add_mutually_exclusive_group()
-    again.add_argument("--resume", action="store_true", help="continue the run in --out after its last finished epoch")
-    again.add_argument("--overwrite", action="store_true", help="start the run in --out again from the beginning")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_run_control(p)
 
 
 SUBCOMMANDS = {"vpt": _add_vpt, "siglip2": _add_siglip2}
