@@ -154,3 +154,25 @@ def test_weights_and_accumulation():
     for k in ("ce", "ce_buttons", "ce_camera", "mae", "acc_buttons", "acc_camera"):
         assert acc[k] == pytest.approx(whole[k], rel=1e-5), k
     assert acc["n"] == n
+
+
+def test_the_per_sample_rows_are_the_terms_of_the_sums():
+    rng = np.random.default_rng(5)
+    n = 50
+    bl = rng.normal(size=(n, actions.N_BUTTON_CLASSES)).astype(np.float32)
+    cl = rng.normal(size=(n, actions.N_CAMERA_CLASSES)).astype(np.float32)
+    bc, cc = _random_targets(rng, n)
+    pb, pc = bc.copy(), cc.copy()
+    pb[::3] = (bc[::3] + 1) % actions.N_BUTTON_CLASSES  # a change step in three, a few more by the camera
+    pc[1::7] = (cc[1::7] + 1) % actions.N_CAMERA_CLASSES
+    w = (rng.random(n) < 0.8).astype(np.float32)
+    sums, rows = jax.jit(losses.metric_sums, static_argnames="with_rows")(bl, cl, bc, cc, w, pb, pc, with_rows=True)
+    m = losses.metrics_from_sums(sums)
+    ce, mae, chg = (np.asarray(rows[k], np.float64) for k in ("ce", "mae", "change"))
+    assert set(np.unique(chg)) == {0.0, 1.0} and chg.sum() > n / 3
+    assert np.sum(w * ce) / w.sum() == pytest.approx(m["ce"], rel=1e-6)
+    assert np.sum(w * mae) / w.sum() == pytest.approx(m["mae"], rel=1e-6)
+    assert np.sum(w * chg * ce) / np.sum(w * chg) == pytest.approx(m["ce_change"], rel=1e-6)
+    assert np.sum(w * chg * mae) / np.sum(w * chg) == pytest.approx(m["mae_change"], rel=1e-6)
+    plain = losses.metric_sums(bl, cl, bc, cc, w, pb, pc)
+    assert all(np.asarray(plain[k]) == pytest.approx(np.asarray(sums[k]), rel=1e-6) for k in plain)

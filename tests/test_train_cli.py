@@ -76,6 +76,14 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
         assert final["val_mae"] < prior["val_mae"]
     assert "SigLIP2 is" in out and "than VPT" in out and "baseline: prior" in out and "baseline: copy" in out
     assert "on change steps: SigLIP2 is" in out and "than history-only" in out
+    # each comparison line with its bootstrap interval, and the same in summary.json
+    deltas = [line for line in out.splitlines() if "SigLIP2 is" in line]
+    assert len(deltas) == 4 and all("[90% interval: " in line and "paired bootstrap" in line for line in deltas)
+    assert {e["adapter"] for e in summary["backbone_deltas"]} == {"transformer", "film"}
+    for e in summary["backbone_deltas"]:
+        assert e["unit"] == "block" and e["draws"] == 2000 and len(e["ce"]["interval"]) == 2
+    for r in summary["runs"]:
+        assert (Path(r["run_dir"]) / "val_windows.npz").is_file(), r["name"]
     # the online column: every run's agent and the baselines on the same world, in the table and in summary.json
     assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
     for r in runs.values():

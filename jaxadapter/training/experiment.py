@@ -5,7 +5,8 @@ into the cache (resuming whatever is already there), then each adapter is traine
 transformer adapter also twice more as ablations, once with the frames withheld (``history-only``) and once
 with the action history withheld (``vision-only``), unless ``GridSpec.ablations`` is off; the baselines
 (class prior, "repeat the previous action", VPT's own pretrained head where a VPT backbone is in the grid)
-are evaluated on the same validation windows, and everything goes to ``runs/NAME/summary.json``. The runs'
+are evaluated on the same validation windows, and everything goes to ``runs/NAME/summary.json``, with the
+backbones' comparison and its bootstrap interval over the validation windows (:func:`compare_backbones`). The runs'
 checkpoints and figures are written by one background thread (:class:`jaxadapter.utils.Background`) while
 the next epochs train.
 """
@@ -31,7 +32,7 @@ from ..data import features
 from ..data.extract import cache_for, extract
 from ..errors import TrainError
 from ..utils import Background, atomic_write_json
-from . import checkpoint, keyframes, oracle, plots
+from . import bootstrap, checkpoint, keyframes, oracle, plots
 from . import loop as training
 from .loop import backbone_label
 
@@ -80,7 +81,7 @@ REPLACED = "replaced.json"  # run_dir/.overwrite/replaced.json: the runs this un
 LOCK = ".lock"  # run_dir/.lock: held by the one train.py that writes the run folder
 # What a training writes in a run folder, and a grid in its folder: all that --overwrite replaces or removes.
 # Anything else there (predictions/, rollouts-4x600/, a user's notes) is kept.
-RUN_OWNED = (training.RUN_JSON, training.CHECKPOINT, training.METRICS, training.CURVES)
+RUN_OWNED = (training.RUN_JSON, training.CHECKPOINT, training.METRICS, training.CURVES, training.VAL_WINDOWS)
 GRID_OWNED = ("summary.json", "compare.png", "probes.png")  # probes.png: the demo's (train.py)
 
 
@@ -360,6 +361,7 @@ def _train_grid(spec: GridSpec, loaded: list, train_cfg_for, write: bool, log, o
                 if on_run is not None:
                     on_run(record)
             _score_baselines(spec, summary, cache, base_cfg, log)
+            summary["backbone_deltas"] = compare_backbones(summary)
             if write:
                 atomic_write_json(spec.run_dir / "summary.json", summary)
                 # the figure costs ~0.8 s: after the last backbone, and after an earlier one only in a long grid
@@ -505,19 +507,101 @@ def _last_epochs(summary: dict, ablation: str = "none") -> dict:
     return by
 
 
-def backbone_deltas(summary: dict) -> list[str]:
-    """'SigLIP2 is X% lower in CE and Y% lower in MAE than VPT' per adapter, from the last epochs, over all
-    windows and over the change steps."""
+DELTA_PAIR = ("vpt", "siglip2")  # (reference, other): "SigLIP2 is X% lower than VPT"
+DELTA_METRICS = (("ce", "val_ce"), ("mae", "val_mae"), ("ce_change", "val_ce_change"), ("mae_change", "val_mae_change"))
+
+
+def compare_backbones(summary: dict, draws: int = bootstrap.DRAWS, seed: int = 0) -> list[dict]:
+    """Per adapter with both backbones of :data:`DELTA_PAIR`, how much lower SigLIP2's last-epoch CE and MAE are
+    than VPT's (over all windows and on the change steps), with a 90% paired bootstrap interval over the
+    validation windows both runs kept (``val_windows.npz``, :func:`jaxadapter.training.bootstrap.compare`: whole
+    episodes when there are at least ``bootstrap.MIN_EPISODES``, else blocks of ``bootstrap.BLOCK_STEPS`` steps
+    within them). ``summary["backbone_deltas"]``: ``[{"adapter", "reference", "other", "ce": {"point", "interval"},
+    "mae", "ce_change", "mae_change", "unit", "units", "episodes", "block_steps", "draws", "seed", "level"}]``;
+    the points are the epoch records' (what the table prints). Where the per-window values are missing or are
+    not of those records, ``interval`` is None and ``why`` says why."""
+    ref_name, other_name = DELTA_PAIR
+    dirs = {(r["adapter"], r["backbone"]): r.get("run_dir") for r in summary["runs"] if r.get("ablation", "none") == "none"}
     out = []
     for adapter, runs in _last_epochs(summary).items():
-        if "siglip2" in runs and "vpt" in runs:
-            s, v = runs["siglip2"], runs["vpt"]
-            for what, suffix in (("", ""), (" on change steps", "_change")):
-                d_ce = _pct_lower(v.get("val_ce" + suffix), s.get("val_ce" + suffix))
-                d_mae = _pct_lower(v.get("val_mae" + suffix), s.get("val_mae" + suffix))
-                if d_ce is not None and d_mae is not None:
-                    out.append(f"{adapter}{what}: SigLIP2 is {_rel(d_ce)} in CE and {_rel(d_mae)} in MAE than VPT")
+        if ref_name not in runs or other_name not in runs:
+            continue
+        ref, other = runs[ref_name], runs[other_name]
+        entry = {"adapter": adapter, "reference": ref_name, "other": other_name}
+        for key, col in DELTA_METRICS:
+            entry[key] = {"point": _pct_lower(ref.get(col), other.get(col)), "interval": None}
+        drawn, why = _bootstrap_pair([dirs.get((adapter, ref_name)), dirs.get((adapter, other_name))], [ref, other],
+                                     draws, seed)
+        if drawn is None:
+            entry["why"] = why
+        else:
+            for key, _ in DELTA_METRICS:
+                entry[key]["interval"] = drawn.pop(key)["interval"]
+            entry.update(drawn)
+        out.append(entry)
     return out
+
+
+def _bootstrap_pair(run_dirs: list, epochs: list[dict], draws: int, seed: int) -> tuple[dict | None, str | None]:
+    """:func:`jaxadapter.training.bootstrap.compare` of two runs' ``val_windows.npz``, or ``(None, why not)``: a file
+    missing, of another epoch, of other windows, or whose means are not the epoch records' (to float32 rounding)."""
+    kept = []
+    for d, e in zip(run_dirs, epochs):
+        w = bootstrap.read_windows(Path(d) / training.VAL_WINDOWS) if d else None
+        if w is None or w["epoch"] != e.get("epoch"):
+            return None, f"no per-window validation values of epoch {e.get('epoch')} in {d}"
+        m = bootstrap.means(w)
+        for key, col in DELTA_METRICS:
+            a, b = m[key], e.get(col)
+            if (b is None) != (not math.isfinite(a)) or (b is not None and not math.isclose(a, b, rel_tol=1e-4)):
+                return None, f"{d}/{training.VAL_WINDOWS}: its mean {key} {a:.6g} is not the epoch record's {b}"
+        kept.append(w)
+    if not bootstrap.same_windows(*kept):
+        return None, "the two runs scored different validation windows"
+    return bootstrap.compare(*kept, draws=draws, seed=seed), None
+
+
+def backbone_deltas(summary: dict) -> list[str]:
+    """'SigLIP2 is X% lower in CE [90% interval: ...] and Y% lower in MAE [...] than VPT (bootstrap over ...)'
+    per adapter, from the last epochs, over all windows and over the change steps: ``summary["backbone_deltas"]``
+    (:func:`compare_backbones`, computed here where a summary has none)."""
+    entries = summary.get("backbone_deltas")
+    if entries is None:
+        entries = compare_backbones(summary)
+    out = []
+    for e in entries:
+        for what, suffix in (("", ""), (" on change steps", "_change")):
+            ce, mae = e["ce" + suffix], e["mae" + suffix]
+            if ce["point"] is None or mae["point"] is None:
+                continue
+            out.append(f"{e['adapter']}{what}: SigLIP2 is {_rel(ce['point'])} in CE{_bracket(ce['interval'])} and "
+                       f"{_rel(mae['point'])} in MAE{_bracket(mae['interval'])} than VPT ({_unit_words(e)})")
+    return out
+
+
+def _bracket(interval) -> str:
+    return "" if interval is None else f" [90% interval: {_span(*interval)}]"
+
+
+def _span(lo: float, hi: float) -> str:
+    """A % lower interval in words: '1.2% to 7.0% lower', '0.5% to 3.1% higher', '2.0% higher to 1.1% lower'."""
+    lo, hi = round(lo, 1), round(hi, 1)  # as printed: -0.04 is 0.0, no "0.0% higher"
+    if lo >= 0:
+        return f"{abs(lo):.1f}% to {hi:.1f}% lower"
+    if hi <= 0:
+        return f"{abs(hi):.1f}% to {-lo:.1f}% higher"
+    return f"{-lo:.1f}% higher to {hi:.1f}% lower"
+
+
+def _unit_words(e: dict) -> str:
+    if e.get("why"):
+        return f"no interval: {e['why']}"
+    head = f"paired bootstrap, {e['draws']} draws, over"
+    if e["unit"] == "episode":
+        return f"{head} the {e['episodes']} validation episodes"
+    where = "the 1 validation episode" if e["episodes"] == 1 else f"each of the {e['episodes']} validation episodes"
+    return (f"{head} {e['units']} blocks of up to {e['block_steps']} steps, resampled within {where}; with under "
+            f"{bootstrap.MIN_EPISODES} episodes, blocks rather than whole episodes")
 
 
 def copy_margins(summary: dict) -> list[str]:

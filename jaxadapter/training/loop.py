@@ -10,6 +10,9 @@
       curves.png                train / val CE and val MAE against epoch (jaxadapter.training.plots), drawn
                                 after the last epoch and after any epoch that ends 30 s after the last drawing
                                 (:func:`draw_curves`, from the files above)
+      val_windows.npz           the last epoch's per-window validation CE, MAE and change flags, from the same
+                                evaluation pass (jaxadapter.training.bootstrap); a finished run resumed scores
+                                its windows again
 
 With ``writer`` (:class:`jaxadapter.utils.Background`, as :func:`jaxadapter.training.experiment.run_grid`
 passes it) the checkpoints and figures are written in that thread while the training goes on.
@@ -68,7 +71,7 @@ from ..utils import (
     restart_clock,
     run_or_submit,
 )
-from . import adapters, checkpoint, losses
+from . import adapters, bootstrap, checkpoint, losses
 from . import baselines as baseline_scores
 from .config import AntiCopyConfig, DataConfig, OptimConfig, TrainConfig
 from .plots import train_loss_label, training_curves
@@ -77,6 +80,7 @@ CHECKPOINT = "checkpoint.safetensors"
 RUN_JSON = "run.json"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
+VAL_WINDOWS = bootstrap.VAL_WINDOWS  # the last epoch's per-window validation values (jaxadapter.training.bootstrap)
 CURVES_EVERY_S = 30.0  # curves.png is redrawn after an epoch when the last drawing is this old, and at the end
 RUN_FORMAT = "jaxadapter.run/2"
 CHANGE_METRICS = ("ce_change", "mae_change", "acc_buttons_change", "acc_camera_change")
@@ -272,14 +276,15 @@ def make_train_step(acfg: adapters.AdapterConfig, tx: optax.GradientTransformati
 
 
 def make_eval_step(acfg: adapters.AdapterConfig, mesh=None):
-    """``eval(params, batch, weight, ratio_button, ratio_camera) -> metric sums`` (jitted; with ``mesh``,
-    batch and weights split over ``"data"``, the sums replicated)."""
+    """``eval(params, batch, weight, ratio_button, ratio_camera) -> (metric sums, per-row values)`` (jitted;
+    :func:`jaxadapter.training.losses.metric_sums` with ``with_rows``; with ``mesh``, batch and weights split over
+    ``"data"``, the outputs replicated: the rows are a few floats each, and every process can read them)."""
 
-    @partial(jax.jit, **_shardings(mesh, "rbbrr", "r"))
+    @partial(jax.jit, **_shardings(mesh, "rbbrr", "rr"))
     def evaluate(params, batch, weight, ratio_b, ratio_c):
         bl, cl = adapters.apply(params, acfg, batch["feats"], batch["prev"])
         return losses.metric_sums(bl + ratio_b, cl + ratio_c, batch["button"], batch["camera"], weight,
-                                  batch["prev_button"], batch["prev_camera"])
+                                  batch["prev_button"], batch["prev_camera"], with_rows=True)
 
     return evaluate
 
@@ -295,12 +300,14 @@ def _compiled(acfg: adapters.AdapterConfig, ocfg: OptimConfig, total_steps: int,
 
 
 def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 256, prefetch: int = 4, eval_step=None,
-             mesh=None, ablation: str = "none") -> dict:
+             mesh=None, ablation: str = "none", with_windows: bool = False):
     """Metrics of ``params`` over every window of ``windows`` (see :func:`jaxadapter.losses.metrics_from_sums`),
     with the ``ablation``'s input withheld as in training.
 
     Batches are split over ``mesh`` (default: every device) as in training, each process gathering only
-    its rows; the batch is rounded up to a multiple of the devices, padding rows weigh 0.
+    its rows; the batch is rounded up to a multiple of the devices, padding rows weigh 0. With
+    ``with_windows``: ``(metrics, rows)``, ``rows`` the per-window values of the same pass, numpy ``[len(windows)]``
+    in the windows' order (``ce``, ``mae``, ``change``: :func:`jaxadapter.training.losses.metric_sums`).
     """
     mesh = mesh if mesh is not None else distributed.data_mesh()
     eval_step = eval_step or make_eval_step(acfg, mesh)
@@ -316,13 +323,19 @@ def evaluate(params, acfg, windows: sampling.Windows, ratio, eval_batch: int = 2
         batches.append(idx[rows])
         weights.append(distributed.put_batch({"w": w[rows]}, mesh, bs)["w"])
     params, ratio = distributed.replicate((params, tuple(ratio)), mesh)
-    total = None
+    total, rows = None, []
     with Prefetcher(windows, batches, prefetch, put=lambda b: distributed.put_batch(b, mesh, bs),
                     anti_copy=AntiCopyConfig(ablation=ablation)) as pf:
         for (batch, _), w in zip(pf, weights):
-            s = eval_step(params, batch, w, ratio[0], ratio[1])
+            s, r = eval_step(params, batch, w, ratio[0], ratio[1])
             total = s if total is None else jax.tree_util.tree_map(jnp.add, total, s)
-    return losses.metrics_from_sums(jax.device_get(total))
+            if with_windows:
+                rows.append(r)
+    metrics = losses.metrics_from_sums(jax.device_get(total))
+    if not with_windows:
+        return metrics
+    rows = jax.device_get(rows)  # per batch, every row of the global batch (padding last)
+    return metrics, {k: np.concatenate([np.asarray(r[k]) for r in rows])[:n] for k in rows[0]}
 
 
 def _val_record(m: dict) -> dict:
@@ -366,6 +379,10 @@ class RunFiles:
     @property
     def curves(self) -> Path:
         return self.dir / CURVES
+
+    @property
+    def val_windows(self) -> Path:
+        return self.dir / VAL_WINDOWS
 
 
 def _read_metrics(path: Path) -> list[dict]:
@@ -726,16 +743,23 @@ def train(cache, run_dir, cfg: TrainConfig, resume: bool = False, log=print, wri
     _write_run_json(run, plan, cfg, n_params, cache)
     ratio = jax.device_put(tuple(plan.ratio))
     state.curves_drawn_at = time.perf_counter()  # the first figure after CURVES_EVERY_S of training, or at the end
+    rows = None  # the last epoch's per-window validation values, once scored
     for epoch in range(state.epoch + 1, cfg.epochs + 1):
         t0 = time.perf_counter()
         stats = _train_epoch(run, state, plan, cfg, epoch, train_step)
         te = time.perf_counter()
         m = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch, eval_step,
-                     plan.mesh, cfg.anti_copy.ablation)
+                     plan.mesh, cfg.anti_copy.ablation, with_windows=epoch == cfg.epochs)
+        m, rows = m if epoch == cfg.epochs else (m, None)
         rec = {"kind": "epoch", "epoch": epoch, "step": state.step, **stats,
                **{k: _json_float(v) for k, v in _val_record(m).items()},
                "seconds": time.perf_counter() - t0, "eval_seconds": time.perf_counter() - te}
         _record_epoch(run, state, plan, cfg, rec, log, writer, last_curves)
+    if rows is None and state.epoch == cfg.epochs:  # finished before: its values scored again (one pass)
+        _, rows = evaluate(state.params, cfg.adapter, plan.data.val, ratio, cfg.data.eval_batch, cfg.data.prefetch,
+                           eval_step, plan.mesh, cfg.anti_copy.ablation, with_windows=True)
+    if rows is not None and plan.write:
+        run_or_submit(writer, bootstrap.write_windows, run.val_windows, rows, plan.data.val, state.epoch)
     return {"backbone": plan.backbone["label"], "adapter": cfg.adapter.kind, "params": n_params,
             "epochs": state.epochs, "run_dir": str(run.dir)}
 

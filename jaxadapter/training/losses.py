@@ -44,13 +44,18 @@ def _pick(logp_nc, target_n):
 
 
 def metric_sums(button_logits, camera_logits, button_class, camera_class, weight=None, prev_button=None,
-                prev_camera=None) -> dict:
+                prev_camera=None, with_rows: bool = False):
     """Weighted sums of every metric over a batch (add them up over batches, then :func:`metrics_from_sums`).
 
     ``button_logits [N, 8641]``, ``camera_logits [N, 121]``, targets ``[N]`` int, ``weight [N]`` (default 1).
     Keys: :data:`SUM_KEYS`; ``n`` = sum of weights, ``n_on`` = sum of weights of camera-on targets. With the
     previous action's classes ``prev_button``, ``prev_camera [N]`` also :data:`CHANGE_SUM_KEYS`, the same
     sums over the change steps (module docstring).
+
+    ``with_rows``: returns ``(sums, rows)``, ``rows`` the unweighted per-sample terms of those sums, float32
+    ``[N]``: ``ce`` (button CE + camera CE where on, what ``ce`` averages), ``mae`` and, with the previous
+    action, ``change`` (1 on a change step): ``sum(w * rows["ce"]) / n`` is ``ce``, ``sum(w * change * ce) /
+    sum(w * change)`` is ``ce_change`` (:mod:`jaxadapter.training.bootstrap` resamples them).
     """
     logp_b = jax.nn.log_softmax(jnp.asarray(button_logits, jnp.float32), axis=-1)
     logp_c = jax.nn.log_softmax(jnp.asarray(camera_logits, jnp.float32), axis=-1)
@@ -72,12 +77,13 @@ def metric_sums(button_logits, camera_logits, button_class, camera_class, weight
         "correct_buttons": jnp.sum(w * hit_b),
         "correct_camera": jnp.sum(w * hit_c),
     }
+    rows = {"ce": ce_b + ce_c, "mae": abs_err}
     if prev_button is None:
-        return sums
+        return (sums, rows) if with_rows else sums
     chg_b = (jnp.asarray(button_class) != jnp.asarray(prev_button)).astype(jnp.float32)
     chg_cls = (jnp.asarray(camera_class) != jnp.asarray(prev_camera)).astype(jnp.float32)
     chg = jnp.maximum(chg_b, chg_cls)
-    return {
+    sums = {
         **sums,
         "n_change": jnp.sum(w * chg),
         "ce_change": jnp.sum(w * chg * (ce_b + ce_c)),
@@ -87,6 +93,7 @@ def metric_sums(button_logits, camera_logits, button_class, camera_class, weight
         "n_change_camera": jnp.sum(w * chg_cls * on),
         "correct_camera_change": jnp.sum(w * chg_cls * hit_c),
     }
+    return (sums, {**rows, "change": chg}) if with_rows else sums
 
 
 def metrics_from_sums(sums: dict) -> dict:
