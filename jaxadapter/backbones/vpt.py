@@ -530,10 +530,13 @@ def impala_cnn(cnn: dict, cfg: VPTConfig, x_nhwc: jax.Array) -> jax.Array:
     return _fan_in_dense_apply(cnn["dense"], x_nchw_flat)
 
 
-def encode_images(params: dict, cfg: VPTConfig, frames_nhwc: jax.Array, microbatch: int = CNN_MICROBATCH) -> jax.Array:
+def encode_images(params: dict, cfg: VPTConfig, frames_nhwc: jax.Array,
+                  microbatch: int | None = CNN_MICROBATCH) -> jax.Array:
     """Preprocessing, ImpalaCNN and ``img_process.linear``: ``[N, H, W, C]`` -> ``[N, hidsize]``.
 
-    Runs the CNN ``microbatch`` frames at a time (``lax.map``) so its activations stay small and in cache.
+    Runs the CNN ``microbatch`` frames at a time (``lax.map``) so its activations stay small and in cache;
+    ``None``: all at once, as a gradient wants (XLA:CPU differentiates a ``lax.map`` over the CNN about 10x
+    slower than the same CNN on the whole batch: ``benchmarks/bench_pretrain.py``).
     """
     proc = params["net"]["img_process"]
 
@@ -541,7 +544,7 @@ def encode_images(params: dict, cfg: VPTConfig, frames_nhwc: jax.Array, microbat
         return _fan_in_dense_apply(proc["linear"], impala_cnn(proc["cnn"], cfg, preprocess(params, cfg, x_nhwc)))
 
     n = frames_nhwc.shape[0]
-    if n <= microbatch:
+    if microbatch is None or n <= microbatch:
         return one(frames_nhwc)
     pad = (-n) % microbatch
     x = frames_nhwc
@@ -645,10 +648,12 @@ def transformer(params: dict, cfg: VPTConfig, x_btd, first_bt, state, n_valid=No
     return x_btd, {"valid": new_valid, "blocks": new_blocks}
 
 
-def forward_chunk(params: dict, cfg: VPTConfig, frames_bthwc, first_bt, state, n_valid=None):
-    """One chunk, unjitted: uint8 ``[B, T, H, W, C]``, bool ``[B, T]`` -> (latent ``[B, T, D]``, state)."""
+def forward_chunk(params: dict, cfg: VPTConfig, frames_bthwc, first_bt, state, n_valid=None,
+                  microbatch: int | None = CNN_MICROBATCH):
+    """One chunk, unjitted: uint8 ``[B, T, H, W, C]``, bool ``[B, T]`` -> (latent ``[B, T, D]``, state);
+    ``microbatch``: :func:`encode_images`'."""
     b, t = frames_bthwc.shape[:2]
-    x_nd = encode_images(params, cfg, frames_bthwc.reshape(b * t, *frames_bthwc.shape[2:]))
+    x_nd = encode_images(params, cfg, frames_bthwc.reshape(b * t, *frames_bthwc.shape[2:]), microbatch)
     return transformer(params, cfg, x_nd.reshape(b, t, -1), first_bt, state, n_valid)
 
 

@@ -207,7 +207,7 @@ def nll_sums(logp: dict, button_class, camera_class, weight) -> dict:
 def chunk_sums(params, cfg: V.VPTConfig, frames, first, button_class, camera_class, weight, state):
     """One chunk: ``(sums, new_state)``; the incoming state is a constant (truncated BPTT)."""
     state = jax.lax.stop_gradient(state)
-    latent, new_state = V.forward_chunk(params, cfg, frames, first, state)
+    latent, new_state = V.forward_chunk(params, cfg, frames, first, state, microbatch=None)
     return nll_sums(V.heads(params, cfg, latent), button_class, camera_class, weight), new_state
 
 
@@ -242,13 +242,14 @@ def make_step(cfg: V.VPTConfig, tc: PretrainConfig, total_steps: int):
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, state, sums
 
-    return jax.jit(step, donate_argnums=(0, 1, 2))
+    return jax.jit(step, donate_argnums=(0, 1, 2), compiler_options=V._cpu_compiler_options())
 
 
 @functools.cache
 def make_eval(cfg: V.VPTConfig):
     """The jitted validation chunk ``(params, state, frames, first, button_class, camera_class, weight) -> (sums, state)``."""
-    return jax.jit(lambda p, state, *batch: chunk_sums(p, cfg, *batch, state), donate_argnums=(1,))
+    return jax.jit(lambda p, state, *batch: chunk_sums(p, cfg, *batch, state), donate_argnums=(1,),
+                   compiler_options=V._cpu_compiler_options())
 
 
 def summarise(sums: dict) -> dict:
