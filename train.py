@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Train adapters over frozen backbones to predict a Minecraft player's next action.
 
-    python train.py                                  # the embedded demo: synthetic data, random small
-                                                     # VPT- and SigLIP2-shaped backbones, 2x2 grid, 4 epochs
+    python train.py                                  # the embedded demo: synthetic data, small VPT- and
+                                                     # SigLIP2-shaped towers pretrained on another world
+                                                     # (--demo-backbones random: untrained), 2x2 grid, 4 epochs
     python train.py --data DIR --backbone weights/vpt-1x --adapter transformer
     python train.py --data DIR --backbone weights/vpt-1x --backbone weights/siglip2-b16 --compare
 
@@ -31,6 +32,8 @@ from jaxadapter.cli import run, start
 DEMO_DATA = Path("data/synthetic-demo")
 DEMO_WEIGHTS = Path("weights")
 DEMO_EPISODES, DEMO_FRAMES, DEMO_SEED = 8, 400, 0
+DEMO_NAMES = {"pretrained": "default", "random": "random-towers"}  # the demo's run names, by --demo-backbones
+PRETRAIN_DATA = Path("data/synthetic-pretrain")  # the demo towers' pretraining world (jaxadapter.training.demo_towers)
 DEMO_ROLLOUTS, ROLLOUT_FRAMES, ROLLOUT_TEMPERATURE = 1, 100, 0.5  # 1 x 100 keeps the demo short; 0.5: README "Playing"
 
 
@@ -45,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
     p.add_argument("--name", help="run name under runs/ (default: DATA-BACKBONE-ADAPTER, or DATA-compare, from the "
                    "folder names; the demo's: 'default')")
+    p.add_argument("--demo-backbones", choices=("pretrained", "random"), default="pretrained",
+                   help="the demo's towers: pretrained once on a synthetic world of another seed, as the real ones "
+                        "were (VPT: behaviour cloning; SigLIP2: sigmoid loss on captions of the world's truth), or "
+                        "their random-weight controls (run name 'random-towers')")
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where runs are written")
     p.add_argument("--cache", type=Path, help="feature cache folder, for one backbone (default: cache/<data>-<backbone>-<hash>)")
     p.add_argument("--dtype", choices=A.FEATURE_DTYPES, default="float16", help="feature cache dtype")
@@ -97,6 +104,8 @@ def check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """The checks that involve several flags (``p.error``: usage and one line, exit 2)."""
     if (args.data is None) != (args.backbone is None):
         p.error("give both --data and --backbone (or neither, for the demo)")
+    if args.data is not None and args.demo_backbones != "pretrained":
+        p.error("--demo-backbones chooses the demo's towers; with --data, --backbone names them")
     if args.backbone and len(args.backbone) > 1 and not args.compare:
         p.error("several --backbone values need --compare")
     if args.backbone and len(args.backbone) > 1 and args.cache:
@@ -122,7 +131,7 @@ from jaxadapter.backbones.checkpoints import save_converted  # noqa: E402
 from jaxadapter.data import contractor, synthetic  # noqa: E402
 from jaxadapter.errors import JaxAdapterError  # noqa: E402
 from jaxadapter.rollout import OnlinePlayer  # noqa: E402
-from jaxadapter.training import adapters, experiment  # noqa: E402
+from jaxadapter.training import adapters, demo_towers, experiment  # noqa: E402
 from jaxadapter.training.config import TrainConfig  # noqa: E402
 from jaxadapter.utils import atomic_write_json, print_above_bars  # noqa: E402
 
@@ -178,9 +187,6 @@ def prepare_demo(data_dir: Path = DEMO_DATA, weights_dir: Path = DEMO_WEIGHTS, e
             params = init(jax.random.PRNGKey(0), cfg)
             save_converted(out, kind, to_json(cfg), params, source={"random_init": True, "seed": 0})
         paths.append(out)
-    log("demo: the backbones are small VPT- and SigLIP2-shaped networks with RANDOM weights, so the numbers "
-        "below show the machinery working, not the paper's result. Convert the released checkpoints with "
-        "convert_weights.py for that.")
     return data_dir, tuple(paths)
 
 
@@ -242,10 +248,19 @@ def _train(args) -> int:
     demo = args.data is None and args.backbone is None
     if demo:
         if not args.overwrite:  # refuse before making the demo's data (run_grid removes the old run otherwise)
-            experiment.claim_run_dir(args.runs / (args.name or "default"), args.resume, overwrite=False)
+            experiment.claim_run_dir(args.runs / (args.name or DEMO_NAMES[args.demo_backbones]), args.resume,
+                                     overwrite=False)
         data, backbones = prepare_demo()
+        if args.demo_backbones == "pretrained":
+            backbones = demo_towers.pretrain_towers(PRETRAIN_DATA, DEMO_WEIGHTS)
+        else:
+            print("demo: the backbones are small VPT- and SigLIP2-shaped networks with RANDOM weights, the control "
+                  "of the pretrained ones (python train.py)")
+        print("demo: small towers of the released shapes, not the released weights: convert those with "
+              "convert_weights.py for the paper's comparison")
         backbones = (prepare_truth(), *backbones)  # first: the table reads truth -> VPT / SigLIP2 -> history-only
-        kinds, name = ("transformer", "film"), args.name or "default"
+        kinds = ("transformer", "film")
+        name = args.name or DEMO_NAMES[args.demo_backbones]
     else:  # check_args made sure of --data with --backbone, --compare with several, no --cache with several
         data, backbones = args.data, tuple(args.backbone)
         kinds = ("transformer", "film") if args.compare else (args.adapter,)

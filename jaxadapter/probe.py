@@ -243,7 +243,8 @@ def _order(fields) -> list[str]:
 
 
 def random_twin(backbone_path, seed: int = 1) -> Path:
-    """``<backbone>-random<seed>``: the backbone's configuration with weights from its kind's ``init`` (made once)."""
+    """``<backbone>-random<seed>``: the backbone's configuration with weights from its kind's ``init`` (made once;
+    a SigLIP folder's vision tower only: its text tower and tokenizer play no part in the frames' features)."""
     backbone_path = Path(backbone_path)
     out = backbone_path.parent / f"{backbone_path.name}-random{seed}"
     if (out / "config.json").is_file():
@@ -254,6 +255,8 @@ def random_twin(backbone_path, seed: int = 1) -> Path:
     if kind not in inits:
         raise JaxAdapterError(f"{backbone_path}: a {kind} backbone has no random weights to compare with")
     params = inits[kind](jax.random.PRNGKey(seed), bb.config)
+    if kind != "vpt":
+        config = {k: v for k, v in config.items() if k not in ("text_config", "tokenizer")}
     save_converted(out, kind, config, params, source={"random_init": True, "seed": seed, "control_of": str(backbone_path)})
     return out
 

@@ -1,5 +1,5 @@
 """The README's "Python API" snippets run as written, in a folder laid out as ``python train.py`` leaves the
-repository: ``weights/demo-vpt`` (a random VPT, smaller than the demo's), ``data/synthetic-demo/`` (the demo's first
+repository: ``weights/demo-vpt-bc`` (the demo's pretrained VPT's name; here a random VPT, smaller than the demo's), ``data/synthetic-demo/`` (the demo's first
 second recording, shorter: a validation episode) and ``runs/default/vpt-transformer`` (a run on that backbone, trained here on stand-in
 features so that the test takes seconds, not the demo's minutes)."""
 
@@ -20,6 +20,7 @@ from jaxadapter import actions
 from jaxadapter.backbones import load_backbone, vpt
 from jaxadapter.backbones.checkpoints import save_converted
 from jaxadapter.data import contractor, sampling, synthetic
+from jaxadapter.training import demo_towers
 from jaxadapter.training import loop as training
 from jaxadapter.training.config import TrainConfig
 from tests.test_train_cli import _train_module
@@ -44,7 +45,7 @@ def readme_api() -> tuple[str, list[list[str]]]:
 def demo_layout(tmp_path_factory):
     train = _train_module()
     root = tmp_path_factory.mktemp("readme")
-    weights = root / train.DEMO_WEIGHTS / "demo-vpt"
+    weights = root / train.DEMO_WEIGHTS / demo_towers.VPT_NAME
     # the demo's VPT shrunk (16x16 frames, one 16-wide layer) so that it compiles in seconds; the snippets take
     # the frame size and feature width from the backbone
     cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(4, 8), hidsize=16,
@@ -54,7 +55,7 @@ def demo_layout(tmp_path_factory):
     ep = synthetic.write_episode(root / train.DEMO_DATA, seed=train.DEMO_SEED, index=1, frames=40)
     cache = make_standin(dim=bb.feature_dim)
     cache.kind, cache.identity = bb.kind, bb.identity
-    rel = (train.DEMO_WEIGHTS / "demo-vpt").as_posix()  # as the demo records it: relative to the repository
+    rel = (train.DEMO_WEIGHTS / demo_towers.VPT_NAME).as_posix()  # as the demo records it: relative to the repository
     cache.manifest = {**cache.manifest, "kind": bb.kind, "identity": bb.identity, "backbone_path": rel}
     here = os.getcwd()
     os.chdir(root)  # the demo trains where its relative weights/ path holds (run.json records it absolute too)

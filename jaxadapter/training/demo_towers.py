@@ -1,0 +1,110 @@
+"""The demo's towers that have seen the world, pretrained once as the real ones were, on a world of another seed.
+
+* **VPT**: behaviour cloning of the VPT-shaped policy (:mod:`jaxadapter.training.pretrain_vpt`) on the
+  pretraining world's recorded actions (the real VPT: BC on 70k hours of IDM-labelled gameplay).
+* **SigLIP2**: SigLIP's sigmoid loss over (frame, caption) pairs, the captions written from the world's truth
+  (:mod:`jaxadapter.training.pretrain_siglip`; the real SigLIP2: web images and their captions).
+
+Both start from the demo's random towers' shapes (:func:`jaxadapter.backbones.vpt.demo_config`,
+:func:`jaxadapter.backbones.siglip.demo_config`), so the random towers are their controls. The pretraining
+world (:attr:`DemoPretraining.seed`) is not the adapters' (``train.py``'s ``DEMO_SEED``): no frame an adapter
+is validated on was seen in pretraining. Each tower is a pretraining run of its own in ``weights/`` (resumed
+when cut short, skipped when complete), and :func:`pretrain_towers` says in one line per tower what it was
+pretrained on and its pretraining numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..backbones import vpt
+from ..data import synthetic
+from . import pretrain_siglip, pretrain_vpt
+
+
+@dataclass(frozen=True)
+class DemoPretraining:
+    """What the demo pretrains on and for how long (sized for the cold demo on 2 CPU cores)."""
+
+    seed: int = 1  # the pretraining world's; the adapters' world is seed 0
+    episodes: int = 16
+    frames: int = 400
+    vpt_epochs: int = 2
+    vpt_lanes: int = 4
+    siglip_epochs: int = 3
+    siglip_stride: int = 4
+    siglip_batch: int = 16  # small batches, more steps: at 64 a pair the loss barely leaves its floor in this budget
+    siglip_lr: float = 2e-3
+    vpt_config: vpt.VPTConfig = field(default_factory=vpt.demo_config)  # the random demo tower's shape
+
+    def vpt_train(self) -> pretrain_vpt.PretrainConfig:
+        return pretrain_vpt.PretrainConfig(batch=self.vpt_lanes, epochs=self.vpt_epochs)
+
+    def siglip_train(self) -> pretrain_siglip.PretrainConfig:
+        return pretrain_siglip.PretrainConfig(epochs=self.siglip_epochs, stride=self.siglip_stride,
+                                              batch_size=self.siglip_batch, learning_rate=self.siglip_lr)
+
+
+VPT_NAME, SIGLIP_NAME = "demo-vpt-bc", "demo-siglip2-captions"
+
+
+def _records(out: Path) -> list[dict]:
+    path = out / "train" / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _done(out: Path, epochs: int) -> bool:
+    """A pretraining run in ``out`` has finished its ``epochs`` (its folder written after its last epoch)."""
+    records = _records(out)
+    return (out / "config.json").is_file() and bool(records) and records[-1]["epoch"] >= epochs
+
+
+def _vpt_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
+    first, last = (r["val"] for r in (_records(out)[0], _records(out)[-1]))
+    took = "" if seconds is None else f", {seconds:.0f} s"
+    return (f"demo: {out.name}: VPT-shaped, behaviour cloning on {plan.episodes} x {plan.frames} frames of world "
+            f"{plan.seed} (recorded actions), {plan.vpt_epochs} epochs{took}: held-out NLL buttons "
+            f"{first['nll_buttons']:.2f} -> {last['nll_buttons']:.2f}, camera {first['nll_camera']:.2f} -> "
+            f"{last['nll_camera']:.2f}; accuracy buttons {last['acc_buttons']:.2f}, camera {last['acc_camera']:.2f}")
+
+
+def _siglip_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
+    first, last = _records(out)[0], _records(out)[-1]
+    took = "" if seconds is None else f", {seconds:.0f} s"
+    return (f"demo: {out.name}: SigLIP2-shaped, sigmoid loss on (frame, caption) pairs of world {plan.seed} "
+            f"(every {plan.siglip_stride}th frame, captions from the world's truth), {plan.siglip_epochs} epochs{took}: "
+            f"held-out loss {first['val_loss']:.2f} -> {last['val_loss']:.2f} (floor {last['val_floor']:.2f}); "
+            f"text -> frame recall@5 {last['recall@5']:.3f} (chance {last['chance@5']:.3f}) over unseen captions too")
+
+
+def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = DemoPretraining(), progress: bool = True,
+                    log=print) -> tuple[Path, Path]:
+    """Write the pretraining world into ``data_dir`` and pretrain both towers into ``weights_dir`` (each once:
+    a finished run is reused, a cut one resumed); ``(vpt folder, siglip folder)``."""
+    synthetic.write_dataset(data_dir, plan.episodes, plan.frames, plan.seed, progress=progress,
+                            workers=os.cpu_count() or 1)
+    quiet = lambda *a, **k: None  # noqa: E731  (the pretraining's own epoch lines: the one line below says it)
+    vpt_out, siglip_out = weights_dir / VPT_NAME, weights_dir / SIGLIP_NAME
+    took = None
+    if not _done(vpt_out, plan.vpt_epochs):
+        t = time.perf_counter()
+        pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), resume=True, progress=progress,
+                         log=quiet)
+        took = time.perf_counter() - t
+    log(_vpt_line(vpt_out, plan, took))
+    took = None
+    if not _done(siglip_out, plan.siglip_epochs):
+        t = time.perf_counter()
+        pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), resume=True, progress=progress, log=quiet)
+        took = time.perf_counter() - t
+    log(_siglip_line(siglip_out, plan, took))
+    return vpt_out, siglip_out
+
+
+__all__ = ["DemoPretraining", "VPT_NAME", "SIGLIP_NAME", "pretrain_towers"]

@@ -1,0 +1,60 @@
+"""jaxadapter.training.demo_towers: the demo's two towers pretrained on a world of another seed, each a folder
+load_backbone reads, said in one line each with the pretraining's held-out numbers, made once (a second call
+trains nothing and leaves the folders as they were)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxadapter import probe
+from jaxadapter.backbones import load_backbone
+from jaxadapter.training import demo_towers as D
+from jaxadapter.training import pretrain_vpt
+from jaxadapter.utils import flatten
+
+PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=2, vpt_lanes=2, siglip_epochs=2, siglip_stride=1,
+                         vpt_config=pretrain_vpt.tiny_config())
+
+
+@pytest.fixture(scope="module")
+def towers(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towers")
+    lines = []
+    folders = D.pretrain_towers(root / "data", root / "weights", PLAN, progress=False, log=lines.append)
+    return root, folders, lines
+
+
+def test_both_towers_load_and_say_what_they_learned(towers):
+    root, (vpt_dir, siglip_dir), lines = towers
+    assert (vpt_dir.name, siglip_dir.name) == (D.VPT_NAME, D.SIGLIP_NAME)
+    assert load_backbone(vpt_dir).kind == "vpt"
+    bb = load_backbone(siglip_dir)
+    assert bb.kind.startswith("siglip") and bb.text is not None  # the text tower travels with it
+    assert len(lines) == 2 and "world 3" in lines[0] and "world 3" in lines[1]
+    # the VPT line's held-out button NLL falls (its numbers are the metrics file's first and last epoch)
+    first, last = D._records(vpt_dir)[0]["val"], D._records(vpt_dir)[-1]["val"]
+    assert last["nll_buttons"] < first["nll_buttons"] - 0.5  # measured: 8.95 -> 7.98
+    assert f"{first['nll_buttons']:.2f} -> {last['nll_buttons']:.2f}" in lines[0]
+    s_first, s_last = D._records(siglip_dir)[0], D._records(siglip_dir)[-1]
+    assert s_last["val_loss"] < s_first["val_loss"]
+    assert f"{s_first['val_loss']:.2f} -> {s_last['val_loss']:.2f}" in lines[1]
+
+
+def test_a_second_call_trains_nothing(towers):
+    root, folders, _ = towers
+    before = {p: p.stat().st_mtime_ns for f in folders for p in f.rglob("*") if p.is_file()}
+    lines = []
+    assert D.pretrain_towers(root / "data", root / "weights", PLAN, progress=False, log=lines.append) == folders
+    assert {p: p.stat().st_mtime_ns for f in folders for p in f.rglob("*") if p.is_file()} == before
+    assert len(lines) == 2 and " s:" not in lines[0]  # no time: nothing was trained
+
+
+
+def test_the_pretrained_siglip_towers_random_control_is_its_vision_tower_with_other_weights(towers):
+    _, (_, siglip_dir), _ = towers
+    twin = load_backbone(probe.random_twin(siglip_dir))  # the probes' control (the text tower is no part of it)
+    bb = load_backbone(siglip_dir)
+    assert twin.kind == bb.kind and twin.config == bb.config and twin.text is None
+    assert not np.allclose(flatten(twin.params)["embeddings/patch_embedding/weight"],
+                           flatten(bb.params)["embeddings/patch_embedding/weight"])
