@@ -30,7 +30,7 @@ import numpy as np
 import optax
 
 from ..backbones import idm as I
-from ..backbones import load_idm, save_converted
+from ..backbones import load_idm, save_converted, vpt
 from ..data import contractor as C
 from ..errors import TrainError
 from ..utils import atomic_write_bytes, progress_bar
@@ -51,6 +51,7 @@ class IDMTrainConfig:
     clip: float = 1.0
     seed: int = 0
     val_fraction: float = 0.2
+    precision: str = "fp32"  # "bf16": bf16 products of the IDM's net, fp32 master weights, optimiser and loss
 
 
 def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
@@ -87,9 +88,11 @@ def split(names: list[str], fraction: float, seed: int) -> tuple[list[int], list
     return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
 
 
-def loss_fn(params, cfg: I.IDMConfig, frames, buttons, bins):
-    """Mean over frames of the summed CE of the 20 button heads and the 2 camera heads; also accuracies."""
-    _, lp = I.forward_window(params, cfg, frames, microbatch=None)
+def loss_fn(params, cfg: I.IDMConfig, frames, buttons, bins, precision: str = "fp32"):
+    """Mean over frames of the summed CE of the 20 button heads and the 2 camera heads; also accuracies.
+    ``precision``: the net's weights are cast (:func:`jaxadapter.backbones.idm.with_precision`) inside the
+    differentiated function, so the gradient reaches the float32 master weights."""
+    _, lp = I.forward_window(I.with_precision(params, precision), cfg, frames, microbatch=None)
     ce_b = -jnp.take_along_axis(lp["buttons"], buttons[..., None].astype(jnp.int32), -1)[..., 0].sum(-1)
     ce_c = -jnp.take_along_axis(lp["camera"], bins[..., None].astype(jnp.int32), -1)[..., 0].sum(-1)
     loss = jnp.mean(ce_b + ce_c)
@@ -103,17 +106,23 @@ def make_optimizer(tc: IDMTrainConfig, total_steps: int):
     return optax.chain(optax.clip_by_global_norm(tc.clip), optax.adamw(sched, weight_decay=tc.weight_decay))
 
 
-@functools.cache
-def make_step(cfg: I.IDMConfig, tc: IDMTrainConfig, total_steps: int):
-    """The jitted train step (one per configuration: an interrupted and a resumed run share its compilation)."""
+def step_fn(cfg: I.IDMConfig, tc: IDMTrainConfig, total_steps: int):
+    """The train step, unjitted: ``(params, opt_state, frames, buttons, bins) -> (params, opt_state, metrics)``."""
     opt = make_optimizer(tc, total_steps)
 
     def step(params, opt_state, frames, buttons, bins):
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, cfg, frames, buttons, bins)
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, cfg, frames, buttons, bins, tc.precision)
         updates, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, metrics
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return step
+
+
+@functools.cache
+def make_step(cfg: I.IDMConfig, tc: IDMTrainConfig, total_steps: int):
+    """The jitted train step (one per configuration: an interrupted and a resumed run share its compilation),
+    with :func:`jaxadapter.backbones.vpt._cpu_compiler_options` (Eigen's multi-threaded convolutions on CPU)."""
+    return jax.jit(step_fn(cfg, tc, total_steps), donate_argnums=(0, 1), compiler_options=vpt._cpu_compiler_options())
 
 
 def epoch_windows(lengths: list[int], train: list[int], tc: IDMTrainConfig, epoch: int) -> np.ndarray:
@@ -226,5 +235,5 @@ def fit(data_dir, out_dir, cfg: I.IDMConfig | None = None, tc: IDMTrainConfig = 
     return metrics
 
 
-__all__ = ["IDMTrainConfig", "cpu_config", "tiny_config", "load_labelled", "split", "loss_fn", "make_step", "epoch_windows",
+__all__ = ["IDMTrainConfig", "cpu_config", "tiny_config", "load_labelled", "split", "loss_fn", "step_fn", "make_step", "epoch_windows",
            "head_accuracy", "evaluate", "fit"]
