@@ -66,10 +66,12 @@ def test_fit_resume_and_label(data, tmp_path):
 
 
 def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: int = 64, px_per_bin: int = 2,
-                       panorama: int = 256, grain: int = 16) -> list[np.ndarray]:
+                       panorama: int = 256, grain: int = 16, shared_texture: bool = False) -> list[np.ndarray]:
     """A world where only the camera moves the image: each frame is a ``size``-pixel view of a smooth random
     texture on a torus (``panorama`` pixels a side; random colours every ``grain`` pixels, cubic-interpolated, so
-    that a move of a few pixels is seen as one), and frame ``t + 1`` is frame ``t``'s view moved by
+    that a move of a few pixels is seen as one; a texture of its own per episode unless ``shared_texture``: on one
+    shared torus an IDM can learn *where* each training action happened instead of the motion, and validation
+    views are then places it has seen), and frame ``t + 1`` is frame ``t``'s view moved by
     ``(bin - 5) * px_per_bin`` pixels per axis of action ``t``'s camera bins (pitch down the rows, yaw along the
     columns), as a recording's line ``t`` acts between frames ``t`` and ``t + 1``. No button is ever pressed. The
     bins are held 1-5 frames, null 30% of the time, else uniform over the 11. ``NAME.mp4`` (mp4v, 20 fps) +
@@ -78,10 +80,11 @@ def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: 
     import cv2
 
     rng = np.random.default_rng(seed)
-    noise = rng.integers(0, 256, (panorama // grain, panorama // grain, 3), dtype=np.uint8)
-    texture = cv2.resize(noise, (panorama, panorama), interpolation=cv2.INTER_CUBIC)
     out = []
     for e in range(episodes):
+        if e == 0 or not shared_texture:
+            noise = rng.integers(0, 256, (panorama // grain, panorama // grain, 3), dtype=np.uint8)
+            texture = cv2.resize(noise, (panorama, panorama), interpolation=cv2.INTER_CUBIC)
         bins, t = np.full((frames, 2), CAMERA_NULL_BIN, np.int64), 0
         while t < frames:
             hold = int(rng.integers(1, 6))
@@ -100,20 +103,49 @@ def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: 
     return out
 
 
-# Measured (2 shared cores, about 3 min): after 6 epochs (216 steps, lr 3e-3; also 15 epochs at lr 1e-2) the recipe's
-# IDM labels every validation frame's camera null (camera 0.2688 = the null share, camera_change 0.2320): it learns
-# the bins' prior and no motion, although the view moves 1-5 pixels per frame and nothing else changes. That is
-# issue 31 item 2 (an IDM that sees turns); strict, so that the IDM that does see them turns this test into a pass.
+def best_shift_bins(frames: np.ndarray, reach: int = 5) -> np.ndarray:
+    """The brute-force answer of the camera world at 1 pixel a bin: for each pair (frame ``t``, frame ``t + 1``) the
+    shift (pitch rows, yaw columns) within ``reach`` pixels whose overlap differs least, as bins ``[T - 1, 2]``."""
+    f = frames.astype(np.float32)
+    n, h, w = f.shape[:3]
+    r = reach
+    a, b = f[:-1], f[1:, r : h - r, r : w - r]
+    cost = np.stack([((a[:, r + dy : h - r + dy, r + dx : w - r + dx] - b) ** 2).mean((1, 2, 3))
+                     for dy in range(-r, r + 1) for dx in range(-r, r + 1)], 1)  # [T - 1, (2r + 1)^2]
+    best = np.argmin(cost, 1)
+    return np.stack([best // (2 * r + 1), best % (2 * r + 1)], 1) - r + CAMERA_NULL_BIN
+
+
+def test_the_camera_worlds_frames_hold_the_answer_where_the_reader_puts_it(tmp_path):
+    """Line ``t``'s camera bins are the move from frame ``t`` to frame ``t + 1`` (the IDM's convention: the action
+    between a frame and the next; the synthetic recorder's too), through the reader at 32x32: a shift match of
+    each decoded pair finds every bin; pairing line ``t`` with the move into frame ``t`` (off by one) misses every change."""
+    written = write_camera_world(tmp_path, episodes=2, frames=40, seed=1)
+    for (_, frames, buttons, bins), truth in zip(T.load_labelled(tmp_path, (32, 32)), written):
+        assert np.array_equal(bins, truth) and not buttons.any()
+        found = best_shift_bins(frames)
+        assert np.array_equal(found, bins[:-1])
+        change = np.any(bins[1:-1] != bins[:-2], 1)
+        assert change.sum() >= 5 and not np.all(found[1:] == bins[:-2], 1)[change].any()  # off by one: every change missed
+
+
+# Measured beside other work on 2 shared cores (benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt): the recipe's
+# IDM learns no motion here in a few minutes. On one shared torus (8 x 160 frames, window 8, 6 epochs, lr 3e-3) it labels
+# every validation frame null (camera 0.2688 = the null share); at temperature 1 over 20 epochs it memorises the
+# training views (train loss 0.05) and stays at 0.30. With a texture per episode (160 x 64 frames, window 16, lr 1e-3,
+# temperature 1) it learns slowly: camera 0.43 after 5 epochs (16 channels out of the 3-D conv), 0.48 with 64 channels
+# and centred input; lr 3e-3 (centred) stays near the prior. Windows of 8 frames cap the score near 0.9 (each window's last frame
+# has no next frame to show its move), so this test uses 16. Strict, so that an IDM that does learn turns it to a pass.
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 50 s for an expected failure; "
+@pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 2 min for an expected failure; "
                     "set JAXADAPTER_RECIPE_TEST=1 to run it with the recipe's test")
-@pytest.mark.xfail(strict=True, reason="the tiny IDM does not learn image motion yet (issue 31 item 2)")
+@pytest.mark.xfail(strict=True, reason="the tiny IDM does not learn image motion in this budget yet (issue 31 item 2)")
 def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image(tmp_path):
     written = write_camera_world(tmp_path, episodes=8, frames=160, seed=0)
     episodes = T.load_labelled(tmp_path, (32, 32))
     assert all(np.array_equal(e[3], b) for e, b in zip(episodes, written))  # the reader's bins are the world's
-    tc = T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=6, lr=3e-3, val_fraction=0.25)
-    last = T.fit(tmp_path, tmp_path / "idm", T.tiny_config(img=32, window=8), tc, progress=False, log=lambda s: None)
+    tc = T.IDMTrainConfig(window=16, stride=8, batch=4, epochs=6, lr=1e-3, val_fraction=0.25)
+    last = T.fit(tmp_path, tmp_path / "idm", T.tiny_config(img=32, window=16), tc, progress=False, log=lambda s: None)
     val = last["val"]
     _, held = T.split([e[0] for e in episodes], tc.val_fraction, tc.seed)
     null = float(np.mean(np.concatenate([written[i] for i in held]) == CAMERA_NULL_BIN))
