@@ -38,7 +38,7 @@ class DemoPretraining:
     siglip_epochs: int = 3
     siglip_stride: int = 4
     siglip_batch: int = 16  # small batches, more steps: at 64 a pair the loss barely leaves its floor in this budget
-    siglip_lr: float = 2e-3
+    siglip_lr: float = 5e-4  # measured on the probes: 2e-3 loses the GUI and the crosshair against the random tower
     vpt_config: vpt.VPTConfig = field(default_factory=vpt.demo_config)  # the random demo tower's shape
 
     def vpt_train(self) -> pretrain_vpt.PretrainConfig:
