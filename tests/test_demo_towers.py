@@ -1,8 +1,11 @@
 """jaxadapter.training.demo_towers: the demo's two towers pretrained on a world of another seed, each a folder
 load_backbone reads, said in one line each with the pretraining's held-out numbers, made once (a second call
-trains nothing and leaves the folders as they were)."""
+trains nothing and leaves the folders as they were; a tower of other settings is pretrained again)."""
 
 from __future__ import annotations
+
+import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -58,3 +61,16 @@ def test_the_pretrained_siglip_towers_random_control_is_its_vision_tower_with_ot
     assert twin.kind == bb.kind and twin.config == bb.config and twin.text is None
     assert not np.allclose(flatten(twin.params)["embeddings/patch_embedding/weight"],
                            flatten(bb.params)["embeddings/patch_embedding/weight"])
+
+
+def test_a_tower_of_other_settings_is_pretrained_again(towers, tmp_path):
+    root, (vpt_dir, _), _ = towers
+    other = dataclasses.replace(PLAN, vpt_epochs=1)  # the SigLIP tower's settings are the same: it is kept
+    copy = tmp_path / "weights"
+    shutil.copytree(root / "weights", copy)
+    siglip_files = {p: p.stat().st_mtime_ns for p in (copy / D.SIGLIP_NAME).rglob("*") if p.is_file()}
+    lines = []
+    D.pretrain_towers(root / "data", copy, other, progress=False, log=lines.append)
+    assert any("pretraining it again" in x for x in lines)
+    assert [r["epoch"] for r in D._records(copy / D.VPT_NAME)] == [0, 1]
+    assert {p: p.stat().st_mtime_ns for p in (copy / D.SIGLIP_NAME).rglob("*") if p.is_file()} == siglip_files

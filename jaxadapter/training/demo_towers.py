@@ -10,11 +10,12 @@ Both start from the demo's random towers' shapes (:func:`jaxadapter.backbones.vp
 world (:attr:`DemoPretraining.seed`) is not the adapters' (``train.py``'s ``DEMO_SEED``): no frame an adapter
 is validated on was seen in pretraining. Each tower is a pretraining run of its own in ``weights/`` (resumed
 when cut short, skipped when complete), and :func:`pretrain_towers` says in one line per tower what it was
-pretrained on and its pretraining numbers.
+pretrained on and its pretraining numbers. A tower pretrained under other settings (an older version's) is pretrained again.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from ..backbones import vpt
 from ..data import synthetic
+from ..utils import atomic_write_json
 from . import pretrain_siglip, pretrain_vpt
 
 
@@ -59,10 +61,39 @@ def _records(out: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _done(out: Path, epochs: int) -> bool:
-    """A pretraining run in ``out`` has finished its ``epochs`` (its folder written after its last epoch)."""
+def _part(plan: DemoPretraining, tower: str) -> dict:
+    """What of ``plan`` a tower's pretraining depends on: the world and its own ``tower_*`` settings."""
+    d = json.loads(json.dumps(dataclasses.asdict(plan)))
+    return {k: v for k, v in d.items() if not k.startswith(("vpt_", "siglip_")) or k.startswith(tower + "_")}
+
+
+def _plan_path(out: Path) -> Path:
+    return out / "train" / "demo-plan.json"
+
+
+def _done(out: Path, part: dict) -> bool:
+    """``out`` holds the tower of this plan's ``part``, its last epoch finished (the folder is written after it)."""
     records = _records(out)
-    return (out / "config.json").is_file() and bool(records) and records[-1]["epoch"] >= epochs
+    epochs = next(v for k, v in part.items() if k.endswith("_epochs"))
+    return (out / "config.json").is_file() and _recorded_plan(out) == part and bool(records) \
+        and records[-1]["epoch"] >= epochs
+
+
+def _recorded_plan(out: Path) -> dict | None:
+    path = _plan_path(out)
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _claim(out: Path, part: dict, log) -> bool:
+    """Record the plan a tower is pretrained with (before it starts: a cut run resumes under the same plan);
+    True when ``out`` held the demo's tower of another plan, which is then pretrained again from the start."""
+    before = _recorded_plan(out)
+    stale = before != part and (before is not None or _records(out) != [])  # a run of unknown settings: again
+    if stale:
+        log(f"demo: {out} was pretrained with other settings than this version's; pretraining it again")
+    (out / "train").mkdir(parents=True, exist_ok=True)
+    atomic_write_json(_plan_path(out), part)
+    return stale
 
 
 def _vpt_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
@@ -77,8 +108,10 @@ def _vpt_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
 def _siglip_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
     first, last = _records(out)[0], _records(out)[-1]
     took = "" if seconds is None else f", {seconds:.0f} s"
+    n = plan.siglip_stride
+    every = "every" if n == 1 else f"every {n}{ {2: 'nd', 3: 'rd'}.get(n % 10 if n % 100 not in (12, 13) else 0, 'th')}"
     return (f"demo: {out.name}: SigLIP2-shaped, sigmoid loss on (frame, caption) pairs of world {plan.seed} "
-            f"(every {plan.siglip_stride}th frame, captions from the world's truth), {plan.siglip_epochs} epochs{took}: "
+            f"({every} frame, captions from the world's truth), {plan.siglip_epochs} epochs{took}: "
             f"held-out loss {first['val_loss']:.2f} -> {last['val_loss']:.2f} (floor {last['val_floor']:.2f}); "
             f"text -> frame recall@5 {last['recall@5']:.3f} (chance {last['chance@5']:.3f}) over unseen captions too")
 
@@ -92,16 +125,19 @@ def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = D
     quiet = lambda *a, **k: None  # noqa: E731  (the pretraining's own epoch lines: the one line below says it)
     vpt_out, siglip_out = weights_dir / VPT_NAME, weights_dir / SIGLIP_NAME
     took = None
-    if not _done(vpt_out, plan.vpt_epochs):
+    if not _done(vpt_out, _part(plan, "vpt")):
         t = time.perf_counter()
-        pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), resume=True, progress=progress,
-                         log=quiet)
+        stale = _claim(vpt_out, _part(plan, "vpt"), log)
+        pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), resume=not stale, overwrite=stale,
+                         progress=progress, log=quiet)
         took = time.perf_counter() - t
     log(_vpt_line(vpt_out, plan, took))
     took = None
-    if not _done(siglip_out, plan.siglip_epochs):
+    if not _done(siglip_out, _part(plan, "siglip")):
         t = time.perf_counter()
-        pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), resume=True, progress=progress, log=quiet)
+        stale = _claim(siglip_out, _part(plan, "siglip"), log)
+        pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), resume=not stale, overwrite=stale,
+                                 progress=progress, log=quiet)
         took = time.perf_counter() - t
     log(_siglip_line(siglip_out, plan, took))
     return vpt_out, siglip_out
