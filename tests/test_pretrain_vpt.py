@@ -7,15 +7,18 @@ exactly and loads into the PyTorch reference policy, which agrees with our encod
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import numpy as np
 import pytest
+import torch
 
 from jaxadapter import pretrain
 from jaxadapter.backbones import load_backbone, save_converted
 from jaxadapter.backbones import vpt as V
 from jaxadapter.backbones import vpt_release as R
+from jaxadapter.backbones.checkpoints import read_model_pickle
 from jaxadapter.binary import camera_on
 from jaxadapter.data.synthetic import write_dataset
 from jaxadapter.errors import CheckpointError, TrainError
@@ -134,6 +137,29 @@ def test_pretrained_folder_is_a_vpt_and_its_released_pair_is_the_same_tower(full
     policy = T.load_policy(model, weights)  # strict: every released key name and shape
     lat, _, _, _, _ = T.run_frames(policy, frames, np.eye(1, 20, dtype=bool), chunk=8)
     assert rel_err(ours, lat[0]) <= 1e-4
+
+
+@pytest.mark.skipif(not os.environ.get("VPT_REPO"), reason="extra check: set VPT_REPO to a checkout (or bare git "
+                    "dir) of openai/Video-Pre-Training")
+def test_openais_own_lib_loads_the_released_pair_and_agrees_with_our_encoder(full, tmp_path):
+    """The pair as OpenAI's ``agent.py`` reads it: the ``.model`` pickle's ``net`` kwargs build ``lib.policy``'s
+    ``MinecraftPolicy``, the ``.weights`` state dict's ``net.`` tensors load into it strictly, and its latent over
+    20 frames (8-frame chunks, the state carried) is our encoder's."""
+    model, weights = full / "full.model", full / "full.weights"
+    args = read_model_pickle(model)["model"]["args"]  # what OpenAI's agent.py unpickles (plain data only)
+    net = T.openai_lib_policy(os.environ["VPT_REPO"], str(tmp_path)).MinecraftPolicy(**args["net"]["args"]).eval()
+    sd = torch.load(weights, map_location="cpu", weights_only=True)
+    net.load_state_dict({k[len("net."):]: v for k, v in sd.items() if k.startswith("net.")}, strict=True)
+    for seed in (0, 1, 2):
+        frames = np.random.default_rng(seed).integers(0, 256, (1, 20, 16, 16, 3), dtype=np.uint8)
+        first = np.eye(1, 20, dtype=bool)
+        state, outs = net.initial_state(1), []
+        with torch.inference_mode():
+            for s in range(0, 20, 8):
+                x = torch.from_numpy(np.ascontiguousarray(frames[:, s : s + 8]))
+                (latent, _), state = net({"img": x}, state, {"first": torch.from_numpy(first[:, s : s + 8])})
+                outs.append(latent[0].numpy())
+        assert rel_err(load_backbone(full).encode(frames[0]), np.concatenate(outs)) <= 1e-4
 
 
 def test_released_pair_round_trips_the_demo_tower(tmp_path):

@@ -16,10 +16,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
-import subprocess
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -201,33 +197,9 @@ def load_policy(model_path, weights_path) -> Policy:
 
 def openai_inverse_action_net(repo: str, net_kwargs: dict, weights_path, tmp: str):
     """OpenAI's ``InverseActionNet`` (from a checkout or bare git dir of Video-Pre-Training) with the ``net.``
-    tensors of ``weights_path``, strict. ``lib/policy.py`` imports gym3 / attrs / minerl for the agent's action
-    space only; stand-ins are registered for the names that are not importable."""
-    repo = os.path.abspath(repo)
-    root = repo if os.path.isfile(os.path.join(repo, "lib", "policy.py")) else tmp
-    if root == tmp:
-        archive = subprocess.run(["git", "--git-dir", repo, "archive", "HEAD", "lib"], capture_output=True, check=True)
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
-    sys.path.insert(0, root)
-    for m in [m for m in sys.modules if m == "lib" or m.startswith("lib.")]:
-        del sys.modules[m]  # another checkout's lib/ (or an earlier stand-in)
-    import lib  # noqa: F401  the real package, so that only missing submodules get stand-ins
-
-    for module, attrs in {"gym3.types": ("DictType", "Discrete", "Real", "TensorType", "ValType"),
-                          "lib.action_head": ("make_action_head",),
-                          "lib.action_mapping": ("CameraHierarchicalMapping",)}.items():
-        try:
-            __import__(module)
-        except ImportError:
-            stub = types.ModuleType(module)
-            for a in attrs:
-                setattr(stub, a, type(a, (), {}))
-            sys.modules[module] = stub
-            if module.startswith("gym3"):
-                sys.modules.setdefault("gym3", types.ModuleType("gym3"))
-    from lib.policy import InverseActionNet
-
-    net = InverseActionNet(**copy.deepcopy(net_kwargs)).eval()
+    tensors of ``weights_path``, strict (``lib/policy.py`` as :func:`tests.reference.vpt_torch.openai_lib_policy`
+    imports it)."""
+    net = V.openai_lib_policy(repo, tmp).InverseActionNet(**copy.deepcopy(net_kwargs)).eval()
     sd = torch.load(weights_path, map_location="cpu", weights_only=True)
     net.load_state_dict({k[len("net."):]: v for k, v in sd.items() if k.startswith("net.")}, strict=True)
     return net

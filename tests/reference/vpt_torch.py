@@ -14,7 +14,11 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import pickle
+import subprocess
+import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -442,3 +446,37 @@ def run_frames(policy: Policy, frames_bthwc: np.ndarray, first_bt: np.ndarray, c
         outs.append((lat.numpy(), pi["buttons"][:, :, 0].numpy(), pi["camera"][:, :, 0].numpy(), v.numpy()))
     cat = [np.concatenate([o[i] for o in outs], axis=1) for i in range(4)]
     return (*cat, state)
+
+
+# ------------------------------------------------------------------------------------ OpenAI's own code
+
+
+def openai_lib_policy(repo: str, tmp: str):
+    """OpenAI's ``lib.policy`` module, from a checkout or a bare git dir of Video-Pre-Training (its ``lib/``
+    extracted into ``tmp``). ``lib/policy.py`` imports gym3 / attrs / minerl for the agent's action space only;
+    stand-ins are registered for the names that are not importable."""
+    repo = os.path.abspath(repo)
+    root = repo if os.path.isfile(os.path.join(repo, "lib", "policy.py")) else tmp
+    if root == tmp:
+        archive = subprocess.run(["git", "--git-dir", repo, "archive", "HEAD", "lib"], capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+    sys.path.insert(0, root)
+    for m in [m for m in sys.modules if m == "lib" or m.startswith("lib.")]:
+        del sys.modules[m]  # another checkout's lib/ (or an earlier stand-in)
+    import lib  # noqa: F401  the real package, so that only missing submodules get stand-ins
+
+    for module, attrs in {"gym3.types": ("DictType", "Discrete", "Real", "TensorType", "ValType"),
+                          "lib.action_head": ("make_action_head",),
+                          "lib.action_mapping": ("CameraHierarchicalMapping",)}.items():
+        try:
+            __import__(module)
+        except ImportError:
+            stub = types.ModuleType(module)
+            for a in attrs:
+                setattr(stub, a, type(a, (), {}))
+            sys.modules[module] = stub
+            if module.startswith("gym3"):
+                sys.modules.setdefault("gym3", types.ModuleType("gym3"))
+    import lib.policy
+
+    return lib.policy
