@@ -324,3 +324,14 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
     assert train.main(argv + ["--resume", "--skip-bad"]) == 0  # accepted: still said, exit 0
     err = capsys.readouterr().err
     assert "warning: 1 episode file(s)" in err and str(jsonl) in err and "--skip-bad to accept" not in err
+
+
+def test_demo_backbones_choose_the_demos_towers_only(capsys):
+    """``--demo-backbones`` picks the demo's towers (pretrained or their random controls, each its own run name);
+    with ``--data`` the ``--backbone`` flags name them, and the pair is refused before anything is done."""
+    train = _train_module()
+    assert train.parse_args([]).demo_backbones == "pretrained"
+    assert train.DEMO_NAMES == {"pretrained": "default", "random": "random-towers"}
+    with pytest.raises(SystemExit) as e:
+        train.parse_args(["--data", "d", "--backbone", "b", "--demo-backbones", "random"])
+    assert e.value.code == 2 and "--demo-backbones chooses the demo's towers" in capsys.readouterr().err
