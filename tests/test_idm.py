@@ -4,6 +4,7 @@ files, the 4x layout's keys and shapes, window-by-window parity with the state c
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import pickle
@@ -138,6 +139,28 @@ def test_matches_openais_inverse_action_net(small, tmp_path):
         assert float((lat - lat_r).abs().max()) == 0.0
         latent, _ = idm.forward_window(model.params, model.config, frames[None, s : s + 128])
         assert rel_err(latent, lat.numpy()) <= 1e-4
+
+
+def test_centred_input_is_ours_and_only_where_asked(small):
+    """``center_input`` (frames / 255 - 0.5) is off for a converted IDM, whose folder and identity say nothing of it;
+    on, it equals the uncentred model with the 3-D conv's bias moved by -0.5 x its weights' sum (a 1-frame kernel:
+    no zero padding in time, where the two would differ), and it survives the config's JSON."""
+    _, _, model, _, frames = small
+    assert not model.config.center_input and "center_input" not in model.config.to_json()
+    cfg = dataclasses.replace(idm.small_config(hidsize=32, img=32, heads=2, window=8, conv3d_out=8),
+                              conv3d_kernel=(1, 1, 1), conv3d_padding=(0, 0, 0))
+    centred = dataclasses.replace(cfg, center_input=True)
+    assert idm.IDMConfig.from_json(centred.to_json()) == centred and idm.IDMConfig.from_json(cfg.to_json()) == cfg
+    params = idm.init(jax.random.key(0), cfg)
+    conv = params["net"]["conv3d_layer"]["layer"]
+    moved = jax.tree_util.tree_map(lambda a: a, params)
+    moved["net"]["conv3d_layer"]["layer"] = dict(conv, bias=conv["bias"] - 0.5 * conv["weight"].sum((0, 1, 2, 3)))
+    x = frames[None, :8]
+    got, _ = idm.forward_window(params, centred, x)
+    want, _ = idm.forward_window(moved, cfg, x)
+    assert rel_err(got, want) <= 1e-4 and rel_err(got, idm.forward_window(params, cfg, x)[0]) > 1e-2
+    with pytest.raises(CheckpointError, match="center_input must be true or false"):
+        idm.IDMConfig.from_json(dict(cfg.to_json(), center_input=1))
 
 
 # --------------------------------------------------------------------------------------- converter

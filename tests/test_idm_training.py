@@ -74,8 +74,8 @@ def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: 
     views are then places it has seen), and frame ``t + 1`` is frame ``t``'s view moved by
     ``(bin - 5) * px_per_bin`` pixels per axis of action ``t``'s camera bins (pitch down the rows, yaw along the
     columns), as a recording's line ``t`` acts between frames ``t`` and ``t + 1``. No button is ever pressed. The
-    bins are held 1-5 frames, null 30% of the time, else uniform over the 11. ``NAME.mp4`` (mp4v, 20 fps) +
-    ``NAME.jsonl`` (:func:`jaxadapter.label.action_lines`, so the reader's camera bins are the written ones);
+    bins are held 1-5 frames, null 30% of the time, else uniform over the 11. ``panNNN.mp4`` (mp4v, 20 fps) +
+    ``panNNN.jsonl`` (:func:`jaxadapter.label.action_lines`, so the reader's camera bins are the written ones);
     returns the bins ``[T, 2]`` of every episode."""
     import cv2
 
@@ -92,13 +92,13 @@ def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: 
             t += hold
         moves = np.cumsum((bins[:-1] - CAMERA_NULL_BIN) * px_per_bin, axis=0)
         offsets = np.concatenate([np.zeros((1, 2), np.int64), moves]) + rng.integers(0, panorama, 2)
-        vw = cv2.VideoWriter(str(folder / f"pan{e}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 20, (size, size))
+        vw = cv2.VideoWriter(str(folder / f"pan{e:03d}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 20, (size, size))
         for y, x in offsets:
             view = texture[np.arange(y, y + size) % panorama][:, np.arange(x, x + size) % panorama]
             vw.write(np.ascontiguousarray(view[..., ::-1]))
         vw.release()
         lines = action_lines(np.zeros((frames, N_BUTTONS), np.uint8), bins)
-        (folder / f"pan{e}.jsonl").write_text("".join(json.dumps(ln) + "\n" for ln in lines))
+        (folder / f"pan{e:03d}.jsonl").write_text("".join(json.dumps(ln) + "\n" for ln in lines))
         out.append(bins)
     return out
 
@@ -116,12 +116,14 @@ def best_shift_bins(frames: np.ndarray, reach: int = 5) -> np.ndarray:
     return np.stack([best // (2 * r + 1), best % (2 * r + 1)], 1) - r + CAMERA_NULL_BIN
 
 
-def test_the_camera_worlds_frames_hold_the_answer_where_the_reader_puts_it(tmp_path):
+@pytest.mark.parametrize("size, panorama, grain, read", [(64, 256, 16, 32), (32, 128, 8, 16)], ids=["64to32", "32to16"])
+def test_the_camera_worlds_frames_hold_the_answer_where_the_reader_puts_it(tmp_path, size, panorama, grain, read):
     """Line ``t``'s camera bins are the move from frame ``t`` to frame ``t + 1`` (the IDM's convention: the action
-    between a frame and the next; the synthetic recorder's too), through the reader at 32x32: a shift match of
-    each decoded pair finds every bin; pairing line ``t`` with the move into frame ``t`` (off by one) misses every change."""
-    written = write_camera_world(tmp_path, episodes=2, frames=40, seed=1)
-    for (_, frames, buttons, bins), truth in zip(T.load_labelled(tmp_path, (32, 32)), written):
+    between a frame and the next; the synthetic recorder's too), through the reader at half the written size (2 pixels
+    a bin written, 1 read): a shift match of each decoded pair finds every bin; pairing line ``t`` with the move into
+    frame ``t`` (off by one) misses every change."""
+    written = write_camera_world(tmp_path, episodes=2, frames=40, seed=1, size=size, panorama=panorama, grain=grain)
+    for (_, frames, buttons, bins), truth in zip(T.load_labelled(tmp_path, (read, read)), written):
         assert np.array_equal(bins, truth) and not buttons.any()
         found = best_shift_bins(frames)
         assert np.array_equal(found, bins[:-1])
@@ -129,27 +131,56 @@ def test_the_camera_worlds_frames_hold_the_answer_where_the_reader_puts_it(tmp_p
         assert change.sum() >= 5 and not np.all(found[1:] == bins[:-2], 1)[change].any()  # off by one: every change missed
 
 
-# Measured beside other work on 2 shared cores (benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt): the recipe's
-# IDM learns no motion here in a few minutes. On one shared torus (8 x 160 frames, window 8, 6 epochs, lr 3e-3) it labels
-# every validation frame null (camera 0.2688 = the null share); at temperature 1 over 20 epochs it memorises the
-# training views (train loss 0.05) and stays at 0.30. With a texture per episode (160 x 64 frames, window 16, lr 1e-3,
-# temperature 1) it learns slowly: camera 0.43 after 5 epochs (16 channels out of the 3-D conv), 0.48 with 64 channels
-# and centred input; lr 3e-3 (centred) stays near the prior. Windows of 8 frames cap the score near 0.9 (each window's last frame
-# has no next frame to show its move), so this test uses 16. Strict, so that an IDM that does learn turns it to a pass.
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 2 min for an expected failure; "
-                    "set JAXADAPTER_RECIPE_TEST=1 to run it with the recipe's test")
-@pytest.mark.xfail(strict=True, reason="the tiny IDM does not learn image motion in this budget yet (issue 31 item 2)")
-def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image(tmp_path):
-    written = write_camera_world(tmp_path, episodes=8, frames=160, seed=0)
-    episodes = T.load_labelled(tmp_path, (32, 32))
+# The known answer: 400 episodes x 48 frames, each a 32-pixel view of its own texture (grain 16 on a 128-pixel torus)
+# moved 2 pixels a bin, read at 16x16: one camera bin moves the image 1 pixel (the least the issue allows), so a turn of
+# bin 0 or 10 moves it 5 of its 16 pixels. The IDM is the recipe's (T.tiny_config at 16x16: centred input, 64-channel
+# 3-D conv, temperature 1), 4 epochs of 16-frame windows, 2 a step (2,160 steps), lr 1e-3, 40 episodes (1,920 frames)
+# held out. Measured beside other work on the 2-core Xeon (load 4-6): this test, 123 s: camera 0.4307 against 0.3870
+# all-null, on change steps 0.3675 against 0.3204 (+0.044, +0.047); the same world under other episode names (another
+# split, benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt): +0.066 both, and +0.066 both in a world of grain 8.
+# What it learned is whether the view moves, not by how much (null frames 0.37 bins off on average, moving ones
+# 2.4-4.9): batch 1 or 4, lr 2e-3, a (3, 3, 3) or (3, 5, 5) 3-D kernel, ImpalaCNN channels (32, 32) all stay on that
+# plateau in this budget; at 32x32 the IDM left it after about 800 steps of 64 frames (0.689 after 9 min). So the test
+# asserts what it reliably reaches, under half its least measured lead over all-null, and the issue's 0.9 is a strict
+# expected failure.
+CAMERA_WORLD = dict(episodes=400, frames=48, seed=0, size=32, px_per_bin=2, panorama=128, grain=16)
+CAM_MARGIN, CHANGE_MARGIN = 0.02, 0.02  # above all-null, overall and on change steps
+CAMERA_TC = T.IDMTrainConfig(window=16, stride=16, batch=2, epochs=4, lr=1e-3, val_fraction=0.1)
+
+
+@pytest.fixture(scope="module")
+def camera_run(tmp_path_factory):
+    """The recipe's IDM fitted to the camera world: (validation accuracy, all-null labelling's on the same frames)."""
+    d = tmp_path_factory.mktemp("camera-world")
+    written = write_camera_world(d, **CAMERA_WORLD)
+    episodes = T.load_labelled(d, (16, 16))
     assert all(np.array_equal(e[3], b) for e, b in zip(episodes, written))  # the reader's bins are the world's
-    tc = T.IDMTrainConfig(window=16, stride=8, batch=4, epochs=6, lr=1e-3, val_fraction=0.25)
-    last = T.fit(tmp_path, tmp_path / "idm", T.tiny_config(img=32, window=16), tc, progress=False, log=lambda s: None)
-    val = last["val"]
-    _, held = T.split([e[0] for e in episodes], tc.val_fraction, tc.seed)
-    null = float(np.mean(np.concatenate([written[i] for i in held]) == CAMERA_NULL_BIN))
-    # at 32x32 one bin moves the view 1 pixel; the 2 validation episodes are views the IDM was not trained on
-    assert val["frames"] == 2 * 160 and val["buttons"] == 1.0
-    assert val["camera"] >= 0.9 and val["camera_change"] >= 0.9, (val, null)
-    assert null < 0.5  # "always null" is far below
+    last = T.fit(d, d / "idm", T.tiny_config(img=16, window=CAMERA_TC.window), CAMERA_TC, progress=False,
+                 log=lambda s: None)
+    _, held = T.split([e[0] for e in episodes], CAMERA_TC.val_fraction, CAMERA_TC.seed)
+    bins = np.concatenate([written[i] for i in held])
+    null = T.head_accuracy({"buttons": np.zeros((len(bins), N_BUTTONS), np.uint8),
+                            "camera_bins": np.full_like(bins, CAMERA_NULL_BIN)}, np.zeros((len(bins), N_BUTTONS)), bins)
+    return last["val"], null
+
+
+RECIPE_SWITCH = pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 2 min of training; "
+                                   "set JAXADAPTER_RECIPE_TEST=1 to run it with the recipe's test")
+
+
+@pytest.mark.slow
+@RECIPE_SWITCH
+def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image(camera_run):
+    val, null = camera_run
+    assert val["frames"] == 40 * 48 and val["buttons"] == 1.0
+    assert val["camera"] >= null["camera"] + CAM_MARGIN, (val, null)
+    assert val["camera_change"] >= null["camera_change"] + CHANGE_MARGIN, (val, null)
+
+
+@pytest.mark.slow
+@RECIPE_SWITCH
+@pytest.mark.xfail(strict=True, reason="in this budget the tiny IDM tells a turn from none, not yet its size and "
+                   "direction (issue 31 item 2's 0.9)")
+def test_the_recipes_idm_learns_the_camera_to_0_9(camera_run):
+    val, _ = camera_run
+    assert val["camera"] >= 0.9 and val["camera_change"] >= 0.9, val

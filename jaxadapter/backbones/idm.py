@@ -25,6 +25,10 @@ The math follows OpenAI's ``Video-Pre-Training`` (``inverse_dynamics_model.py`` 
 * ``IDMActionMapping`` is the identity and ``ActionTransformer(camera_binsize=2, camera_maxval=10,
   camera_mu=10, mu_law)`` turns camera bins (pitch, yaw) into degrees: :func:`jaxadapter.actions.bins_to_camera`.
 
+Ours, for newly initialised IDMs only (:attr:`IDMConfig.center_input`): frames / 255 - 0.5, centred on zero. The
+released preprocessing (/ 255, all positive) stays for converted checkpoints; trained from scratch on 2 cores, an IDM
+with the centred input learned the camera faster (``benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt``).
+
 Only ``attention_memory_size == timesteps`` is supported (the released model): with a memory, OpenAI's
 unmasked attention would also attend to its zero-initialised cache, which no IDM was trained with.
 
@@ -66,12 +70,14 @@ _CONV3D_KEYS = {"inchan", "outchan", "kernel_size", "padding", "init_scale"}
 class IDMConfig:
     """An IDM: ``net`` is the :class:`~.vpt.VPTConfig` of the CNN and transformer behind the 3-D conv
     (``img_shape`` = (H, W, conv3d out channels), ``maxlen`` 0), plus the 3-D conv's kernel and padding
-    (time, height, width). Frames are RGB at ``net.img_shape[:2]``."""
+    (time, height, width). Frames are RGB at ``net.img_shape[:2]``. ``center_input``: frames / 255 - 0.5 instead
+    of OpenAI's / 255 (ours; False for every converted checkpoint, whose parity needs OpenAI's preprocessing)."""
 
     net: vpt.VPTConfig
     conv3d_kernel: tuple[int, int, int] = (5, 1, 1)
     conv3d_padding: tuple[int, int, int] = (2, 0, 0)
     conv3d_init_scale: float = 1.0
+    center_input: bool = False
 
     @property
     def conv3d_out(self) -> int:
@@ -131,8 +137,11 @@ class IDMConfig:
         return cfg
 
     def to_json(self) -> dict:
-        return {"net": self.net.to_json(), "conv3d_kernel": list(self.conv3d_kernel),
-                "conv3d_padding": list(self.conv3d_padding), "conv3d_init_scale": self.conv3d_init_scale}
+        """``center_input`` only where set, so that the folders (and identities) of OpenAI-preprocessed IDMs stay
+        as they were."""
+        d = {"net": self.net.to_json(), "conv3d_kernel": list(self.conv3d_kernel),
+             "conv3d_padding": list(self.conv3d_padding), "conv3d_init_scale": self.conv3d_init_scale}
+        return {**d, "center_input": True} if self.center_input else d
 
     @classmethod
     def from_json(cls, d: dict, filename: str = "config.json") -> IDMConfig:
@@ -150,12 +159,19 @@ class IDMConfig:
         try:
             cfg = cls(net=vpt.VPTConfig(**kw), conv3d_kernel=_triple(d.get("conv3d_kernel", (5, 1, 1))),
                       conv3d_padding=_triple(d.get("conv3d_padding", (2, 0, 0))),
-                      conv3d_init_scale=float(d.get("conv3d_init_scale", 1.0)))
+                      conv3d_init_scale=float(d.get("conv3d_init_scale", 1.0)),
+                      center_input=_flag(d.get("center_input", False), "center_input", filename))
         except (TypeError, ValueError) as e:
             raise CheckpointError(f"{filename}: malformed IDM config ({type(e).__name__}: {e})") from None
         vpt._check_config(cfg.net, filename, min_maxlen=0)
         _check(cfg, filename)
         return cfg
+
+
+def _flag(v, key: str, filename: str) -> bool:
+    if not isinstance(v, bool):
+        raise CheckpointError(f"{filename}: {key} must be true or false, got {v!r}")
+    return v
 
 
 def _triple(v) -> tuple[int, int, int]:
@@ -198,15 +214,19 @@ def released_4x_kwargs() -> tuple[dict, dict]:
 
 
 def small_config(hidsize: int = 64, width: int = 1, img: int = 32, heads: int = 4, window: int = 16,
-                 chans: tuple[int, ...] = (16, 32, 32)) -> IDMConfig:
+                 chans: tuple[int, ...] = (16, 32, 32), conv3d_out: int = 16, temperature: float = 4.0,
+                 center_input: bool = False) -> IDMConfig:
     """A small IDM with the released key structure (for tests, demos and CPU training); ``chans``: the ImpalaCNN's
-    stacks (before ``width``; the released model's three by default)."""
-    net, head = released_4x_kwargs()
-    net = dict(net, hidsize=hidsize, impala_width=width, impala_chans=list(chans), img_shape=[img, img, 16],
+    stacks (before ``width``; the released model's three by default); ``conv3d_out``: the 3-D conv's channels;
+    ``temperature``: the heads' (the released 4 by default); ``center_input``: :attr:`IDMConfig.center_input`."""
+    net, _ = released_4x_kwargs()
+    net = dict(net, hidsize=hidsize, impala_width=width, impala_chans=list(chans), img_shape=[img, img, conv3d_out],
                attention_heads=heads,
                attention_memory_size=window, timesteps=window,
-               conv3d_params=dict(net["conv3d_params"], outchan=16))
-    return IDMConfig.from_model_dict({"model": {"args": {"net": {"args": net}, "pi_head_opts": head}}}, "<small IDM>")
+               conv3d_params=dict(net["conv3d_params"], outchan=conv3d_out))
+    head = {"temperature": temperature}
+    cfg = IDMConfig.from_model_dict({"model": {"args": {"net": {"args": net}, "pi_head_opts": head}}}, "<small IDM>")
+    return dataclasses.replace(cfg, center_input=center_input)
 
 
 # --------------------------------------------------------------------------------------------- init
@@ -268,7 +288,8 @@ def conv3d(layer: dict, x_bthwc: jax.Array) -> jax.Array:
 
 
 def encode_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid, microbatch: int | None = CNN_MICROBATCH):
-    """Preprocessing, the 3-D conv, the ImpalaCNN and ``img_process.linear`` of one window per batch row:
+    """Preprocessing (centred where :attr:`IDMConfig.center_input`), the 3-D conv, the ImpalaCNN and
+    ``img_process.linear`` of one window per batch row:
     uint8 ``[B, T, H, W, 3]`` -> ``[B, T, hidsize]``. Frames from ``n_valid`` on are padding: they are zeroed
     after scaling, so the real frames see the conv's zero padding exactly as a window of ``n_valid`` frames
     would. The CNN runs ``microbatch`` frames at a time (``lax.map``), each with its ``kt - 1`` neighbours,
@@ -277,6 +298,8 @@ def encode_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid, microbatc
     b, t = frames_bthwc.shape[:2]
     kt, pt = cfg.conv3d_kernel[0], cfg.conv3d_padding[0]
     x = vpt.preprocess(params, cfg.net, frames_bthwc)
+    if cfg.center_input:
+        x = x - 0.5
     x = jnp.where((jnp.arange(t) < n_valid)[None, :, None, None, None], x, 0.0)
     m = t if microbatch is None else min(microbatch, t)
     groups = -(-t // m)

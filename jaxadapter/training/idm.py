@@ -55,17 +55,21 @@ class IDMTrainConfig:
 
 
 def cpu_config(img: int = 64, window: int = 32) -> I.IDMConfig:
-    """A small IDM for CPUs: 64x64 frames, CNN width 1 (16, 32, 32 channels), a 16-channel 3-D conv,
-    hidsize 128, 2 blocks of 4 heads over ``window`` frames (1.09M parameters, 0.08 GFLOP a frame)."""
-    return I.small_config(hidsize=128, width=1, img=img, heads=4, window=window)
+    """A small IDM for CPUs: 64x64 frames centred on zero, CNN width 1 (16, 32, 32 channels), a 16-channel 3-D conv
+    (64 channels, as :func:`tiny_config` has, would make it 0.142 GFLOP a frame instead of 0.079), hidsize 128, 2 blocks
+    of 4 heads over ``window`` frames, the heads at temperature 1 (1.09M parameters)."""
+    return I.small_config(hidsize=128, width=1, img=img, heads=4, window=window, temperature=1.0, center_input=True)
 
 
 def tiny_config(img: int = 32, window: int = 16) -> I.IDMConfig:
-    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames, an ImpalaCNN of two stacks (16, 32 channels), a
-    16-channel 3-D conv, hidsize 64, 2 blocks of 4 heads over ``window`` frames (711,854 parameters, most of
-    them the CNN's dense layer from 32x8x8; 0.018 GFLOP a frame; the heads at the released temperature, 4).
-    How it was chosen, and what it learns of the synthetic world: README, "Labelling video"."""
-    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, chans=(16, 32))
+    """The recipe's IDM (:mod:`jaxadapter.recipe`): 32x32 frames centred on zero (:attr:`~jaxadapter.backbones.idm.
+    IDMConfig.center_input`), a 64-channel 3-D conv, an ImpalaCNN of two stacks (16, 32 channels), hidsize 64, 2 blocks
+    of 4 heads over ``window`` frames, the heads at temperature 1 (719,630 parameters, most of them the CNN's dense
+    layer from 32x8x8; 0.034 GFLOP a frame). Against the released model's choices (/ 255, 16 channels at this size,
+    temperature 4), each of the three made it learn the camera world's turns faster, measured in
+    ``benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt`` (at temperature 4 a step moves the heads' logits a quarter as far)."""
+    return I.small_config(hidsize=64, width=1, img=img, heads=4, window=window, chans=(16, 32), conv3d_out=64,
+                          temperature=1.0, center_input=True)
 
 
 def load_labelled(data_dir, size: tuple[int, int], options: C.ReaderOptions = ALL_FRAMES):
