@@ -64,7 +64,8 @@ class RecipeConfig:
     seed: int = 0
     # how the IDM labels (jaxadapter.label.draw_labels): draws from its distribution, each head keeping its random
     # number 4 frames on average (measured at the default size: val CE 1.898 against 1.766 true-labelled; hold 1,
-    # 8, 32: 2.941, 1.989, 2.271; the argmax, OpenAI's labelling: 12.747, its labels hold 3 button classes, no turn)
+    # 8, 32: 2.941, 1.989, 2.271; the argmax, OpenAI's labelling: 12.747, its labels hold 3 button classes, no turn;
+    # all with tiny_config's earlier IDM: /255 input, a 16-channel 3-D conv, temperature 4; not yet remeasured)
     labels: str = "sample"
     hold: float = 4.0
 

@@ -47,9 +47,10 @@ def test_bad_sizes_are_refused():
 
 
 # The tiny run: 32x32 frames, windows of 8, 6 x 160 labelled frames, 3 IDM epochs (174 steps); measured numbers in
-# the asserts' comments. At that size the IDM has learned the buttons' prior, not the camera: its argmax labels the
-# held-out training episodes null everywhere (the adapter then has no training step at all); its draws (hold 4)
-# carry the actions in the proportions it believes in.
+# the asserts' comments (tiny_config centred, 64-channel 3-D conv, temperature 1; 77 s on the 2-core Xeon beside other
+# work). With the earlier IDM (/255, 16 channels, temperature 4) its argmax labelled the held-out training episodes null
+# everywhere (the adapter then had no training step at all); its draws (hold 4) carry the actions in the proportions it
+# believes in.
 TINY = recipe.RecipeConfig(train=6, held_out=4, frames=160, idm_img=32, adapter_epochs=2, adapter_window=8,
                            val_fraction=0.25, labels="sample", hold=4.0,
                            idm=T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=3, lr=3e-3, val_fraction=0.0))
@@ -69,14 +70,14 @@ def test_tiny_recipe(tiny):
     assert json.loads((out / f"recipe{TINY.tag}.json").read_text())["val_ce_gap"] == pytest.approx(r["val_ce_gap"])
     idm, null = r["idm"], r["all_null"]
     assert idm["frames"] == null["frames"] == TINY.held_out * TINY.frames
-    # draws are scored as labels: below the all-null labelling per head (measured buttons 0.9502 against 0.9581,
-    # camera 0.5867 against 0.7625), by design: a draw is not the IDM's best guess, it is a sample of its belief
+    # draws are scored as labels: at or below the all-null labelling per head (measured buttons 0.9635 against 0.9581,
+    # camera 0.5813 against 0.7625), by design: a draw is not the IDM's best guess, it is a sample of its belief
     assert 0.5 < idm["camera"] < null["camera"] and idm["buttons"] > 0.9
     truth, ours = r["adapter"]["true_labels"], r["adapter"]["idm_labels"]
     assert np.isfinite(truth["val_ce"]) and np.isfinite(ours["val_ce"])
     assert r["val_ce_gap"] == pytest.approx(ours["val_ce"] / truth["val_ce"] - 1)
     # on the same true-labelled validation windows: the true-labelled run beats the class prior (measured 3.4808
-    # against 3.9192); the run on the IDM's draws is within the 10% goal (3.5229: 1.2% above; on the argmax labels
-    # this size has no training step, the default size 12.747 against 1.766)
+    # against 3.9192); the run on the IDM's draws is within the 10% goal (3.1266: 10.2% below; 3.5229, 1.2% above,
+    # with the earlier IDM; on its argmax labels this size had no training step, the default size 12.747 against 1.766)
     assert truth["val_ce"] < r["baselines"]["prior"]["val_ce"] - 0.2
     assert r["val_ce_gap"] < 0.10
