@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapter", choices=["transformer", "film"], default="transformer")
     p.add_argument("--compare", action="store_true", help="grid: every --backbone x both adapters, with the comparison table")
     p.add_argument("--name", help="run name under runs/ (default: DATA-BACKBONE-ADAPTER, or DATA-compare, from the "
-                   "folder names; the demo's: 'default')")
+                   "folder names; the demo's: 'default', with --demo-backbones random 'random-towers')")
     p.add_argument("--demo-backbones", choices=("pretrained", "random"), default="pretrained",
                    help="the demo's towers: pretrained once on a synthetic world of another seed, as the real ones "
                         "were (VPT: behaviour cloning; SigLIP2: sigmoid loss on captions of the world's truth), or "
