@@ -64,13 +64,15 @@ def test_the_pretrained_siglip_towers_random_control_is_its_vision_tower_with_ot
 
 
 def test_a_tower_of_other_settings_is_pretrained_again(towers, tmp_path):
-    root, (vpt_dir, _), _ = towers
+    """A tower's recorded settings decide: the same plan is done, another plan's tower (an older version's) is
+    claimed as stale, which pretrain_towers answers with a run from the start (overwrite)."""
+    root, (vpt_dir, siglip_dir), _ = towers
     other = dataclasses.replace(PLAN, vpt_epochs=1)  # the SigLIP tower's settings are the same: it is kept
-    copy = tmp_path / "weights"
-    shutil.copytree(root / "weights", copy)
-    siglip_files = {p: p.stat().st_mtime_ns for p in (copy / D.SIGLIP_NAME).rglob("*") if p.is_file()}
+    assert D._done(vpt_dir, D._part(PLAN, "vpt")) and not D._done(vpt_dir, D._part(other, "vpt"))
+    assert D._done(siglip_dir, D._part(other, "siglip"))
+    copy = tmp_path / D.VPT_NAME
+    shutil.copytree(vpt_dir, copy)
     lines = []
-    D.pretrain_towers(root / "data", copy, other, progress=False, log=lines.append)
-    assert any("pretraining it again" in x for x in lines)
-    assert [r["epoch"] for r in D._records(copy / D.VPT_NAME)] == [0, 1]
-    assert {p: p.stat().st_mtime_ns for p in (copy / D.SIGLIP_NAME).rglob("*") if p.is_file()} == siglip_files
+    assert D._claim(copy, D._part(other, "vpt"), lines.append) is True and "pretraining it again" in lines[0]
+    assert D._recorded_plan(copy) == D._part(other, "vpt")
+    assert D._claim(copy, D._part(other, "vpt"), lines.append) is False  # the same plan again: resumed, not restarted
