@@ -97,7 +97,8 @@ def _claim(out: Path, part: dict, log) -> bool:
 
 
 def _vpt_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
-    first, last = (r["val"] for r in (_records(out)[0], _records(out)[-1]))
+    records = _records(out)
+    first, last = records[0]["val"], records[-1]["val"]
     took = "" if seconds is None else f", {seconds:.0f} s"
     return (f"demo: {out.name}: VPT-shaped, behaviour cloning on {plan.episodes} x {plan.frames} frames of world "
             f"{plan.seed} (recorded actions), {plan.vpt_epochs} epochs{took}: held-out NLL buttons "
@@ -106,7 +107,8 @@ def _vpt_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
 
 
 def _siglip_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str:
-    first, last = _records(out)[0], _records(out)[-1]
+    records = _records(out)
+    first, last = records[0], records[-1]
     took = "" if seconds is None else f", {seconds:.0f} s"
     n = plan.siglip_stride
     every = "every" if n == 1 else f"every {n}{ {2: 'nd', 3: 'rd'}.get(n % 10 if n % 100 not in (12, 13) else 0, 'th')}"
@@ -124,22 +126,20 @@ def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = D
                             workers=os.cpu_count() or 1)
     quiet = lambda *a, **k: None  # noqa: E731  (the pretraining's own epoch lines: the one line below says it)
     vpt_out, siglip_out = weights_dir / VPT_NAME, weights_dir / SIGLIP_NAME
-    took = None
-    if not _done(vpt_out, _part(plan, "vpt")):
-        t = time.perf_counter()
-        stale = _claim(vpt_out, _part(plan, "vpt"), log)
-        pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), resume=not stale, overwrite=stale,
-                         progress=progress, log=quiet)
-        took = time.perf_counter() - t
-    log(_vpt_line(vpt_out, plan, took))
-    took = None
-    if not _done(siglip_out, _part(plan, "siglip")):
-        t = time.perf_counter()
-        stale = _claim(siglip_out, _part(plan, "siglip"), log)
-        pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), resume=not stale, overwrite=stale,
-                                 progress=progress, log=quiet)
-        took = time.perf_counter() - t
-    log(_siglip_line(siglip_out, plan, took))
+    towers = (
+        ("vpt", vpt_out, _vpt_line,
+         lambda **kw: pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), **kw)),
+        ("siglip", siglip_out, _siglip_line,
+         lambda **kw: pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), **kw)),
+    )
+    for tower, out, line, fit in towers:
+        took = None
+        if not _done(out, _part(plan, tower)):
+            t = time.perf_counter()
+            stale = _claim(out, _part(plan, tower), log)
+            fit(resume=not stale, overwrite=stale, progress=progress, log=quiet)
+            took = time.perf_counter() - t
+        log(line(out, plan, took))
     return vpt_out, siglip_out
 
 
