@@ -3,9 +3,12 @@ transformer adapter trained on its labels is compared with one trained on the tr
 
     python benchmarks/idm_recipe.py --out /tmp/recipe [--train 12] [--held-out 12] [--frames 400]
         [--idm-epochs 8] [--adapter-epochs 4] [--seed 0] [--labels sample|argmax] [--hold 4]
+        [--tower-epochs 2 | --no-towers]
 
 What it does and writes is :mod:`jaxadapter.recipe`'s: ``OUT/idm`` (the IDM), ``OUT/labelled`` (its labels),
-``OUT/runs/{truth,idm}`` (the two adapter runs, validated on the same episodes with their true labels) and
+``OUT/runs/{truth,idm}`` (the two adapter runs, validated on the same episodes with their true labels), the
+VPT-shaped towers pretrained on the IDM's labels and on the true ones (``OUT/tower-{idm,truth}``, each with its
+adapter in ``OUT/runs/tower-*`` beside the random tower's; ``--no-towers`` leaves them out) and
 ``OUT/recipe.json``; the table is printed. A rerun with the same ``--out`` resumes every stage. The labels are
 drawn from the IDM's distribution (``--labels sample``, :func:`jaxadapter.label.draw_labels`) into
 ``OUT/labelled-sample-holdH-seedS`` (and ``OUT/runs/idm-sample-…``, ``OUT/recipe-sample-….json``); ``--labels
@@ -42,6 +45,9 @@ def main() -> int:
                     help="the IDM's labels: draws from its distribution, or its most likely action (OpenAI's)")
     ap.add_argument("--hold", type=at_least(1.0), default=4.0,
                     help="with --labels sample: frames a head keeps its random number on average")
+    ap.add_argument("--tower-epochs", type=positive_int, default=2,
+                    help="epochs of behaviour cloning of each VPT-shaped tower (on the IDM's labels, on the true ones)")
+    ap.add_argument("--no-towers", action="store_true", help="stop after the two adapter runs (no tower stage)")
     args = ap.parse_args()
 
     from jaxadapter import recipe  # noqa: E402  (after argparse: --help answers before jax is imported)
@@ -50,7 +56,8 @@ def main() -> int:
     cfg = dataclasses.replace(d, train=args.train, held_out=args.held_out, frames=args.frames,
                               idm=dataclasses.replace(d.idm, epochs=args.idm_epochs, seed=args.seed),
                               adapter_epochs=args.adapter_epochs, val_fraction=args.val_fraction, seed=args.seed,
-                              labels=args.labels, hold=args.hold)
+                              labels=args.labels, hold=args.hold, towers=not args.no_towers,
+                              tower_epochs=args.tower_epochs)
 
     def go() -> int:
         result = recipe.run(args.out, cfg, log=lambda s: print(s, file=sys.stderr))

@@ -17,9 +17,18 @@ video with it, and train the policy on those labels. Here, in miniature (:func:`
    their *true* labels in both folders (:func:`adapter_folders`): the two runs are scored on the same
    validation windows with the same truth, and differ only in the labels of their training episodes.
 
+4. VPT's own use of the labels (:attr:`RecipeConfig.towers`): the demo's VPT-shaped tower
+   (:func:`jaxadapter.backbones.vpt.demo_config`) is pretrained by behaviour cloning
+   (:func:`jaxadapter.training.pretrain_vpt.fit`) on the held-out *training* episodes twice, on the IDM's labels
+   (``OUT/tower-idm{TAG}``) and on their true actions (``OUT/tower-truth``) (:func:`tower_folders`); the
+   transformer adapter is then trained on each tower's frozen features, and on a random tower of the same shape
+   (``OUT/tower-random``, the control), all three on ``OUT/data-truth``: the same true labels and validation
+   episodes, which no tower saw (:func:`tower_stage`).
+
 ``OUT/recipe.json`` holds the IDM's scores, both runs' last-epoch validation metrics, the baselines (class
 prior, copy) on the same validation windows, and the IDM-labelled run's val CE relative to the true-labelled
-one's (:func:`summarise`); :func:`format_table` prints it. ``benchmarks/idm_recipe.py`` is its command line.
+one's (:func:`summarise`), and the towers' (:func:`summarise_towers`); :func:`format_table` prints it.
+``benchmarks/idm_recipe.py`` is its command line.
 """
 
 from __future__ import annotations
@@ -28,20 +37,20 @@ import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from .actions import CAMERA_NULL_BIN
-from .backbones import save_converted, siglip
+from .backbones import save_converted, siglip, vpt
 from .data import contractor as C
 from .data import sampling
 from .data.synthetic import write_dataset
 from .errors import TrainError
 from .label import LABEL_CHOICES, label_folder
-from .training import experiment
+from .training import experiment, pretrain_vpt
 from .training import idm as T
 from .training.adapters import TransformerAdapterConfig
 from .training.config import DataConfig, TrainConfig
@@ -68,6 +77,11 @@ class RecipeConfig:
     # all with tiny_config's earlier IDM: /255 input, a 16-channel 3-D conv, temperature 4; not yet remeasured)
     labels: str = "sample"
     hold: float = 4.0
+    # stage 4: the VPT-shaped tower pretrained on the IDM's labels and on the true ones (the demo's BC settings)
+    towers: bool = True
+    tower: vpt.VPTConfig = field(default_factory=vpt.demo_config)
+    tower_epochs: int = 2
+    tower_lanes: int = 4
 
     def __post_init__(self):
         if self.train < 1 or self.held_out < 2 or self.frames < max(self.idm.window, self.adapter_window) + 1:
@@ -141,6 +155,49 @@ def adapter_folders(out: Path, held: list, labelled: Path, val_fraction: float, 
     return out / "data-truth", out / idm, val
 
 
+def tower_folders(out: Path, held: list, labelled: Path, val: list, tag: str = "") -> tuple[Path, Path]:
+    """``OUT/tower-data-truth`` and ``OUT/tower-data-idm{TAG}``: the held-out episodes that are not validation
+    ones (no tower sees a frame the adapters are validated on), with their true actions / the IDM's labels."""
+    truth, idm = out / "tower-data-truth", out / f"tower-data-idm{tag}"
+    for ep in held:
+        if ep.name in val:
+            continue
+        (mp4, jsonl), = ep.segments
+        ours = labelled / jsonl.name
+        for folder, actions in ((truth, (jsonl,)), (idm, (ours, ours.with_suffix(C.LABELS_SUFFIX)))):
+            _link(mp4, folder / mp4.name)
+            for a in actions:
+                _link(a, folder / a.name)
+    return truth, idm
+
+
+def random_tower(path: Path, cfg: RecipeConfig) -> Path:
+    """The towers' control: ``cfg.tower`` at its initialisation (seed ``cfg.seed``), written once to ``path``."""
+    if not (path / "config.json").is_file():
+        save_converted(path, "vpt", cfg.tower.to_json(), vpt.init(jax.random.PRNGKey(cfg.seed), cfg.tower),
+                       source={"random_init": True, "seed": cfg.seed})
+    return path
+
+
+def tower_stage(out: Path, held: list, labelled: Path, val: list, truth_dir: Path, cfg: RecipeConfig, log=print,
+                progress: bool = True) -> dict:
+    """Stage 4: pretrain the tower on the IDM's labels and on the true ones (each resumed when cut, nothing done
+    when finished), then the transformer adapter on each tower's features and on the random control's, all on
+    ``truth_dir``; ``{"true_labels" | "idm_labels" | "random": (pretraining record or None, grid summary)}``."""
+    data_truth, data_idm = tower_folders(out, held, labelled, val, cfg.tag)
+    tc = pretrain_vpt.PretrainConfig(batch=cfg.tower_lanes, epochs=cfg.tower_epochs, seed=cfg.seed)
+    result = {}
+    for label, data, name in (("true_labels", data_truth, "tower-truth"), ("idm_labels", data_idm,
+                                                                           f"tower-idm{cfg.tag}")):
+        log(f"recipe: the VPT-shaped tower by behaviour cloning on the {label.replace('_', ' ')} ({out / name})")
+        record = pretrain_vpt.fit(data, out / name, cfg.tower, tc, resume=True, progress=progress,
+                                  log=lambda *a: None)
+        result[label] = (record, train_adapter(truth_dir, out / name, out, name, cfg, log))
+    control = random_tower(out / "tower-random", cfg)
+    result["random"] = (None, train_adapter(truth_dir, control, out, "tower-random", cfg, log))
+    return result
+
+
 def demo_backbone(path: Path) -> Path:
     """The demo's random SigLIP2-shaped tower (``train.py``'s ``weights/demo-siglip2``: seed 0, Pillow's bilinear
     resize), written once to ``path``."""
@@ -172,14 +229,28 @@ VAL_KEYS = ("val_ce", "val_mae", "val_acc_buttons", "val_acc_camera", "val_ce_ch
 def summarise(scores: dict, truth: dict, idm: dict, val: list) -> dict:
     """The recipe's result: the IDM's scores, both adapter runs' last epochs and the baselines (on the shared
     validation windows), and how far the IDM-labelled run's val CE is above the true-labelled one's."""
-    runs = {}
-    for label, summary in (("true_labels", truth), ("idm_labels", idm)):
-        (run,) = summary["runs"]
-        runs[label] = {k: run["epochs"][-1].get(k) for k in ("epoch", "train_loss", *VAL_KEYS)}
+    runs = {label: _last_epoch(summary) for label, summary in (("true_labels", truth), ("idm_labels", idm))}
     base = {k: {m: v.get(m) for m in VAL_KEYS} for k, v in truth["baselines"].items()}
     gap = runs["idm_labels"]["val_ce"] / runs["true_labels"]["val_ce"] - 1.0
     return {**scores, "adapter": runs, "baselines": base, "val_episodes": sorted(val),
             "val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
+
+
+def _last_epoch(summary: dict) -> dict:
+    (run,) = summary["runs"]
+    return {k: run["epochs"][-1].get(k) for k in ("epoch", "train_loss", *VAL_KEYS)}
+
+
+def summarise_towers(towers: dict) -> dict:
+    """Stage 4's result: each tower's held-out pretraining numbers and its adapter's last epoch, and how far the
+    IDM-labelled tower's adapter is above the true-labelled one's in val CE."""
+    rows = {}
+    for label, (record, summary) in towers.items():
+        pre = None if record is None else {k: record["val"].get(k) for k in ("nll_buttons", "nll_camera",
+                                                                                 "acc_buttons", "acc_camera")}
+        rows[label] = {"pretraining": pre, "adapter": _last_epoch(summary)}
+    gap = rows["idm_labels"]["adapter"]["val_ce"] / rows["true_labels"]["adapter"]["val_ce"] - 1.0
+    return {"runs": rows, "val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
 
 
 def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progress: bool = True) -> dict:
@@ -200,12 +271,17 @@ def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progr
     backbone = Path(backbone) if backbone is not None else demo_backbone(out / "backbone")
     truth = train_adapter(truth_dir, backbone, out, "truth", cfg, log)
     idm = train_adapter(idm_dir, backbone, out, f"idm{cfg.tag}", cfg, log)
-    for summary in (truth, idm):
+    t_adapters = time.perf_counter() - t0
+    towers = tower_stage(out, held, labelled, val, truth_dir, cfg, log, progress) if cfg.towers else {}
+    for summary in (truth, idm, *(s for _, s in towers.values())):
         got = sorted(json.loads((Path(summary["runs"][0]["run_dir"]) / "run.json").read_text())["split"]["val"])
         if got != sorted(val):
             raise TrainError(f"the adapter runs were validated on {got}, not on the shared episodes {sorted(val)}")
     result = summarise(scores, truth, idm, val)
-    result["seconds"] = {"idm_training": round(t_idm, 1), "total": round(time.perf_counter() - t0, 1)}
+    if towers:
+        result["towers"] = summarise_towers(towers)
+    total = time.perf_counter() - t0
+    result["seconds"] = {"idm_training": round(t_idm, 1), "towers": round(total - t_adapters, 1), "total": round(total, 1)}
     result["config"] = dataclasses.asdict(cfg)
     atomic_write_json(out / f"recipe{cfg.tag}.json", result)
     return result
@@ -229,10 +305,25 @@ def format_table(result: dict) -> str:
     rows += [(f"baseline: {k}", v) for k, v in result["baselines"].items()]
     for label, rec in rows:
         lines.append(f"{label:<42}" + "".join(f"{_f(rec.get(k)):>9}" for _, k in cols))
-    gap = 100 * result["val_ce_gap"]
-    lines.append(f"IDM-labelled val CE is {abs(gap):.1f}% {'above' if gap >= 0 else 'below'} the true-labelled one's "
-                 f"(goal: within 10%: {'met' if result['goal_within_10pct'] else 'not met'})")
+    lines.append(_gap_line("IDM-labelled", result))
+    if "towers" in result:
+        t = result["towers"]
+        pre = (("NLL btn", "nll_buttons"), ("NLL cam", "nll_camera"))
+        lines += ["", f"{'VPT-shaped tower pretrained on, its adapter':<42}"
+                  + "".join(f"{c:>9}" for c, _ in pre + cols)]
+        for label, rec in t["runs"].items():
+            name = "nothing (random tower)" if label == "random" else label.replace("_", " ")
+            p = rec["pretraining"] or {}
+            lines.append(f"{name:<42}" + "".join(f"{_f(p.get(k)):>9}" for _, k in pre)
+                         + "".join(f"{_f(rec['adapter'].get(k)):>9}" for _, k in cols))
+        lines.append(_gap_line("The IDM-labelled tower's adapter", t))
     return "\n".join(lines)
+
+
+def _gap_line(what: str, result: dict) -> str:
+    gap = 100 * result["val_ce_gap"]
+    return (f"{what} val CE is {abs(gap):.1f}% {'above' if gap >= 0 else 'below'} the true-labelled one's "
+            f"(goal: within 10%: {'met' if result['goal_within_10pct'] else 'not met'})")
 
 
 __all__ = ["RecipeConfig", "split_world", "idm_scores", "adapter_folders", "demo_backbone", "train_adapter",

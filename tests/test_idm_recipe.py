@@ -16,6 +16,7 @@ from jaxadapter.data import sampling
 from jaxadapter.data.synthetic import write_dataset
 from jaxadapter.errors import TrainError
 from jaxadapter.training import idm as T
+from jaxadapter.training import pretrain_vpt
 
 
 def test_adapter_folders_validate_on_the_true_labels(tmp_path):
@@ -41,6 +42,30 @@ def test_adapter_folders_validate_on_the_true_labels(tmp_path):
         assert os.path.realpath(idm / mp4.name) == os.path.realpath(mp4)
 
 
+def test_tower_folders_hold_the_training_episodes_only(tmp_path):
+    """The towers pretrain on the held-out episodes that validate no adapter: the true actions in one folder, the
+    IDM's labels (and their sidecar) in the other."""
+    held = write_dataset(tmp_path / "world", episodes=4, frames=20, seed=5, progress=False)
+    labelled = tmp_path / "labelled"
+    labelled.mkdir()
+    for ep in held:
+        (_, jsonl), = ep.segments
+        (labelled / jsonl.name).write_text("ours\n")
+        (labelled / jsonl.with_suffix(C.LABELS_SUFFIX).name).write_text("{}")
+    val = [held[1].name]
+    truth, idm = recipe.tower_folders(tmp_path, held, labelled, val, tag="-x")
+    assert idm.name == "tower-data-idm-x"
+    for folder in (truth, idm):
+        found, problems = C.find_episodes(folder, T.ALL_FRAMES)
+        assert problems == [] and sorted(e.name for e in found) == sorted(ep.name for ep in held if ep.name not in val)
+    for ep in held[2:]:
+        (mp4, jsonl), = ep.segments
+        assert os.path.realpath(truth / jsonl.name) == os.path.realpath(jsonl)
+        assert os.path.realpath(idm / jsonl.name) == os.path.realpath(labelled / jsonl.name)
+        assert (idm / jsonl.with_suffix(C.LABELS_SUFFIX).name).exists() and not (truth / jsonl.with_suffix(
+            C.LABELS_SUFFIX).name).exists()
+
+
 def test_bad_sizes_are_refused():
     with pytest.raises(TrainError, match="held-out"):
         recipe.RecipeConfig(held_out=1)
@@ -53,7 +78,8 @@ def test_bad_sizes_are_refused():
 # believes in.
 TINY = recipe.RecipeConfig(train=6, held_out=4, frames=160, idm_img=32, adapter_epochs=2, adapter_window=8,
                            val_fraction=0.25, labels="sample", hold=4.0,
-                           idm=T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=3, lr=3e-3, val_fraction=0.0))
+                           idm=T.IDMTrainConfig(window=8, stride=4, batch=4, epochs=3, lr=3e-3, val_fraction=0.0),
+                           tower=pretrain_vpt.tiny_config(), tower_epochs=2, tower_lanes=2)
 
 
 @pytest.fixture(scope="module")
