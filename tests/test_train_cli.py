@@ -1,6 +1,7 @@
 """train.py end to end on a small synthetic dataset: the grid, the table, summary.json, and its errors."""
 
 import contextlib
+import functools
 import importlib.util
 import io
 import json
@@ -13,8 +14,20 @@ import numpy as np
 import pytest
 
 from jaxadapter import actions, rollout
+from jaxadapter.training import adapters
 
 ROOT = Path(__file__).resolve().parents[1]
+# The grid's training options, given to every train.py here so that its compiled steps serve all the runs (the
+# window, the batch and the schedule's length are compiled in; --seed is not): 2 epochs of windows of 8 steps,
+# 32 a batch, over adapters of one layer (half the default's depth and width, set in train.ADAPTER_CONFIGS by
+# the demo fixture), less to compile and to run. Measured on the 4 x 160-frame demo data, --seed 0 and 1: the
+# transformer adapters' val CE is 0.750, 0.748 (VPT) and 0.746, 0.747 (SigLIP2) of the prior's, val MAE 0.048-0.051
+# against the prior's 0.063 (the default adapters, 2 x 8 steps on 4 x 240 frames: 0.73 of the prior's CE).
+GRID_OPTIONS = ["--epochs", "2", "--window", "8", "--batch", "32"]
+SMALL_ADAPTERS = {
+    "transformer": functools.partial(adapters.TransformerAdapterConfig, width=64, depth=1, heads=2),
+    "film": functools.partial(adapters.FilmAdapterConfig, width=64, hidden=128, depth=1, context=64),
+}
 
 
 def _train_module():
@@ -26,20 +39,22 @@ def _train_module():
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """A small version of the default demo: 4 synthetic episodes of 240 frames and the two random demo backbones."""
+    """A small version of the default demo: 4 synthetic episodes of 160 frames, the two random demo backbones and
+    small adapters (this module's own train.py, so no other test sees them)."""
     train = _train_module()
+    train.ADAPTER_CONFIGS = SMALL_ADAPTERS
     root = tmp_path_factory.mktemp("demo")
-    data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=4, frames=240, log=lambda *a: None)
+    data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=4, frames=160, log=lambda *a: None)
     return train, root, data, backbones
 
 
 @pytest.fixture(scope="module")
 def grid(demo):
-    """The 2 x 2 grid, 2 epochs, with its online column (1 world x 20 steps per run), trained once: (its printout,
-    summary.json, the SigLIP2 feature cache it made)."""
+    """The 2 x 2 grid, 2 epochs (GRID_OPTIONS), with its online column (1 world x 20 steps per run), trained once:
+    (its printout, summary.json, the SigLIP2 feature cache it made)."""
     train, root, data, (vpt_bb, siglip_bb) = demo
-    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare",
-            "--epochs", "2", "--runs", str(root / "runs"), "--name", "grid", "--rollouts", "1"]
+    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", *GRID_OPTIONS,
+            "--runs", str(root / "runs"), "--name", "grid", "--rollouts", "1"]
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
         mp.setattr(train, "ROLLOUT_FRAMES", 20)
@@ -157,7 +172,7 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     common = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2])]
     # the grid's options on the grid's cache: its compiled steps serve every run here (the schedule's length is
     # compiled in, so another --epochs or --lr would compile them again); --seed is not
-    argv = common + ["--epochs", "2", "--runs", str(runs), "--name", "r"]
+    argv = common + GRID_OPTIONS + ["--runs", str(runs), "--name", "r"]
     assert train.main(argv) == 0
     capsys.readouterr()
     first = json.loads((runs / "r" / "summary.json").read_text())
@@ -215,7 +230,7 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     train, root, data, (vpt_bb, siglip_bb) = demo
     shutil.copytree(root / "runs" / "grid", tmp_path / "grid")
     before = {p.name: (p / "metrics.jsonl").read_bytes() for p in (tmp_path / "grid").iterdir() if p.is_dir()}
-    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", "--epochs", "2",
+    argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", *GRID_OPTIONS,
             "--seed", "1", "--runs", str(tmp_path), "--name", "grid", "--rollouts", "1", "--overwrite"]  # the grid's steps
     real, trained = train.experiment.training.train, []
 
@@ -259,7 +274,7 @@ def test_an_interrupted_overwrite_run_again_takes_up_where_it_stopped(demo, grid
     train, root, data, (vpt_bb, siglip_bb) = demo
     monkeypatch.chdir(tmp_path)
     argv = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2]), "--compare", "--no-ablations",
-            "--epochs", "2", "--runs", str(tmp_path), "--name", "g"]  # the grid's options: its compiled steps
+            *GRID_OPTIONS, "--runs", str(tmp_path), "--name", "g"]  # the grid's options: its compiled steps
     assert train.main(argv) == 0
     real, epochs = train.experiment.training._train_epoch, []
 
@@ -299,7 +314,7 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
     train, root, data, (vpt_bb, siglip_bb) = demo
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
-    common = ["--backbone", str(siglip_bb), "--epochs", "2", "--runs", str(runs)]
+    common = ["--backbone", str(siglip_bb), *GRID_OPTIONS, "--runs", str(runs)]
     assert train.main(["--data", str(data), "--cache", str(grid[2])] + common) == 0
     assert (runs / f"{data.name}-{siglip_bb.name}-transformer" / "summary.json").is_file()
     capsys.readouterr()
