@@ -428,7 +428,9 @@ def test_ctrl_c_while_xla_compiles_is_one_line_and_exit_130(work, tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 
     write_episode(tmp_path / "data", "ep0-0123456789ab-20220715-094908", simple_lines(100))
-    delays = [0.03 * k for k in range(10)]  # the compilation takes 0.2-2 s here
+    # the compilation takes 0.2-2 s here: 4 interrupts spread over its first 0.27 s (each of them crashed with
+    # 5 in 6 odds before the fix: 4 clean exits are the fix with odds of 1 in 1300 for a regression)
+    delays = [0.09 * k for k in range(4)]
     argvs = [["-m", "jaxadapter.extract", "--backbone", str(work / "bb"), "--data", str(tmp_path / "data"),
               "--out", str(tmp_path / f"cache{k}"), "--no-progress"] for k in range(len(delays))]
     with ThreadPoolExecutor(2) as pool:  # two at a time: one compiles while the other starts up

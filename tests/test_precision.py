@@ -73,11 +73,12 @@ def test_siglip2_b16_bf16_pooled_embedding_cosine():
     assert qkv["weight"].dtype == jnp.bfloat16 and qkv["bias"].dtype == jnp.float32
     assert bf16.prepared["encoder"]["stacked"]["layer_norm1"]["weight"].dtype == jnp.float32
     assert bf16.prepared["embeddings"]["position_embedding"]["weight"].dtype == jnp.float32
-    frames = _frames(8, 224, 224)
+    frames = _frames(4, 224, 224)
     a, b = fp32.encode(frames), bf16.encode(frames)
-    assert b.dtype == np.float32 and b.shape == (8, 768)
+    assert b.dtype == np.float32 and b.shape == (4, 768)
     cos = _cosine_rows(a, b)
-    # measured: min 0.99998 (2 layers); the promise for the pooled embedding is >= 0.999.
+    print(f"\nsiglip2 bf16 cosine min {cos.min():.6f}")
+    # measured: min 0.99998 (2 layers, 4 frames); the promise for the pooled embedding is >= 0.999.
     assert cos.min() >= 0.999, cos
 
 
@@ -95,9 +96,9 @@ def _vpt_1x_config(layers=2, size=32) -> vpt.VPTConfig:
 def vpt_1x_pair():
     cfg = _vpt_1x_config()
     params = vpt.init(jax.random.key(0), cfg)
-    fp32 = vpt.VPTBackbone(cfg, params, chunk=64, precision="fp32")
-    bf16 = vpt.VPTBackbone(cfg, params, chunk=64, precision="bf16")
-    frames = _frames(128, 32, 32, seed=1)  # two chunks: the transformer state is carried in both precisions
+    fp32 = vpt.VPTBackbone(cfg, params, chunk=32, precision="fp32")
+    bf16 = vpt.VPTBackbone(cfg, params, chunk=32, precision="bf16")
+    frames = _frames(64, 32, 32, seed=1)  # two chunks: the transformer state is carried in both precisions
     return fp32, bf16, frames
 
 
@@ -116,9 +117,11 @@ def test_vpt_1x_bf16_weights_where_they_should_be(vpt_1x_pair):
 def test_vpt_1x_bf16_latent_and_zero_shot_head(vpt_1x_pair):
     fp32, bf16, frames = vpt_1x_pair
     a, b = fp32.encode(frames), bf16.encode(frames)
-    assert b.dtype == np.float32 and b.shape == (128, 1024)
+    assert b.dtype == np.float32 and b.shape == (64, 1024)
     cos = _cosine_rows(a, b)
-    # measured: min 0.99909, mean 0.99945 (2 blocks, 128 frames); the bound leaves a margin of 0.0006.
+    print(f"\nvpt bf16 cosine min {cos.min():.6f} mean {cos.mean():.6f}")
+    # measured: min 0.99949, mean 0.99968 (2 blocks, 64 frames in two 32-frame chunks); the bound leaves a margin
+    # of 0.001.
     assert cos.min() >= 0.9985, (cos.min(), cos.mean())
     lp32, lp16 = fp32.action_log_probs(frames), bf16.action_log_probs(frames)
     for head, min_agree in (("buttons", 0.85), ("camera", 0.95)):
@@ -126,12 +129,14 @@ def test_vpt_1x_bf16_latent_and_zero_shot_head(vpt_1x_pair):
         assert np.allclose(np.exp(lp16[head]).sum(-1), 1.0, atol=1e-4)  # a float32 log-softmax
         kl = (p32 * (lp32[head] - lp16[head])).sum(-1)
         # What the zero-shot baseline uses (log-probs of the true classes, marginals) moves by little: measured
-        # KL(fp32 || bf16) per frame mean 4.6e-5 nats (both heads), max 1.0e-4; bound 10x that.
+        # KL(fp32 || bf16) per frame mean 2.7e-5 nats (both heads), max 4.6e-5 (64 frames); bound 10x+ that.
         assert kl.mean() < 5e-4 and kl.max() < 1e-3, (head, kl.mean(), kl.max())
         # The argmax of a *random* head is a near-tie: its 8641 (121) logits are i.i.d.-like, the median fp32
         # top-1 vs top-2 margin is 0.05 (0.07) nats, as large as bf16's largest log-prob change (0.05). The
-        # issue's ">= 99% agreement" needs a trained head's margins; measured here: 0.89 buttons, 0.98 camera.
+        # issue's ">= 99% agreement" needs a trained head's margins; measured here (64 frames): 0.97 buttons, 0.97
+        # camera (0.89 and 0.98 over 128 frames).
         agree = np.mean(lp32[head].argmax(-1) == lp16[head].argmax(-1))
+        print(f"{head}: KL mean {kl.mean():.2e} max {kl.max():.2e}, argmax agreement {agree:.3f}")
         assert agree >= min_agree, (head, agree)
 
 

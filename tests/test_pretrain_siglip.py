@@ -153,16 +153,20 @@ def test_the_folder_loads_as_a_backbone_with_both_towers(trained, world):
     assert bb.text.config.vocab_size == len(C.VOCAB) and bb.text.feature_dim == bb.feature_dim
     # the extraction's path (frames as recorded, the backbone's own preprocessing) gives the training embeddings
     eps, _ = contractor.find_episodes(world / "data", P.READER)
-    frames = next(contractor.iter_episode_frames(eps[-1], None, P.READER, chunk=8))
+    frames = next(contractor.iter_episode_frames(eps[-1], None, P.READER, chunk=32))[:: KNOWN.stride]
     tcfg = bb.text.config
-    pairs, _ = P.load_pairs(eps[-1:], TINY, bb.preprocessing, tcfg, dataclasses.replace(KNOWN, stride=1))
+    # the held-out recording at the run's stride: its validation pairs; the first 16 of them and its distinct
+    # captions (the retrieval queries) are batches the run's evaluation embedded (80 pairs = 64 + 16)
+    pairs, _ = P.load_pairs(eps[-1:], TINY, bb.preprocessing, tcfg, KNOWN)
+    queries = sorted(set(pairs.captions))
+    assert len(frames) == 16 and len(pairs) == 80 and len(queries) >= 2
     _, tensors = P.read_checkpoint(out / "train" / "checkpoint.safetensors")
     params = {k[len("params/"):]: v for k, v in tensors.items() if k.startswith("params/")}
     params = unflatten(params)
-    img, txt = P.embed(params, TINY, tcfg, P.Pairs(pairs.x[:8], pairs.ids[:8], pairs.captions[:8]),
-                       bb.preprocessing.pixel_table(), np.zeros((1,), np.float32), pairs.captions[:8])
+    img, txt = P.embed(params, TINY, tcfg, P.Pairs(pairs.x[:16], pairs.ids[:16], pairs.captions[:16]),
+                       bb.preprocessing.pixel_table(), np.zeros((1,), np.float32), queries)
     np.testing.assert_allclose(bb.encode(frames), img, rtol=1e-5, atol=1e-5)
-    ids = C.tokenize(pairs.captions[:8], length)
+    ids = C.tokenize(queries, length)
     np.testing.assert_allclose(bb.encode_text(ids), txt, rtol=1e-5, atol=1e-5)
     assert bb.logit_bias == pytest.approx(float(params["logit_bias"][0]))
 

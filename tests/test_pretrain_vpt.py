@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -182,7 +183,9 @@ def test_run_folders_are_claimed_carefully(data, full, tmp_path):
     with pytest.raises(TrainError, match="same folder"):
         P.fit(data, full, CFG, TC, init=full, **QUIET)
     again = tmp_path / "again"
-    P.fit(data, again, CFG, TC, **QUIET)  # the options of `full`: its compiled step, no new compilation
+    shutil.copytree(full, again)  # a finished run of these options (what a fit into it would leave)
+    with pytest.raises(TrainError, match="--resume"):
+        P.fit(data, again, CFG, TC, **QUIET)
     P.fit(data, again, CFG, TC, overwrite=True, **QUIET)
     lines = [json.loads(x) for x in (again / "train" / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in lines] == [0, 1, 2, 3]  # started again: the old run's lines are gone

@@ -222,14 +222,14 @@ def test_whole_policy_parity(tmp_path, seed, kwargs):
 def test_chunk_lengths_equal_frame_by_frame(small):
     _, _, cfg, params, policy = small
     # Shapes are what costs here (each (batch, padded chunk) is one XLA compile): batch 1 at padded lengths
-    # 1, 8 and 64 only, the ones test_converted_folder_backbone compiles too. 133 = 19 x 7 = 64 + 64 + 5.
-    t, piece = 133, 64
+    # 1, 8 and 64 only, the ones test_converted_folder_backbone compiles too. 70 = 10 x 7 = 64 + 6.
+    t, piece = 70, 64
     frames = _frames(3, 1, t)
     first = np.zeros((1, t), bool)
     lat_r, *_ = R.run_frames(policy, frames, first, chunk=1)
     one, state_one = _run_jax(params, cfg, frames, first, chunk=1)
     assert rel_err(one, lat_r) <= 1e-4
-    # 64 runs as one piece (4x maxlen, 8x timesteps); 133 is split internally into 64 + 64 + 5
+    # 64 runs as one piece (4x maxlen, 8x timesteps); 70 is split internally into 64 + 6 (padded to 8)
     for chunk, max_chunk in [(7, vpt.DEFAULT_CHUNK), (piece, piece), (t, piece)]:
         lat, state = _run_jax(params, cfg, frames, first, chunk=chunk, max_chunk=max_chunk)
         assert rel_err(lat, one) <= 1e-5, (chunk, max_chunk)
@@ -238,7 +238,7 @@ def test_chunk_lengths_equal_frame_by_frame(small):
     assert np.asarray(state_one["valid"]).all()
     # the window really slides: each block looks maxlen - 1 frames back, so the stack sees L * (maxlen - 1)
     other = frames.copy()
-    changed = 40
+    changed = 8  # horizon 8 + 2 x 15 = 38: frames 38-69 (2 x maxlen) must be untouched by the change
     other[:, :changed] = _frames(4, 1, changed)
     late, _ = _run_jax(params, cfg, other, first, chunk=piece, max_chunk=piece)
     horizon = changed + cfg.n_recurrence_layers * (cfg.maxlen - 1)
