@@ -41,7 +41,7 @@ def quiet(*_):
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("rollout")
-    S.write_dataset(root / "data", EPISODES, FRAMES, seed=0, progress=False)
+    S.write_dataset(root / "data", EPISODES, FRAMES, seed=0, progress=False, workers=2)  # the same bytes as one writer
     cfg = siglip.demo_config()
     save_converted(root / "bb", "siglip", siglip.config_to_dict(cfg), siglip.init(jax.random.PRNGKey(0), cfg),
                    source={"random_init": True})
@@ -201,7 +201,8 @@ def test_online_player_plays_in_order_says_a_failure_and_stops_when_closed(train
 
 def test_an_interrupted_rollout_keeps_its_finished_episodes(trained, played, tmp_path, monkeypatch):
     """Stopped in its second episode, the same rollouts run again play only that one, and score as if never
-    stopped; another checkpoint (another adapter) plays everything again."""
+    stopped; another checkpoint (another adapter) plays everything again (stopped once it has started: its first
+    play is the agent's first world)."""
     import threading
 
     stop = threading.Event()
@@ -239,5 +240,13 @@ def test_an_interrupted_rollout_keeps_its_finished_episodes(trained, played, tmp
     tensors[first] = tensors[first] + np.asarray(1e-3, tensors[first].dtype)
     save_file(tensors, str(ck), metadata=meta)
     shutil.copytree(out, tmp_path / "retrained" / "rollouts")
-    R.run_rollouts(tmp_path / "retrained", 1, 300, 1000, TEMPERATURE, log=quiet)
-    assert ("AgentPolicy", 1000) in played_now
+    stop.clear()
+
+    def stopped_once_it_plays(env, policy, seed, *a, **kw):  # it plays again (counted): no need to play it out
+        stop.set()
+        return counted(env, policy, seed, *a, **kw)
+
+    monkeypatch.setattr(R, "play", stopped_once_it_plays)
+    with pytest.raises(R.Stopped):
+        R.run_rollouts(tmp_path / "retrained", 1, 300, 1000, TEMPERATURE, log=quiet, stop=stop)
+    assert played_now == [("AgentPolicy", 1000)]
