@@ -11,13 +11,18 @@ import numpy as np
 import pytest
 
 from jaxadapter import probe
-from jaxadapter.backbones import load_backbone
+from jaxadapter.backbones import load_backbone, siglip
 from jaxadapter.training import demo_towers as D
 from jaxadapter.training import pretrain_vpt
 from jaxadapter.utils import flatten
 
-PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=2, vpt_lanes=2, siglip_epochs=2, siglip_stride=1,
-                         vpt_config=pretrain_vpt.tiny_config())
+# Towers smaller than the demo's, for the test's time: the tiny VPT with one CNN stack, a SigLIP tower of one 64-wide
+# layer over 32x32 frames (2x2 patches), and 4 VPT epochs (its steps cost little beside its compilation): what is
+# checked is the demo's path, not the towers' size.
+PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=4, vpt_lanes=2, siglip_epochs=2, siglip_stride=1,
+                         vpt_config=dataclasses.replace(pretrain_vpt.tiny_config(), impala_chans=(16,)),
+                         siglip_config=siglip.SiglipVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=1,
+                                                                 num_attention_heads=2, image_size=32, patch_size=16))
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +42,7 @@ def test_both_towers_load_and_say_what_they_learned(towers):
     assert len(lines) == 2 and "world 3" in lines[0] and "world 3" in lines[1]
     # the VPT line's held-out button NLL falls (its numbers are the metrics file's first and last epoch)
     first, last = D._records(vpt_dir)[0]["val"], D._records(vpt_dir)[-1]["val"]
-    assert last["nll_buttons"] < first["nll_buttons"] - 0.5  # measured: 8.95 -> 7.98
+    assert last["nll_buttons"] < first["nll_buttons"] - 0.5  # measured: 8.80 -> 6.86 (world 3), 8.57 -> 7.71 (world 4)
     assert f"{first['nll_buttons']:.2f} -> {last['nll_buttons']:.2f}" in lines[0]
     s_first, s_last = D._records(siglip_dir)[0], D._records(siglip_dir)[-1]
     assert s_last["val_loss"] < s_first["val_loss"]

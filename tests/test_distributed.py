@@ -85,7 +85,8 @@ TRAIN_SCRIPT = textwrap.dedent(
         distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
     out, devices = sys.argv[1], jax.device_count()
     cache = make_standin(n_episodes=6, length=60, dim=16, seed=3)
-    acfg = adapters.TransformerAdapterConfig(feature_dim=16, window=8, width=32, depth=1, heads=2)
+    # the FiLM adapter, small: its step compiles in about two thirds of the transformer's time, in every process
+    acfg = adapters.FilmAdapterConfig(feature_dim=16, window=8, width=16, hidden=16, depth=1, context=16)
     cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=36), epochs=2, seed=5, log_every=1)
     result = {"devices": devices}
     try:
@@ -101,7 +102,8 @@ TRAIN_SCRIPT = textwrap.dedent(
             os.kill(os.getpid(), signal.SIGKILL)
 
     with distributed.stop_if_lost():
-        record = loop.train(cache, out, cfg, resume=bool(os.environ.get("RESUME")), log=log)
+        # no curves.png (matplotlib's import and a figure per run): the runs are compared by their metrics
+        record = loop.train(cache, out, cfg, resume=bool(os.environ.get("RESUME")), log=log, last_curves=False)
     result["process"] = jax.process_index()
     result["epochs"] = record["epochs"]
     print("RESULT " + json.dumps(result))
@@ -221,7 +223,7 @@ WAIT_SCRIPT = textwrap.dedent(
     import sys, time
     from jaxadapter import distributed
 
-    distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), heartbeat_timeout_s=5)
+    distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), heartbeat_timeout_s=3)
     print("READY", flush=True)
     time.sleep(float(sys.argv[1].split(",")[int(sys.argv[4])]))  # seconds, per process
     """
@@ -230,11 +232,11 @@ WAIT_SCRIPT = textwrap.dedent(
 
 def test_a_lost_process_outside_a_collective_is_noticed_within_the_timeout(tmp_path):
     """Nobody waits in a collective: the watch over the coordination service notices the killed process within
-    its timeout (5 s here) and ends the other with one line. A process that just ends first is not lost."""
+    its timeout (3 s here) and ends the other with one line. A process that just ends first is not lost."""
     script = tmp_path / "wait.py"
     script.write_text(WAIT_SCRIPT)
     killed = _group(script, ["120,120"], [env_with(), env_with()])
-    finished = _group(script, ["8,0"], [env_with(), env_with()])  # process 1 ends normally long before process 0
+    finished = _group(script, ["5,0"], [env_with(), env_with()])  # process 1 ends normally long before process 0
     for p in killed:
         assert p.stdout.readline().strip() == "READY"
     t0 = time.monotonic()
@@ -242,7 +244,7 @@ def test_a_lost_process_outside_a_collective_is_noticed_within_the_timeout(tmp_p
     (_, err), _ = _finish(killed, timeout=60)
     assert killed[0].returncode == 2 and time.monotonic() - t0 < 20, (killed[0].returncode, err[-2000:])
     assert err.strip().splitlines()[-1] == (
-        "error: process 0 of 2 stops: the process group lost process 1: no sign of life for 5 s (it died, hangs, or "
+        "error: process 0 of 2 stops: the process group lost process 1: no sign of life for 3 s (it died, hangs, or "
         "its host is unreachable); start every process again with the same command (train.py: add --resume) to "
         "continue")
     outs = _finish(finished, timeout=120)

@@ -4,6 +4,7 @@ the camera is the only thing that moves the image, the recipe's IDM learns the c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -20,7 +21,10 @@ from jaxadapter.training import idm as T
 from jaxadapter.utils import flatten
 
 TC = T.IDMTrainConfig(window=8, stride=8, batch=2, epochs=2, lr=3e-3)
-CFG = I.small_config(hidsize=32, width=1, img=32, heads=2, window=8)
+# As small as the IDM's structure allows (one CNN stack of 8 channels, one transformer block, 16x16 frames): XLA:CPU's
+# compilation of its gradient is most of the test's time, and it grows with the layers, not their widths.
+_SMALL = I.small_config(hidsize=16, width=1, img=16, heads=2, window=8, chans=(8,), conv3d_out=8)
+CFG = dataclasses.replace(_SMALL, net=dataclasses.replace(_SMALL.net, n_recurrence_layers=1))
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +45,7 @@ def test_head_accuracy_counts_change_steps():
     assert acc["exact"] == 0.75 and acc["exact_change"] == 0.0 and acc["camera"] == 1.0
 
 
-@pytest.mark.slow  # XLA:CPU compiles the IDM's gradient in about a minute
+@pytest.mark.slow  # XLA:CPU compiles the IDM's gradient (about 10 s of CPU at this size)
 def test_fit_resume_and_label(data, tmp_path):
     full = T.fit(data, tmp_path / "full", CFG, TC, progress=False, log=lambda s: None)
     assert full["epoch"] == 2 and np.isfinite(full["train_loss"])
@@ -62,7 +66,7 @@ def test_fit_resume_and_label(data, tmp_path):
     a, b = load_idm(tmp_path / "full"), load_idm(tmp_path / "cut")
     fa, fb = flatten(a.params), flatten(b.params)
     assert fa.keys() == fb.keys() and all(np.array_equal(fa[k], fb[k]) for k in fa)
-    assert a.window == 8 and a.input_size == (32, 32)
+    assert a.window == 8 and a.input_size == (16, 16)
 
 
 def write_camera_world(folder, episodes: int, frames: int, seed: int = 0, size: int = 64, px_per_bin: int = 2,

@@ -22,7 +22,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..backbones import vpt
+from ..backbones import siglip, vpt
+from ..backbones.checkpoints import save_converted
 from ..data import synthetic
 from ..utils import atomic_write_json
 from . import pretrain_siglip, pretrain_vpt
@@ -42,6 +43,7 @@ class DemoPretraining:
     siglip_batch: int = 16  # small batches, more steps: at 64 a pair the loss barely leaves its floor in this budget
     siglip_lr: float = 5e-4  # measured on the probes: 2e-3 loses the GUI and the crosshair against the random tower
     vpt_config: vpt.VPTConfig = field(default_factory=vpt.demo_config)  # the random demo tower's shape
+    siglip_config: siglip.SiglipVisionConfig = field(default_factory=siglip.demo_config)  # the same, SigLIP's
 
     def vpt_train(self) -> pretrain_vpt.PretrainConfig:
         return pretrain_vpt.PretrainConfig(batch=self.vpt_lanes, epochs=self.vpt_epochs)
@@ -64,6 +66,8 @@ def _records(out: Path) -> list[dict]:
 def _part(plan: DemoPretraining, tower: str) -> dict:
     """What of ``plan`` a tower's pretraining depends on: the world and its own ``tower_*`` settings."""
     d = json.loads(json.dumps(dataclasses.asdict(plan)))
+    if plan.siglip_config == siglip.demo_config():  # the demo's own tower: recorded as before the field was added
+        del d["siglip_config"]
     return {k: v for k, v in d.items() if not k.startswith(("vpt_", "siglip_")) or k.startswith(tower + "_")}
 
 
@@ -118,6 +122,22 @@ def _siglip_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str
             f"text -> frame recall@5 {last['recall@5']:.3f} (chance {last['chance@5']:.3f}) over unseen captions too")
 
 
+def _siglip_init(plan: DemoPretraining, weights_dir: Path) -> str | None:
+    """Where the SigLIP pretraining starts: None for the demo's tower (pretrain_siglip's own random
+    :func:`~jaxadapter.backbones.siglip.demo_config` tower), else a folder of a random ``plan.siglip_config`` tower
+    made as that one is (the same seed, the demo's preprocessing)."""
+    if plan.siglip_config == siglip.demo_config():
+        return None
+    import jax
+
+    cfg = plan.siglip_config
+    init = weights_dir / f".{SIGLIP_NAME}-init"
+    seed = plan.siglip_train().seed
+    save_converted(init, "siglip", siglip.demo_folder_config(cfg), jax.device_get(siglip.init(jax.random.PRNGKey(seed), cfg)),
+                   source={"random": {"seed": seed}})
+    return str(init)
+
+
 def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = DemoPretraining(), progress: bool = True,
                     log=print) -> tuple[Path, Path]:
     """Write the pretraining world into ``data_dir`` and pretrain both towers into ``weights_dir`` (each once:
@@ -130,7 +150,8 @@ def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = D
         ("vpt", vpt_out, _vpt_line,
          lambda **kw: pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), **kw)),
         ("siglip", siglip_out, _siglip_line,
-         lambda **kw: pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(), **kw)),
+         lambda **kw: pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(),
+                                               init=_siglip_init(plan, weights_dir), **kw)),
     )
     for tower, out, line, fit in towers:
         took = None
