@@ -107,3 +107,12 @@ def test_tiny_recipe(tiny):
     # with the earlier IDM; on its argmax labels this size had no training step, the default size 12.747 against 1.766)
     assert truth["val_ce"] < r["baselines"]["prior"]["val_ce"] - 0.2
     assert r["val_ce_gap"] < 0.10
+    # stage 4: the tiny VPT-shaped tower pretrained on the IDM's draws and on the true labels, an adapter on each
+    # (and on the random tower), all validated on the same true-labelled windows as above
+    towers = r["towers"]["runs"]
+    assert set(towers) == {"true_labels", "idm_labels", "random"} and towers["random"]["pretraining"] is None
+    for label in ("true_labels", "idm_labels"):
+        assert np.isfinite(towers[label]["pretraining"]["nll_buttons"])
+    ce = {k: v["adapter"]["val_ce"] for k, v in towers.items()}
+    assert r["towers"]["val_ce_gap"] == pytest.approx(ce["idm_labels"] / ce["true_labels"] - 1)
+    assert r["towers"]["val_ce_gap"] < 0.10  # measured: TOWER_GAP
