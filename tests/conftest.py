@@ -45,9 +45,11 @@ def rng():
 
 # The files that take longest start first (longest first, as measured with --durations=0), so that with several
 # workers (pytest -n) no long one is left running alone at the end; the rest keep their order.
-SLOW_FIRST = ("test_distributed.py", "test_train_cli.py", "test_rollout.py", "test_features.py", "test_vpt.py",
-              "test_precision.py", "test_training.py", "test_cli.py", "test_siglip.py", "test_adapters.py",
-              "test_readme.py", "test_agent.py")
+SLOW_FIRST = ("test_rollout.py", "test_train_cli.py", "test_distributed.py", "test_siglip.py", "test_demo_towers.py",
+              "test_vpt.py", "test_pretrain_vpt.py", "test_copycat.py", "test_features.py", "test_precision.py",
+              "test_pretrain_siglip.py", "test_agent.py", "test_idm.py", "test_cli.py", "test_adapters.py",
+              "test_siglip_text.py", "test_training.py", "test_idm_training.py", "test_readme.py", "test_losses.py",
+              "test_bootstrap.py", "test_siglip_preprocess.py")
 
 
 def pytest_collection_modifyitems(items):

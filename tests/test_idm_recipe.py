@@ -115,4 +115,5 @@ def test_tiny_recipe(tiny):
         assert np.isfinite(towers[label]["pretraining"]["nll_buttons"])
     ce = {k: v["adapter"]["val_ce"] for k, v in towers.items()}
     assert r["towers"]["val_ce_gap"] == pytest.approx(ce["idm_labels"] / ce["true_labels"] - 1)
-    assert r["towers"]["val_ce_gap"] < 0.10  # measured: TOWER_GAP
+    # measured: 3.4737 against 3.4752 (0.04% below; the random tower 3.4710: at this size no tower adds anything)
+    assert r["towers"]["val_ce_gap"] < 0.10
