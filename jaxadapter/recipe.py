@@ -231,9 +231,14 @@ def summarise(scores: dict, truth: dict, idm: dict, val: list) -> dict:
     validation windows), and how far the IDM-labelled run's val CE is above the true-labelled one's."""
     runs = {label: _last_epoch(summary) for label, summary in (("true_labels", truth), ("idm_labels", idm))}
     base = {k: {m: v.get(m) for m in VAL_KEYS} for k, v in truth["baselines"].items()}
-    gap = runs["idm_labels"]["val_ce"] / runs["true_labels"]["val_ce"] - 1.0
     return {**scores, "adapter": runs, "baselines": base, "val_episodes": sorted(val),
-            "val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
+            **_goal(runs["idm_labels"], runs["true_labels"])}
+
+
+def _goal(ours: dict, truth: dict) -> dict:
+    """How far the IDM-labelled run's val CE is above the true-labelled one's, and whether within the 10% goal."""
+    gap = ours["val_ce"] / truth["val_ce"] - 1.0
+    return {"val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
 
 
 def _last_epoch(summary: dict) -> dict:
@@ -249,8 +254,7 @@ def summarise_towers(towers: dict) -> dict:
         pre = None if record is None else {k: record["val"].get(k) for k in ("nll_buttons", "nll_camera",
                                                                                  "acc_buttons", "acc_camera")}
         rows[label] = {"pretraining": pre, "adapter": _last_epoch(summary)}
-    gap = rows["idm_labels"]["adapter"]["val_ce"] / rows["true_labels"]["adapter"]["val_ce"] - 1.0
-    return {"runs": rows, "val_ce_gap": gap, "goal_within_10pct": bool(gap <= 0.10)}
+    return {"runs": rows, **_goal(rows["idm_labels"]["adapter"], rows["true_labels"]["adapter"])}
 
 
 def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progress: bool = True) -> dict:
@@ -281,7 +285,8 @@ def run(out, cfg: RecipeConfig = RecipeConfig(), backbone=None, log=print, progr
     if towers:
         result["towers"] = summarise_towers(towers)
     total = time.perf_counter() - t0
-    result["seconds"] = {"idm_training": round(t_idm, 1), "towers": round(total - t_adapters, 1), "total": round(total, 1)}
+    result["seconds"] = {"idm_training": round(t_idm, 1), "towers": round(total - t_adapters, 1),
+                         "total": round(total, 1)}
     result["config"] = dataclasses.asdict(cfg)
     atomic_write_json(out / f"recipe{cfg.tag}.json", result)
     return result
@@ -326,5 +331,5 @@ def _gap_line(what: str, result: dict) -> str:
             f"(goal: within 10%: {'met' if result['goal_within_10pct'] else 'not met'})")
 
 
-__all__ = ["RecipeConfig", "split_world", "idm_scores", "adapter_folders", "demo_backbone", "train_adapter",
-           "summarise", "run", "format_table"]
+__all__ = ["RecipeConfig", "split_world", "idm_scores", "adapter_folders", "tower_folders", "random_tower",
+           "tower_stage", "demo_backbone", "train_adapter", "summarise", "summarise_towers", "run", "format_table"]
