@@ -72,9 +72,10 @@ class RecipeConfig:
     val_fraction: float = 0.25
     seed: int = 0
     # how the IDM labels (jaxadapter.label.draw_labels): draws from its distribution, each head keeping its random
-    # number 4 frames on average (measured at the default size: val CE 1.898 against 1.766 true-labelled; hold 1,
-    # 8, 32: 2.941, 1.989, 2.271; the argmax, OpenAI's labelling: 12.747, its labels hold 3 button classes, no turn;
-    # all with tiny_config's earlier IDM: /255 input, a 16-channel 3-D conv, temperature 4; not yet remeasured)
+    # number 4 frames on average (measured at the default size with today's tiny_config: val CE 1.8340 against 1.7659
+    # true-labelled, benchmarks/results/xeon-avx512-amx-2vcpu/idm_recipe.txt; with the earlier IDM, /255 input, a
+    # 16-channel 3-D conv, temperature 4: hold 1, 4, 8, 32: 2.941, 1.898, 1.989, 2.271, and the argmax, OpenAI's
+    # labelling, 12.747: its labels held 3 button classes and no turn)
     labels: str = "sample"
     hold: float = 4.0
     # stage 4: the VPT-shaped tower pretrained on the IDM's labels and on the true ones (the demo's BC settings)
