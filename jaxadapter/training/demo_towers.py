@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..backbones import siglip, vpt
-from ..backbones.checkpoints import save_converted
 from ..data import synthetic
 from ..utils import atomic_write_json
 from . import pretrain_siglip, pretrain_vpt
@@ -122,22 +121,6 @@ def _siglip_line(out: Path, plan: DemoPretraining, seconds: float | None) -> str
             f"text -> frame recall@5 {last['recall@5']:.3f} (chance {last['chance@5']:.3f}) over unseen captions too")
 
 
-def _siglip_init(plan: DemoPretraining, weights_dir: Path) -> str | None:
-    """Where the SigLIP pretraining starts: None for the demo's tower (pretrain_siglip's own random
-    :func:`~jaxadapter.backbones.siglip.demo_config` tower), else a folder of a random ``plan.siglip_config`` tower
-    made as that one is (the same seed, the demo's preprocessing)."""
-    if plan.siglip_config == siglip.demo_config():
-        return None
-    import jax
-
-    cfg = plan.siglip_config
-    init = weights_dir / f".{SIGLIP_NAME}-init"
-    seed = plan.siglip_train().seed
-    save_converted(init, "siglip", siglip.demo_folder_config(cfg), jax.device_get(siglip.init(jax.random.PRNGKey(seed), cfg)),
-                   source={"random": {"seed": seed}})
-    return str(init)
-
-
 def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = DemoPretraining(), progress: bool = True,
                     log=print) -> tuple[Path, Path]:
     """Write the pretraining world into ``data_dir`` and pretrain both towers into ``weights_dir`` (each once:
@@ -151,7 +134,7 @@ def pretrain_towers(data_dir: Path, weights_dir: Path, plan: DemoPretraining = D
          lambda **kw: pretrain_vpt.fit(data_dir, vpt_out, plan.vpt_config, plan.vpt_train(), **kw)),
         ("siglip", siglip_out, _siglip_line,
          lambda **kw: pretrain_siglip.pretrain(data_dir, siglip_out, plan.siglip_train(),
-                                               init=_siglip_init(plan, weights_dir), **kw)),
+                                               vision_config=plan.siglip_config, **kw)),
     )
     for tower, out, line, fit in towers:
         took = None

@@ -374,10 +374,11 @@ def tokenizer_of(folder) -> tuple[tuple[str, ...], int]:
 # -------------------------------------------------------------------------------------------- the run
 
 
-def _start(init: str | None, seed: int):
-    """The vision tower to start from: ``(kind, vcfg, preprocessing, vision params, text tree or None, where)``."""
+def _start(init: str | None, seed: int, vision_config: siglip.SiglipVisionConfig | None = None):
+    """The vision tower to start from: ``(kind, vcfg, preprocessing, vision params, text tree or None, where)``;
+    without ``init`` a random ``vision_config`` tower (default :func:`~jaxadapter.backbones.siglip.demo_config`)."""
     if init is None:
-        vcfg = siglip.demo_config()
+        vcfg = vision_config or siglip.demo_config()
         pre = siglip.Preprocessing.from_dict(siglip.demo_folder_config(vcfg)["preprocessing"], "demo")
         return "siglip", vcfg, pre, siglip.init(jax.random.PRNGKey(seed), vcfg), None, "random demo tower"
     kind, config, params, _ = load_converted(init)
@@ -395,11 +396,12 @@ def _start(init: str | None, seed: int):
 
 
 def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: str | None = None, resume: bool = False,
-             overwrite: bool = False, progress: bool = True, log=print, on_step=None) -> dict:
+             overwrite: bool = False, progress: bool = True, log=print, on_step=None,
+             vision_config: siglip.SiglipVisionConfig | None = None) -> dict:
     """Pretrain both towers on the synthetic recordings of ``data_dir`` into the converted folder ``out_dir``
     (see the module docstring); ``init``: a converted SigLIP folder whose vision tower (and text tower, when it
-    has one of the same vocabulary) to start from, else a random :func:`~jaxadapter.backbones.siglip.demo_config`
-    tower. ``resume`` continues a run of the same options after its last finished epoch, ``overwrite`` starts
+    has one of the same vocabulary) to start from, else a random tower of ``vision_config`` (default
+    :func:`~jaxadapter.backbones.siglip.demo_config`). ``resume`` continues a run of the same options after its last finished epoch, ``overwrite`` starts
     it again (:func:`~jaxadapter.training.checkpoint.claim_pretrain_dir`). ``on_step(epoch, step)``
     is called after each step (tests interrupt runs with it). Returns the history's last record."""
     out = Path(out_dir)
@@ -410,7 +412,9 @@ def pretrain(data_dir, out_dir, cfg: PretrainConfig = PretrainConfig(), init: st
         raise TrainError(f"{data_dir}: {len(episodes)} recording(s); {n_val} held out for validation leave none to "
                          "train on (write more episodes or pass a smaller --val-fraction)")
     train_eps, val_eps = episodes[:-n_val], episodes[-n_val:]
-    kind, vcfg, pre, vision, text, started = _start(init, cfg.seed)
+    if init is not None and vision_config is not None:
+        raise TrainError(f"{init}: a tower to start from and a vision configuration for a new one; give one of them")
+    kind, vcfg, pre, vision, text, started = _start(init, cfg.seed, vision_config)
     tcfg = text_config_for(vcfg, cfg)
     if text is not None:
         try:
