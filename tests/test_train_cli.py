@@ -319,12 +319,19 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
     assert (runs / f"{data.name}-{siglip_bb.name}-transformer" / "summary.json").is_file()
     capsys.readouterr()
 
+    # the demo's four episodes and a fifth, torn one (a copy of the last, one line cut short): the four that are
+    # read are the grid's, so the split, the windows and the schedule's length are too and the grid's compiled
+    # steps serve this run (three episodes would compile them again: ~9 of this test's ~11 s), and so do the
+    # floor's draws (their key is the episodes' simulations and targets, not the folder)
     second = tmp_path / "second"
     shutil.copytree(data, second)
-    jsonl = sorted(second.rglob("*.jsonl"))[-1]
-    lines = jsonl.read_text().splitlines()
+    last = sorted(second.rglob("*.jsonl"))[-1]
+    jsonl = last.with_name("zz-torn-" + last.name)
+    shutil.copyfile(last.with_suffix(".mp4"), jsonl.with_suffix(".mp4"))
+    lines = last.read_text().splitlines()
     lines[5] = lines[5][:-7]  # a torn line
     jsonl.write_text("\n".join(lines) + "\n")
+    shutil.copytree(root / "cache" / "oracle", tmp_path / "oracle")
     argv = ["--data", str(second), "--cache", str(tmp_path / "cache")] + common
     assert train.main(argv) == 1
     err = capsys.readouterr().err
@@ -334,7 +341,7 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
     summary = json.loads((run / "summary.json").read_text())
     assert len(summary["left_out"]) == 1 and str(jsonl) in summary["left_out"][0]
     split = json.loads((run / "siglip2-transformer" / "run.json").read_text())["split"]
-    assert len(split["train"]) + len(split["val"]) == 3
+    assert sorted(split["train"] + split["val"]) == sorted(p.stem for p in data.glob("*.jsonl"))  # the other four
 
     assert train.main(argv + ["--resume", "--skip-bad"]) == 0  # accepted: still said, exit 0
     err = capsys.readouterr().err
