@@ -29,7 +29,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks.common import DotPeak, interleave, load, report  # noqa: E402
+from benchmarks.common import KEEPS_FREED_MEMORY, DotPeak, interleave, load, page_faults, report  # noqa: E402
 from jaxadapter.backbones import idm  # noqa: E402
 from jaxadapter.backbones.checkpoints import assign_strict  # noqa: E402
 from jaxadapter.label import read_video  # noqa: E402
@@ -83,7 +83,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     kwargs = LAYOUTS[args.layout]
     print(f"cores {os.cpu_count()}, torch threads {args.threads}, jax {jax.__version__} ({jax.default_backend()}), "
-          f"torch {torch.__version__}; load average before: {load()}")
+          f"torch {torch.__version__}; load average before: {load()}; freed memory kept (jaxadapter.allocator): "
+          f"{KEEPS_FREED_MEMORY}")
     policy, cfg, params, sd = build(kwargs)
     models = {p: idm.InverseDynamicsModel(cfg, params, precision=p) for p in ("fp32", "bf16")}
     h, w = cfg.frame_shape[:2]
@@ -112,11 +113,13 @@ def main() -> None:
             f"{peer_name} fp32": lambda: out.__setitem__("peer", peer.log_probs(frames)),
         }
         times = interleave(contenders, args.rounds, peak)
+        faults = {k: page_faults(f) for k, f in contenders.items()}
     fps = {k: n / min(v) for k, v in times.items()}
     err = max(float(np.abs(np.exp(out["jax fp32"][k]) - np.exp(out["peer"][k])).max()) for k in ("buttons", "camera"))
     agree = np.mean([(out["jax bf16"][k].argmax(-1) == out["jax fp32"][k].argmax(-1)).mean() for k in ("buttons", "camera")])
     print(f"\n{idm.flops_per_frame(cfg) / 1e9:.2f} GFLOP/frame; max |p jax fp32 - p peer| {err:.1e}; "
           f"argmax agreement jax bf16 vs fp32 {agree:.4f}")
+    print("  page faults a pass over the frames: " + ", ".join(f"{k} {v:,}" for k, v in faults.items()))
     report([(k, "bf16" if "bf16" in k else "fp32", v) for k, v in fps.items()], idm.flops_per_frame(cfg), peak)
     for k in ("jax fp32", "jax bf16"):
         print(f"  {k} / {peer_name} fp32: {fps[k] / fps[f'{peer_name} fp32']:.2f}x")

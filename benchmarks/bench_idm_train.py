@@ -33,7 +33,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import DotPeak, interleave, load, report  # noqa: E402
+from benchmarks.common import KEEPS_FREED_MEMORY, DotPeak, interleave, load, page_faults, report  # noqa: E402
 from jaxadapter.backbones import idm as I  # noqa: E402
 from jaxadapter.backbones import vpt  # noqa: E402
 from jaxadapter.training import idm as T  # noqa: E402
@@ -67,7 +67,8 @@ def contender(cfg: I.IDMConfig, batch: int, steps: int, precision: str, options,
         jax.block_until_ready(m)
 
     run()  # warm-up
-    return run, float(cost.get("flops", float("nan"))), compile_s
+    faults = page_faults(run) / steps
+    return run, float(cost.get("flops", float("nan"))), compile_s, faults
 
 
 def main() -> None:
@@ -78,7 +79,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=5, help="steps per round")
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
-    print(f"cores {os.cpu_count()}, jax {jax.__version__} ({jax.default_backend()}); load average before: {load()}")
+    print(f"cores {os.cpu_count()}, jax {jax.__version__} ({jax.default_backend()}); load average before: {load()}; "
+          f"freed memory kept (jaxadapter.allocator): {KEEPS_FREED_MEMORY}")
     peak = DotPeak(torch_too=False)
     for name in args.models:
         cfg = MODELS[name]()
@@ -87,9 +89,9 @@ def main() -> None:
         runs, xla = {}, {}
         for v in args.variants:
             precision, options = VARIANTS[v]
-            runs[v], flops, compile_s = contender(cfg, args.batch, args.steps, precision, options)
+            runs[v], flops, compile_s, faults = contender(cfg, args.batch, args.steps, precision, options)
             xla[v] = flops / per_step
-            print(f"{name} {v}: compiled in {compile_s:.1f} s")
+            print(f"{name} {v}: compiled in {compile_s:.1f} s; {faults:,.0f} page faults a step")
         times = interleave(runs, args.rounds, peak)
         h, w, _ = cfg.frame_shape
         print(f"\n{name}: {h}x{w} frames, window {cfg.net.timesteps}, batch {args.batch} ({per_step} frames a step), "

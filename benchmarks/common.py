@@ -9,9 +9,23 @@ the rounds: fp32 x fp32 for the fp32 contenders, bf16 x bf16 accumulating in fp3
 from __future__ import annotations
 
 import os
+import resource
 import time
 
 import numpy as np
+
+from jaxadapter.allocator import keep_freed_memory
+
+# The benchmarks' processes keep what XLA frees, as every command's does (jaxadapter.allocator); both contenders of a
+# benchmark share the process, and so the setting.
+KEEPS_FREED_MEMORY = keep_freed_memory()
+
+
+def page_faults(fn) -> int:
+    """Minor page faults of this process while ``fn()`` runs (pages the kernel had to give it afresh)."""
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    fn()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
 
 
 def load() -> str:

@@ -36,6 +36,7 @@ import sys
 import threading
 from collections.abc import Callable
 
+from .allocator import keep_freed_memory
 from .errors import JaxAdapterError
 
 EXIT_ERROR = 2
@@ -46,11 +47,13 @@ _program = False  # whether start() saw this process run a command as its progra
 def start(module_name: str, parse: Callable[[], object], resume_hint: str = "nothing was written; run the same command again") -> None:
     """At the top of a command's file, before its heavy imports: when it runs as the program (``module_name ==
     "__main__"``), Ctrl-C ends it at once with one line and exit 130, and ``parse()`` checks its flags
-    (argparse exits on ``--help`` or a bad value). Imported as a module, nothing happens."""
+    (argparse exits on ``--help`` or a bad value), and the C allocator keeps what XLA frees
+(:func:`jaxadapter.allocator.keep_freed_memory`). Imported as a module, nothing happens."""
     if module_name != "__main__":
         return
     global _program
     _program = True
+    keep_freed_memory()  # before jax starts its threads (jaxadapter.allocator)
     line = f"interrupted; {resume_hint}\n".encode()
 
     def stop(signum, frame):  # nothing to clean up yet; exit before a traceback from inside an import

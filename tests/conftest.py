@@ -12,6 +12,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _made
     atexit.register(shutil.rmtree, _made, ignore_errors=True)
 
+from jaxadapter.allocator import keep_freed_memory  # noqa: E402
+
+keep_freed_memory()  # as every command does, before jax starts its threads (each worker imports this file first)
+
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
