@@ -152,8 +152,12 @@ def _adapter_batch(cfg, b=32, seed=0):
 
 @pytest.mark.parametrize("kind", ["transformer", "film"])
 def test_adapter_mixed_precision_loss_and_gradients(kind):
-    cfg32 = adapters.make_config(kind, 1024, 8)
-    cfg16 = adapters.make_config(kind, 1024, 8, precision="bf16")
+    # The transformer at its default width with one block: the query-only last block, which every step runs and
+    # which holds every product of a block; a second, full block takes its two compiles from 3.4 to 8.6 s (-n 0)
+    # and moves the measured numbers below by little (loss 1.4e-5, gradient cosine 0.99999 with it)
+    widths = {"depth": 1} if kind == "transformer" else {}
+    cfg32 = adapters.make_config(kind, 1024, 8, **widths)
+    cfg16 = adapters.make_config(kind, 1024, 8, precision="bf16", **widths)
     params = adapters.init(jax.random.PRNGKey(1), cfg32)
     # open the gates / FiLM generator so that every path carries signal into the comparison
     params = jax.tree_util.tree_map(lambda x: x + 0.05 if x.ndim <= 1 and x.size == 1 else x, params)
@@ -170,10 +174,10 @@ def test_adapter_mixed_precision_loss_and_gradients(kind):
     assert bl16.dtype == jnp.float32 and l16.dtype == jnp.float32
     leaves32, leaves16 = jax.tree_util.tree_leaves(g32), jax.tree_util.tree_leaves(g16)
     assert all(g.dtype == jnp.float32 for g in leaves16)  # float32 master weights get float32 gradients
-    assert abs(float(l16) - float(l32)) / float(l32) < 1e-3  # measured ~1e-5
+    assert abs(float(l16) - float(l32)) / float(l32) < 1e-3  # measured 2.0e-5 (transformer), 1.7e-5 (film)
     flat32 = np.concatenate([np.ravel(g) for g in leaves32])
     flat16 = np.concatenate([np.ravel(g) for g in leaves16])
-    assert _cosine_rows(flat32, flat16) > 0.999  # measured > 0.9999
+    assert _cosine_rows(flat32, flat16) > 0.999  # measured 0.99999 (both)
 
 
 def test_adapter_precision_is_validated():
