@@ -373,7 +373,22 @@ def forward_window(params: dict, cfg: IDMConfig, frames_bthwc, n_valid=None, mic
 
 @functools.cache
 def _forward_window_jit():
-    return jax.jit(forward_window, static_argnums=(1,), compiler_options=vpt._cpu_compiler_options())
+    return jax.jit(forward_window, static_argnums=(1,), static_argnames=("microbatch",),
+                   compiler_options=vpt._cpu_compiler_options())
+
+
+WHOLE_WINDOW_BYTES = 16 << 20  # a window whose CNN activations stay under this runs its CNN on every frame at once
+
+
+def labelling_microbatch(cfg: IDMConfig) -> int | None:
+    """Frames per CNN step when labelling: ``None`` (the whole window at once) when the window's largest activation,
+    float32 at full resolution with the 3-D conv's or the first stack's channels, stays under
+    :data:`WHOLE_WINDOW_BYTES`, else :data:`CNN_MICROBATCH`. A small IDM's CNN is dozens of small steps a frame, each
+    with the runtime's fixed cost; the 128-frame window of ``bench_idm.py``'s small layout (8 MB) labelled 2023
+    frames/s at once against 1725 four frames at a time (2-core Xeon, beside other work)."""
+    h, w, c = cfg.net.img_shape
+    largest = 4 * h * w * max(c, cfg.net.chans[0]) * cfg.net.timesteps
+    return None if largest <= WHOLE_WINDOW_BYTES else CNN_MICROBATCH
 
 
 def windows(n: int, size: int = WINDOW, tail: str = "overlap") -> list[tuple[int, int, int]]:
@@ -433,6 +448,7 @@ class InverseDynamicsModel:
         self.path = path
         self.input_size = config.frame_shape[:2]
         self.window = config.net.timesteps
+        self.microbatch = labelling_microbatch(config)
         self.identity = params_digest({k: np.asarray(v) for k, v in flatten(params).items()}, config.to_json())
         self.num_params = nn.count_params(params)
         self.params = with_precision(params, precision)
@@ -465,7 +481,8 @@ class InverseDynamicsModel:
             raise ValueError(f"an IDM window holds 1..{self.window} frames, got {t}")
         if t < self.window:
             frames = np.concatenate([frames, np.zeros((self.window - t, *frames.shape[1:]), np.uint8)])
-        _, out = _forward_window_jit()(self.params, self.config, jnp.asarray(frames[None]), jnp.int32(t))
+        _, out = _forward_window_jit()(self.params, self.config, jnp.asarray(frames[None]), jnp.int32(t),
+                                       microbatch=self.microbatch)
         return {k: np.asarray(v[0, :t]) for k, v in out.items()}
 
     def log_probs(self, frames, tail: str = "overlap", on_window=None) -> dict[str, np.ndarray]:
@@ -541,6 +558,6 @@ def flops_per_frame(cfg: IDMConfig) -> float:
 __all__ = [
     "IDMConfig", "WINDOW", "IDM_ACTION_TRANSFORMER", "released_4x_kwargs", "small_config", "param_spec", "init",
     "abstract", "param_shapes", "with_precision", "conv3d", "encode_window", "transformer", "heads",
-    "forward_window", "windows", "convert_checkpoint", "InverseDynamicsModel", "predict", "sample",
-    "flops_per_frame",
+    "forward_window", "WHOLE_WINDOW_BYTES", "labelling_microbatch", "windows", "convert_checkpoint",
+    "InverseDynamicsModel", "predict", "sample", "flops_per_frame",
 ]
