@@ -60,8 +60,9 @@ def demo_layout(tmp_path_factory):
     here = os.getcwd()
     os.chdir(root)  # the demo trains where its relative weights/ path holds (run.json records it absolute too)
     try:
-        training.train(cache, root / "runs" / "default" / "vpt-transformer", dataclasses.replace(CFG, epochs=1),
-                       log=lambda m: None)
+        # test_training's configuration on its stand-in's shapes, as test_agent and test_bootstrap train it: the same
+        # compiled step (a schedule's length is compiled in; one epoch less would compile another)
+        training.train(cache, root / "runs" / "default" / "vpt-transformer", CFG, log=lambda m: None)
     finally:
         os.chdir(here)
     return root, ep
