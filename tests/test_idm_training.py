@@ -135,21 +135,20 @@ def test_the_camera_worlds_frames_hold_the_answer_where_the_reader_puts_it(tmp_p
         assert change.sum() >= 5 and not np.all(found[1:] == bins[:-2], 1)[change].any()  # off by one: every change missed
 
 
-# The known answer: 400 episodes x 48 frames, each a 32-pixel view of its own texture (grain 16 on a 128-pixel torus)
-# moved 2 pixels a bin, read at 16x16: one camera bin moves the image 1 pixel (the least the issue allows), so a turn of
-# bin 0 or 10 moves it 5 of its 16 pixels. The IDM is the recipe's (T.tiny_config at 16x16: centred input, 64-channel
-# 3-D conv, temperature 1), 4 epochs of 16-frame windows, 2 a step (2,160 steps), lr 1e-3, 40 episodes (1,920 frames)
-# held out. Measured beside other work on the 2-core Xeon (load 4-6): this test, 123 s: camera 0.4307 against 0.3870
-# all-null, on change steps 0.3675 against 0.3204 (+0.044, +0.047); the same world under other episode names (another
-# split, benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt): +0.066 both, and +0.066 both in a world of grain 8.
-# What it learned is whether the view moves, not by how much (null frames 0.37 bins off on average, moving ones
-# 2.4-4.9): batch 1 or 4, lr 2e-3, a (3, 3, 3) or (3, 5, 5) 3-D kernel, ImpalaCNN channels (32, 32) all stay on that
-# plateau in this budget; at 32x32 the IDM left it after about 800 steps of 64 frames (0.689 after 9 min). So the test
-# asserts what it reliably reaches, under half its least measured lead over all-null, and the issue's 0.9 is a strict
-# expected failure.
-CAMERA_WORLD = dict(episodes=400, frames=48, seed=0, size=32, px_per_bin=2, panorama=128, grain=16)
-CAM_MARGIN, CHANGE_MARGIN = 0.02, 0.02  # above all-null, overall and on change steps
-CAMERA_TC = T.IDMTrainConfig(window=16, stride=16, batch=2, epochs=4, lr=1e-3, val_fraction=0.1)
+# The known answer: 400 episodes x 48 frames, each a 64-pixel view of its own texture (grain 16 on a 256-pixel torus)
+# moved 2 pixels a bin, read at 32x32: one camera bin moves the image 1 pixel (the least the issue allows), so a turn of
+# bin 0 or 10 moves it 5 of its 32 pixels. The IDM is the recipe's (T.tiny_config at 32x32: centred input, 64-channel
+# 3-D conv, temperature 1), 16 epochs of 16-frame windows, 4 a step (4,320 steps), lr 1e-3, 40 episodes (1,920 frames)
+# held out. Measured on the 2-core Xeon beside other work (load 3-4), 729 s: camera 0.9266 against 0.3406 all-null, on
+# change steps 0.9059 against 0.2918. Camera on change steps by epoch: 0.33, 0.37, 0.38 (the plateau where it tells a
+# turn from none but not its size), 0.56, 0.64, 0.68, 0.71, 0.82, 0.84, 0.87, 0.88, 0.8995 (epoch 12), 0.90, 0.91, 0.91,
+# 0.9059. The same run on an 8-epoch schedule stopped at 0.7002 (455 s); at 16x16 (1 pixel a bin, 5 of 16) 4 epochs
+# stayed on the plateau (benchmarks/results/xeon-avx512-amx-2vcpu/idm_configs.txt). Its margin over 0.9 is thin (0.006
+# on change steps): a CPU whose float rounding differs may land either side.
+CAMERA_WORLD = dict(episodes=400, frames=48, seed=0, size=64, px_per_bin=2, panorama=256, grain=16)
+CAMERA_READ = (32, 32)
+CAM_MARGIN, CHANGE_MARGIN = 0.30, 0.30  # above all-null, overall and on change steps: half the measured +0.59, +0.61
+CAMERA_TC = T.IDMTrainConfig(window=16, stride=16, batch=4, epochs=16, lr=1e-3, val_fraction=0.1)
 
 
 @pytest.fixture(scope="module")
@@ -157,9 +156,9 @@ def camera_run(tmp_path_factory):
     """The recipe's IDM fitted to the camera world: (validation accuracy, all-null labelling's on the same frames)."""
     d = tmp_path_factory.mktemp("camera-world")
     written = write_camera_world(d, **CAMERA_WORLD)
-    episodes = T.load_labelled(d, (16, 16))
+    episodes = T.load_labelled(d, CAMERA_READ)
     assert all(np.array_equal(e[3], b) for e, b in zip(episodes, written))  # the reader's bins are the world's
-    last = T.fit(d, d / "idm", T.tiny_config(img=16, window=CAMERA_TC.window), CAMERA_TC, progress=False,
+    last = T.fit(d, d / "idm", T.tiny_config(img=CAMERA_READ[0], window=CAMERA_TC.window), CAMERA_TC, progress=False,
                  log=lambda s: None)
     _, held = T.split([e[0] for e in episodes], CAMERA_TC.val_fraction, CAMERA_TC.seed)
     bins = np.concatenate([written[i] for i in held])
@@ -168,7 +167,7 @@ def camera_run(tmp_path_factory):
     return last["val"], null
 
 
-RECIPE_SWITCH = pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 2 min of training; "
+RECIPE_SWITCH = pytest.mark.skipif(not os.environ.get("JAXADAPTER_RECIPE_TEST"), reason="about 12 min of training; "
                                    "set JAXADAPTER_RECIPE_TEST=1 to run it with the recipe's test")
 
 
@@ -183,8 +182,6 @@ def test_the_recipes_idm_learns_the_camera_where_only_the_camera_moves_the_image
 
 @pytest.mark.slow
 @RECIPE_SWITCH
-@pytest.mark.xfail(strict=True, reason="in this budget the tiny IDM tells a turn from none, not yet its size and "
-                   "direction (issue 31 item 2's 0.9)")
 def test_the_recipes_idm_learns_the_camera_to_0_9(camera_run):
     val, _ = camera_run
     assert val["camera"] >= 0.9 and val["camera_change"] >= 0.9, val
