@@ -6,6 +6,7 @@ exactly and loads into the PyTorch reference policy, which agrees with our encod
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -30,7 +31,9 @@ from tests.reference import vpt_torch as T
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-CFG = P.tiny_config()  # 16x16 frames, one block, 8-frame chunks
+# 16x16 frames, one block, 8-frame chunks, and one CNN stack (test_demo_towers' tower): the second stack of
+# tiny_config takes the gradient's compilation, most of this file's time, from ~9 to ~12 s
+CFG = dataclasses.replace(P.tiny_config(), impala_chans=(16,))
 TC = P.PretrainConfig(batch=2, epochs=3, lr=1e-2)
 QUIET = dict(progress=False, log=lambda s: None)
 
@@ -102,7 +105,7 @@ def test_pretraining_lowers_validation_nll(full):
     assert [r["epoch"] for r in lines] == [0, 1, 2, 3]
     before, after = lines[0]["val"], lines[-1]["val"]
     assert set(after) >= {"nll", "nll_buttons", "nll_camera", "nll_camera_on", "acc_buttons", "acc_camera"}
-    # measured (this file's data, 3 epochs, one 40-frame validation episode): 10.93 -> 2.71 nats; asked: 5 lower
+    # measured (this file's data, 3 epochs, one 44-frame validation episode): 9.71 -> 2.88 nats; asked: 5 lower
     assert after["nll"] < before["nll"] - 5.0, (before, after)
     assert after["nll_buttons"] < before["nll_buttons"]
 
