@@ -146,7 +146,8 @@ def test_the_recorded_backbone_is_found_from_any_folder_and_in_a_moved_copy(trai
 def test_vpt_agent_carries_the_transformer_state(trained, tmp_path):
     """Frame-by-frame features of the agent equal the backbone's whole-episode encoding."""
     root, _ = trained
-    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(4, 8), hidsize=16,
+    # one CNN stack of 8 channels (two, 4 and 8, compile ~1.3 s longer); the same tower as test_readme's
+    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(8,), hidsize=16,
                               attention_heads=2, attention_memory_size=8, timesteps=4, n_recurrence_layers=1)
     save_converted(tmp_path / "vpt", "vpt", cfg.to_json(), vpt.init(jax.random.PRNGKey(0), cfg))
     bb = load_backbone(tmp_path / "vpt")

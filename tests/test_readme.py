@@ -46,9 +46,10 @@ def demo_layout(tmp_path_factory):
     train = _train_module()
     root = tmp_path_factory.mktemp("readme")
     weights = root / train.DEMO_WEIGHTS / demo_towers.VPT_NAME
-    # the demo's VPT shrunk (16x16 frames, one 16-wide layer) so that it compiles in seconds; the snippets take
-    # the frame size and feature width from the backbone
-    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(4, 8), hidsize=16,
+    # the demo's VPT shrunk (16x16 frames, one 8-channel CNN stack, one 16-wide layer: test_agent's VPT, so that the
+    # two compile the same chunk shapes) so that it compiles in seconds; the snippets take the frame size and
+    # feature width from the backbone
+    cfg = dataclasses.replace(vpt.demo_config(), img_shape=(16, 16, 3), impala_chans=(8,), hidsize=16,
                               attention_heads=2, attention_memory_size=8, timesteps=4, n_recurrence_layers=1)
     save_converted(weights, "vpt", cfg.to_json(), vpt.init(jax.random.PRNGKey(0), cfg), source={"random_init": True})
     bb = load_backbone(weights)
