@@ -147,7 +147,10 @@ def test_centred_input_is_ours_and_only_where_asked(small):
     no zero padding in time, where the two would differ), and it survives the config's JSON."""
     _, _, model, _, frames = small
     assert not model.config.center_input and "center_input" not in model.config.to_json()
-    cfg = dataclasses.replace(idm.small_config(hidsize=32, img=32, heads=2, window=8, conv3d_out=8),
+    # one CNN stack and one transformer block (test_idm_training's IDM): what is checked happens at the input, and the
+    # released depth (three stacks, two blocks) costs ~1.5 s more
+    base = idm.small_config(hidsize=32, img=32, heads=2, window=8, chans=(8,), conv3d_out=8)
+    cfg = dataclasses.replace(base, net=dataclasses.replace(base.net, n_recurrence_layers=1),
                               conv3d_kernel=(1, 1, 1), conv3d_padding=(0, 0, 0))
     centred = dataclasses.replace(cfg, center_input=True)
     assert idm.IDMConfig.from_json(centred.to_json()) == centred and idm.IDMConfig.from_json(cfg.to_json()) == cfg
