@@ -38,7 +38,7 @@ def trained(tmp_path_factory):
     cache = make_standin()  # same shapes as test_training, so the train step is compiled once
     cache.kind, cache.identity = bb.kind, bb.identity
     cache.manifest = {**cache.manifest, "kind": bb.kind, "identity": bb.identity, "backbone_path": str(root / "bb")}
-    training.train(cache, root / "run", CFG, log=lambda m: None)
+    training.train(cache, root / "run", CFG, log=lambda m: None, last_curves=False)  # no figure: the agent reads none
     return root, bb
 
 

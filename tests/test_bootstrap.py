@@ -14,7 +14,8 @@ from jaxadapter.training import loop as training
 def run(tmp_path_factory):
     """A run of ``CFG`` on the stand-in cache: ``(cache, run folder, record)``."""
     cache, run_dir = make_standin(seed=4), tmp_path_factory.mktemp("bootstrap") / "run"
-    return cache, run_dir, training.train(cache, run_dir, CFG, log=lambda m: None)
+    # no curves.png (a figure and matplotlib's import): what is read here is the per-window file and the records
+    return cache, run_dir, training.train(cache, run_dir, CFG, log=lambda m: None, last_curves=False)
 
 
 def test_a_runs_per_window_values_give_back_its_printed_aggregates(run):
@@ -41,7 +42,7 @@ def test_a_finished_run_resumed_scores_its_windows_again(run, tmp_path):
     again.mkdir()
     for name in (training.RUN_JSON, training.CHECKPOINT, training.METRICS):
         (again / name).write_bytes((run_dir / name).read_bytes())
-    rec = training.train(cache, again, CFG, resume=True, log=lambda m: None)
+    rec = training.train(cache, again, CFG, resume=True, log=lambda m: None, last_curves=False)
     assert [e["epoch"] for e in rec["epochs"]] == [1, 2]  # nothing trained
     after = bootstrap.read_windows(again / training.VAL_WINDOWS)
     for key in ("episode", "start", "ce", "mae", "change"):

@@ -132,7 +132,8 @@ def _cue_cache(n_episodes=12, length=150, dim=16, seed=0, hazard=0.12):
 
 
 def _train(cache, tmp_path, name, cfg):
-    return training.train(cache, tmp_path / name, cfg, log=lambda *a: None)["epochs"][-1]
+    # no curves.png (a figure, ~0.3 s, and matplotlib's import): the runs are compared by their last epoch
+    return training.train(cache, tmp_path / name, cfg, log=lambda *a: None, last_curves=False)["epochs"][-1]
 
 
 def test_history_only_matches_the_full_adapter_when_the_history_says_everything(tmp_path):

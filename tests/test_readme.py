@@ -63,7 +63,8 @@ def demo_layout(tmp_path_factory):
     try:
         # test_training's configuration on its stand-in's shapes, as test_agent and test_bootstrap train it: the same
         # compiled step (a schedule's length is compiled in; one epoch less would compile another)
-        training.train(cache, root / "runs" / "default" / "vpt-transformer", CFG, log=lambda m: None)
+        training.train(cache, root / "runs" / "default" / "vpt-transformer", CFG, log=lambda m: None,
+                       last_curves=False)  # no figure: the snippets and predict read none
     finally:
         os.chdir(here)
     return root, ep

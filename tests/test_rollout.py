@@ -46,7 +46,7 @@ def trained(tmp_path_factory):
     save_converted(root / "bb", "siglip", siglip.config_to_dict(cfg), siglip.init(jax.random.PRNGKey(0), cfg),
                    source={"random_init": True})
     extract(root / "bb", root / "data", root / "cache", progress=False, log=quiet)
-    training.train(open_cache(root / "cache"), root / "run", CFG, log=quiet)
+    training.train(open_cache(root / "cache"), root / "run", CFG, log=quiet, last_curves=False)  # no curves.png: rollouts need none
     return root
 
 
