@@ -9,7 +9,8 @@ from conftest import rel_err
 
 from jaxadapter.backbones import siglip, vpt
 
-TINY_VPT = dataclasses.replace(vpt.demo_config(), img_shape=(32, 32, 3), impala_chans=(8, 16, 16), hidsize=32,
+# one CNN stack (three compile ~1 s longer): the state carried across chunks is the transformer's, both blocks kept
+TINY_VPT = dataclasses.replace(vpt.demo_config(), img_shape=(32, 32, 3), impala_chans=(8,), hidsize=32,
                                attention_heads=2, attention_memory_size=16, timesteps=8)
 TINY_SIGLIP = siglip.SiglipVisionConfig(hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
                                         image_size=32, patch_size=16)
