@@ -17,8 +17,11 @@ from jaxadapter.label import action_lines, main, stream_windows
 from tests.reference import idm_torch as R
 
 # A small IDM with the released key structure and 32-frame windows (labels need no 128-frame parity here).
-TINY = dict(R.KWARGS_4X, img_shape=[32, 32, 16], impala_width=1, hidsize=64, attention_heads=4,
-            attention_memory_size=32, timesteps=32, conv3d_params=dict(R.KWARGS_4X["conv3d_params"], outchan=16))
+# one CNN stack and one transformer block (the released three and two compile ~1 s longer): labelling is checked
+# end to end against the model's own log-probs, whatever its depth
+TINY = dict(R.KWARGS_4X, img_shape=[32, 32, 16], impala_width=1, impala_chans=[16], n_recurrence_layers=1, hidsize=64,
+            attention_heads=4, attention_memory_size=32, timesteps=32,
+            conv3d_params=dict(R.KWARGS_4X["conv3d_params"], outchan=16))
 
 
 @pytest.fixture(scope="module")
