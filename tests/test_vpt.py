@@ -314,8 +314,9 @@ def test_demo_config_backbone():
     cfg = vpt.demo_config()
     assert cfg.img_shape == (64, 64, 3) and cfg.hidsize == 192  # the demo SigLIP2 tower's width: shared steps
     bb = vpt.VPTBackbone.random(cfg, seed=0)
-    out = bb.encode(np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8))
-    assert out.shape == (3, cfg.hidsize) and np.isfinite(out).all() and out.std() > 0.1
+    # 8 frames: the piece test_features' encode of its 40-frame episodes ends with (one compile for the suite)
+    out = bb.encode(np.random.default_rng(0).integers(0, 256, (8, 64, 64, 3), dtype=np.uint8))
+    assert out.shape == (8, cfg.hidsize) and np.isfinite(out).all() and out.std() > 0.1
     keys = set(flatten(bb.params))
     assert "net/recurrent_layer/blocks/1/r/orc_block/b_nd" in keys and "net/img_process/cnn/stacks/2/n/weight" in keys
 
