@@ -26,8 +26,8 @@ TOP_PAD = 256 << 20  # bytes the heap grows by beyond a request (address space; 
 def keep_freed_memory() -> bool:
     """Set glibc's ``M_ARENA_MAX`` 1, ``M_MMAP_MAX`` 0, ``M_TRIM_THRESHOLD`` 2^31 and ``M_TOP_PAD`` 256 MB for this
     process; True when it did (Linux with glibc), False elsewhere (nothing changed). Without the padding a large
-    block is sometimes placed past a small one at the heap's top and faults again (measured: 5 of 11 calls). Best called before jax starts its threads: an arena
-    a thread already made keeps serving it."""
+    block was often placed past a small one at the heap's top and faulted again (5 of 11 calls, measured). Best
+    called before jax starts its threads: an arena a thread already made keeps serving it."""
     if not sys.platform.startswith("linux"):
         return False
     try:

@@ -48,7 +48,7 @@ def start(module_name: str, parse: Callable[[], object], resume_hint: str = "not
     """At the top of a command's file, before its heavy imports: when it runs as the program (``module_name ==
     "__main__"``), Ctrl-C ends it at once with one line and exit 130, and ``parse()`` checks its flags
     (argparse exits on ``--help`` or a bad value), and the C allocator keeps what XLA frees
-(:func:`jaxadapter.allocator.keep_freed_memory`). Imported as a module, nothing happens."""
+    (:func:`jaxadapter.allocator.keep_freed_memory`). Imported as a module, nothing happens."""
     if module_name != "__main__":
         return
     global _program
