@@ -25,9 +25,8 @@ from jaxadapter.utils import unflatten
 TINY = siglip.SiglipVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
                                  image_size=32, patch_size=8)
 # the known-answer case: two facets the frames show plainly (a wall filling the view, the horizon's height: 4
-# captions), positives by caption. 12 epochs: measured val loss 199.1 -> 15.6 (floor 20.5), recall@1 0.50 (chance
-# 0.25) and @5 0.75 (chance 0.47) from epoch 8 on, as with 15 epochs (10 reach @5 0.75 only at epoch 9, 8 not at all)
-KNOWN = P.PretrainConfig(epochs=12, batch_size=32, learning_rate=3e-3, stride=2, text_layers=1, val_fraction=0.25,
+# captions), positives by caption
+KNOWN = P.PretrainConfig(epochs=15, batch_size=32, learning_rate=3e-3, stride=2, text_layers=1, val_fraction=0.25,
                          facets=("wall", "pitch"), positives="caption")
 
 
@@ -142,7 +141,7 @@ def test_pretraining_lowers_the_validation_loss_and_retrieves_above_chance(train
     assert last["val_loss"] < first["val_loss"] - 1.0
     assert last["val_loss"] < last["val_floor"]  # below what a model that ignores the pairs can reach
     assert last["recall@1"] >= last["chance@1"] + 0.2 and last["recall@5"] >= last["chance@5"] + 0.2
-    assert any(f"epoch {KNOWN.epochs}/{KNOWN.epochs}" in ln for ln in lines)
+    assert any("epoch 15/15" in ln for ln in lines)
 
 
 def test_the_folder_loads_as_a_backbone_with_both_towers(trained, world):
