@@ -17,9 +17,10 @@ from jaxadapter.training import pretrain_vpt
 from jaxadapter.utils import flatten
 
 # Towers smaller than the demo's, for the test's time: the tiny VPT with one CNN stack, a SigLIP tower of one 64-wide
-# layer over 32x32 frames (2x2 patches), and 4 VPT epochs (its steps cost little beside its compilation): what is
-# checked is the demo's path, not the towers' size.
-PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=4, vpt_lanes=2, siglip_epochs=2, siglip_stride=1,
+# layer over 32x32 frames (2x2 patches) on every 2nd frame (its 48 held-out pairs are one batch of the embedding: one
+# compile less; measured held-out loss 9.90 -> 4.06, floor 3.74), and 4 VPT epochs (its steps cost little beside its
+# compilation): what is checked is the demo's path, not the towers' size.
+PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=4, vpt_lanes=2, siglip_epochs=2, siglip_stride=2,
                          vpt_config=dataclasses.replace(pretrain_vpt.tiny_config(), impala_chans=(16,)),
                          siglip_config=siglip.SiglipVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=1,
                                                                  num_attention_heads=2, image_size=32, patch_size=16))
