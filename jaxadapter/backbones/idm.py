@@ -384,8 +384,8 @@ def labelling_microbatch(cfg: IDMConfig) -> int | None:
     """Frames per CNN step when labelling: ``None`` (the whole window at once) when the window's largest activation,
     float32 at full resolution with the 3-D conv's or the first stack's channels, stays under
     :data:`WHOLE_WINDOW_BYTES`, else :data:`CNN_MICROBATCH`. A small IDM's CNN is dozens of small steps a frame, each
-    with the runtime's fixed cost; the 128-frame window of ``bench_idm.py``'s small layout (8 MB) labelled 2023
-    frames/s at once against 1725 four frames at a time (2-core Xeon, beside other work)."""
+    with the runtime's fixed cost, so fewer, larger steps label faster (``bench_idm.py``'s small layout, 8 MB a
+    window; docs/speed.md)."""
     h, w, c = cfg.net.img_shape
     largest = 4 * h * w * max(c, cfg.net.chans[0]) * cfg.net.timesteps
     return None if largest <= WHOLE_WINDOW_BYTES else CNN_MICROBATCH
