@@ -60,7 +60,8 @@ ctypes.memset(block, 1, n)
 written = resident_pages()
 libc.free(block)
 freed = resident_pages()
-print(int(written) * 4096 >> 20, int(freed) * 4096 >> 20)
+page = os.sysconf("SC_PAGE_SIZE")
+print(int(written) * page >> 20, int(freed) * page >> 20)
 """
 
 
