@@ -7,12 +7,15 @@ import pytest
 
 # One jitted function whose 64 MB product (4096 x 4096 float32) is a temporary buffer of every call, as a training
 # step's activations are; the page faults of calls 2..12 are printed. A fresh process, so that the allocator's
-# settings apply from its start, as a command's.
+# settings apply from its start, as a command's. Dispatch is synchronous, so that each call's buffer is freed before
+# the next one's is asked for: asynchronously, on a loaded machine (the suite's other worker), the free ran late and
+# 2 to 6 of the 11 calls faulted anew in 15 runs by hand, and once, in CI, most of them.
 SCRIPT = """
 import resource, sys
 from jaxadapter.allocator import keep_freed_memory
 kept = keep_freed_memory() if sys.argv[1] == "keep" else False
 import jax, jax.numpy as jnp
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 x = jnp.ones((4096, 64), jnp.float32)
 f = jax.jit(lambda x: jnp.sin(x @ x.T).sum())
 faults = []
@@ -35,8 +38,8 @@ def test_kept_memory_serves_the_next_call_without_new_pages():
     _, faults_default = later_call_faults("default")
     assert kept
     # Medians of the 11 calls. By default the 16,384 pages of 4 KB come afresh on every call. Kept, most calls need
-    # none: measured in 4 runs, 0 to 4 of the 11 calls still got 16,384 (the next call's buffer asked for before the
-    # last one's was freed, which grows the heap once more).
+    # none: measured in 30 runs beside a busy numpy process, 0 to 2 of the 11 calls (the first ones, while the heap
+    # settles) still got 16,384.
     median = lambda xs: sorted(xs)[len(xs) // 2]  # noqa: E731
     assert median(faults_default) >= 16_000, faults_default
     assert median(faults_kept) <= 200, faults_kept
