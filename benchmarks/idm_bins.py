@@ -1,7 +1,7 @@
 """What an IDM sees of the camera: per camera bin, how far a turn of that bin moves the image at the IDM's frame
 size, how often the bin occurs on change steps of the held-out episodes, and how often the IDM labels it right.
 
-    python benchmarks/idm_bins.py --idm IDM_FOLDER --data LABELLED_FOLDER [--val-fraction 0.2] [--seed 0]
+    python benchmarks/idm_bins.py --idm IDM_FOLDER --data LABELLED_FOLDER [--val-fraction 0.2] [--seed 0] [--hop H]
 
 The validation episodes are those ``python -m jaxadapter.train_idm --data LABELLED_FOLDER`` held out (the same
 by-name split, :func:`jaxadapter.training.idm.split`). Pixels per degree follow the synthetic world's camera
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxadapter.args import nonneg_int, probability  # noqa: E402
+from jaxadapter.args import nonneg_int, positive_int, probability  # noqa: E402
 from jaxadapter.cli import run  # noqa: E402
 
 
@@ -62,11 +62,14 @@ def main() -> int:
     ap.add_argument("--data", required=True, help="the labelled folder it was trained on")
     ap.add_argument("--val-fraction", type=probability, default=0.2)
     ap.add_argument("--seed", type=nonneg_int, default=0)
+    ap.add_argument("--hop", type=positive_int, default=None,
+                    help="frames between the IDM's windows, as python -m jaxadapter.label --hop (default: its window)")
     args = ap.parse_args()
 
     def go() -> int:
         import numpy as np
 
+        from jaxadapter.actions import CAMERA_NULL_BIN
         from jaxadapter.backbones import idm as I
         from jaxadapter.backbones import load_idm
         from jaxadapter.training import idm as T
@@ -78,14 +81,17 @@ def main() -> int:
         pred, bins, change = [], [], []
         for i in val:
             _, frames, buttons, cam = episodes[i]
-            pred.append(I.predict(model.log_probs(frames))["camera_bins"])
+            pred.append(I.predict(model.log_probs(frames, hop=args.hop))["camera_bins"])
             act = np.concatenate([buttons, cam], 1)
             change.append(np.concatenate([[False], np.any(act[1:] != act[:-1], axis=1)]))
             bins.append(cam)
         pred, bins, change = map(np.concatenate, (pred, bins, change))
         one = {k: f * math.tan(math.radians(1.0)) for k, f in focal_lengths(size).items()}
         print(f"{args.idm}: {size}x{size} frames, {len(val)} validation episodes, {int(change.sum())} change steps; "
-              f"a 1-degree turn moves the centre {one['pitch']:.3f} px (pitch), {one['yaw']:.3f} px (yaw)")
+              f"a 1-degree turn moves the centre {one['pitch']:.3f} px (pitch), {one['yaw']:.3f} px (yaw); windows of "
+              f"{model.window} frames every {args.hop or model.window}")
+        print(f"camera on change steps (both axes): {(pred == bins)[change].mean():.4f}, "
+              f"all-null {(bins == CAMERA_NULL_BIN)[change].mean():.4f}")
         print(f"{'axis':<6}{'bin':>4}{'degrees':>9}{'pixels':>8}{'share':>8}{'accuracy':>10}{'|bin err|':>11}")
         for r in bin_table(pred, bins, change, size):
             print(f"{r['axis']:<6}{r['bin']:>4}{r['degrees']:>9.2f}{r['pixels']:>8.2f}{r['share']:>8.3f}"

@@ -1,10 +1,11 @@
 """Command line of the labeller: VPT's inverse dynamics model writes the actions of unlabelled gameplay videos.
 
     python -m jaxadapter.label --idm weights/idm-4x --videos DIR [--out DIR] [--precision auto|fp32|bf16]
-        [--tail overlap|short] [--labels argmax|sample] [--hold FRAMES] [--seed N] [--no-progress]
+        [--tail overlap|short] [--hop FRAMES] [--labels argmax|sample] [--hold FRAMES] [--seed N] [--no-progress]
 
 For every ``NAME.mp4`` under ``--videos`` (recursively, hidden entries skipped) that has no ``NAME.jsonl`` beside
-it, the IDM (:mod:`jaxadapter.backbones.idm`) labels every frame, 128-frame window after window, and
+it, the IDM (:mod:`jaxadapter.backbones.idm`) labels every frame, 128-frame window after window (``--hop H``:
+a window every H frames, each frame labelled from the one it sits nearest the middle of), and
 ``NAME.jsonl`` is written in the contractor schema, one line per frame, so that the rest of the project reads
 it as a recording (:mod:`jaxadapter.data.contractor` gives back exactly the predicted buttons and camera bins).
 Beside it ``NAME.labels.json`` says the labels are inferred (which model, which windows, which fields the IDM
@@ -40,7 +41,7 @@ import os
 import sys
 from pathlib import Path
 
-from .args import PRECISION_CHOICES, HelpFormatter, at_least, describe, nonneg_int
+from .args import PRECISION_CHOICES, HelpFormatter, at_least, describe, nonneg_int, positive_int
 from .cli import run, start
 
 LABEL_CHOICES = ("argmax", "sample")  # how a frame's action is taken from the IDM's distribution (draw_labels)
@@ -56,6 +57,9 @@ def parser() -> argparse.ArgumentParser:
                     help="IDM compute precision; auto: bf16 where the machine has bfloat16 units, else fp32")
     ap.add_argument("--tail", default="overlap", choices=("overlap", "short"),
                     help="the last frames: the video's last full window (overlap) or a short window (OpenAI's demo)")
+    ap.add_argument("--hop", type=positive_int, default=None,
+                    help="frames between windows (default: the IDM's window, end to end as OpenAI's demo); half the window "
+                         "labels every frame from the window where it sits in the middle half (twice the IDM calls)")
     ap.add_argument("--labels", default="argmax", choices=LABEL_CHOICES,
                     help="argmax: the most likely action of every head (OpenAI's); sample: drawn from the IDM's distribution")
     ap.add_argument("--hold", type=at_least(1.0), default=1.0,
@@ -165,24 +169,6 @@ def read_video(mp4: Path, size_hw: tuple[int, int]):
         cap.release()
 
 
-def stream_windows(frames, size: int, tail: str = "overlap"):
-    """The windows of :func:`jaxadapter.backbones.idm.windows` from a stream of frames, holding at most two
-    windows in memory: yields ``(window uint8 [t, H, W, 3], keep)`` -- label its last ``keep`` frames."""
-    buf, prev = [], None
-    for f in frames:
-        buf.append(f)
-        if len(buf) == size:
-            prev = np.stack(buf)
-            buf = []
-            yield prev, size
-    if buf:
-        rest = np.stack(buf)
-        if tail == "overlap" and prev is not None:
-            yield np.concatenate([prev[len(rest):], rest]), len(rest)
-        else:
-            yield rest, len(rest)
-
-
 def draw_labels(log_probs: dict, labels: str = "argmax", seed: int = 0, hold: float = 1.0, name: str = "") -> dict:
     """The actions of a video's log-probs: the argmax (:func:`jaxadapter.backbones.idm.predict`) or a draw
     (:func:`jaxadapter.backbones.idm.sample`) seeded by ``(seed, crc32(name))``, so that a video's draws do not
@@ -195,20 +181,16 @@ def draw_labels(log_probs: dict, labels: str = "argmax", seed: int = 0, hold: fl
 
 
 def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress: bool = True, labels: str = "argmax",
-                seed: int = 0, hold: float = 1.0) -> int:
+                seed: int = 0, hold: float = 1.0, hop: int | None = None) -> int:
     """Label one video into ``target`` (``.jsonl``) and its sidecar, atomically; returns the frame count.
-    The video is decoded window by window (memory stays at two windows, whatever its length); ``labels``,
-    ``seed``, ``hold``: :func:`draw_labels`."""
+    The video is decoded window by window (:func:`jaxadapter.backbones.idm.stream_windows`: memory stays at two
+    windows, whatever its length); ``labels``, ``seed``, ``hold``: :func:`draw_labels`."""
     total = video_frame_count(mp4)  # an EpisodeError naming the file when it cannot be opened
-    parts = {"buttons": [], "camera": []}
     with progress_bar(total, desc=mp4.name, unit="frame", leave=False, disable=not progress) as bar:
-        for window, keep in stream_windows(read_video(mp4, model.input_size), model.window, tail):
-            for k, v in model.window_log_probs(window).items():
-                parts[k].append(v[len(window) - keep :])
-            bar.update(keep)
-    if not parts["buttons"]:
+        log_probs = model.log_probs(read_video(mp4, model.input_size), tail, bar.update, hop)
+    if not len(log_probs["buttons"]):
         raise EpisodeError(f"{mp4}: no frame could be decoded (corrupt or truncated video)")
-    out = draw_labels({k: np.concatenate(v) for k, v in parts.items()}, labels, seed, hold, mp4.stem)
+    out = draw_labels(log_probs, labels, seed, hold, mp4.stem)
     n = len(out["buttons"])
     lines = action_lines(out["buttons"], out["camera_bins"])
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -216,7 +198,8 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
         "format": LABELS_FORMAT, "labels": "inferred", "by": "idm", "video": mp4.name, "frames": n,
         "idm": {"path": str(model.path), "identity": model.identity, "precision": model.precision,
                 "source": model.source},
-        "windows": {"size": model.window, "tail": tail, "count": len(windows(n, model.window, tail))},
+        "windows": {"size": model.window, "tail": tail, "hop": hop or model.window,
+                    "count": len(windows(n, model.window, tail, hop))},
         "actions": {"argmax": True} if labels == "argmax" else {"sample": True, "seed": seed, "hold": hold},
         "unknown": list(UNKNOWN_FIELDS),
     }
@@ -228,10 +211,11 @@ def label_video(model, mp4: Path, target: Path, tail: str = "overlap", progress:
     return n
 
 
-def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str = "overlap",
-                 progress: bool = True, log=print, labels: str = "argmax", seed: int = 0, hold: float = 1.0) -> dict:
+def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str = "overlap", progress: bool = True,
+                 log=print, labels: str = "argmax", seed: int = 0, hold: float = 1.0, hop: int | None = None) -> dict:
     """Label every unlabelled video of a folder; returns ``{"labelled", "before", "recorded", "failed": [...], "ok"}``.
-    ``labels``, ``seed``, ``hold``: :func:`draw_labels`."""
+    ``labels``, ``seed``, ``hold``: :func:`draw_labels`; ``hop``: frames between windows (default the IDM's window,
+    :func:`jaxadapter.backbones.idm.stream_windows`)."""
     if labels not in LABEL_CHOICES:
         raise EpisodeError(f"labels must be one of {', '.join(LABEL_CHOICES)}, got {labels!r}")
     videos = Path(videos)
@@ -242,10 +226,12 @@ def label_folder(idm_path, videos, out=None, precision: str = "auto", tail: str 
     if not todo and not done:
         raise EpisodeError(f"{videos}: no unlabelled .mp4 video in it" + (f" ({recorded} are recordings)" if recorded else ""))
     model = load_idm(idm_path, resolve_precision(precision)[0]) if todo else None
+    if model is not None and hop is not None and not 0 < hop <= model.window:
+        raise EpisodeError(f"--hop {hop}: the hop between windows must be 1..{model.window} frames ({idm_path}'s window)")
     labelled, failed = 0, []
     for mp4, target in todo:
         try:
-            n = label_video(model, mp4, target, tail, progress, labels, seed, hold)
+            n = label_video(model, mp4, target, tail, progress, labels, seed, hold, hop)
             labelled += 1
             log(f"{mp4}: {n} frames labelled -> {target}")
         except JaxAdapterError as e:
@@ -265,7 +251,7 @@ def main(argv=None) -> int:
         if args.precision == "auto":
             print(f"label: precision {precision} ({why})", file=sys.stderr)
         summary = label_folder(args.idm, args.videos, args.out, precision, args.tail, not args.no_progress,
-                               labels=args.labels, seed=args.seed, hold=args.hold)
+                               labels=args.labels, seed=args.seed, hold=args.hold, hop=args.hop)
         return 0 if summary["ok"] else EXIT_INCOMPLETE
 
     return run(go)

@@ -120,9 +120,26 @@ def test_overlapping_tail_is_the_last_full_window(small):
     np.testing.assert_allclose(got["buttons"][-44:], last["buttons"][-44:], rtol=0, atol=1e-6)
     short = model.log_probs(frames, tail="short")
     np.testing.assert_array_equal(got["camera"][:256], short["camera"][:256])
-    assert idm.windows(300) == [(0, 128, 0), (128, 256, 128), (172, 300, 256)]
-    assert idm.windows(300, tail="short")[-1] == (256, 300, 256)
-    assert idm.windows(50) == [(0, 50, 0)] and idm.windows(256) == [(0, 128, 0), (128, 256, 128)] and idm.windows(0) == []
+    assert idm.windows(300) == [(0, 128, 0, 128), (128, 256, 128, 256), (172, 300, 256, 300)]
+    assert idm.windows(300, tail="short")[-1] == (256, 300, 256, 300)
+    assert idm.windows(50) == [(0, 50, 0, 50)] and idm.windows(0) == []
+    assert idm.windows(256) == [(0, 128, 0, 128), (128, 256, 128, 256)]
+
+
+def test_half_window_hops_label_each_frame_from_the_window_it_is_central_in(small):
+    """``hop=64``: windows at 0, 64, 128 and the last 128 frames; frames 96..223 come from windows in which they
+    have 32 frames or more on either side, and each frame's log-probs are its own window's."""
+    _, _, model, _, frames = small
+    plan = [(0, 128, 0, 96), (64, 192, 96, 160), (128, 256, 160, 224), (172, 300, 224, 300)]
+    assert idm.windows(300, hop=64) == plan
+    got = model.log_probs(frames, hop=64)
+    for start, stop, keep_from, keep_to in plan:
+        want = model.window_log_probs(frames[start:stop])
+        for k in ("buttons", "camera"):
+            np.testing.assert_array_equal(got[k][keep_from:keep_to], want[k][keep_from - start : keep_to - start])
+    end_to_end = model.log_probs(frames)
+    assert np.abs(got["camera"][96:128] - end_to_end["camera"][96:128]).max() > 1e-3  # other context, other numbers
+    np.testing.assert_array_equal(got["camera"][:96], end_to_end["camera"][:96])  # both from the first window
 
 
 @pytest.mark.skipif(not os.environ.get("VPT_REPO"), reason="VPT_REPO (OpenAI's Video-Pre-Training) not given")

@@ -13,7 +13,7 @@ from jaxadapter.actions import N_BUTTONS, factored_to_classes
 from jaxadapter.backbones import idm, load_idm, save_converted
 from jaxadapter.data import contractor as C
 from jaxadapter.data.features import CacheWriter
-from jaxadapter.label import action_lines, main, stream_windows
+from jaxadapter.label import action_lines, main
 from tests.reference import idm_torch as R
 
 # A small IDM with the released key structure and 32-frame windows (labels need no 128-frame parity here).
@@ -33,6 +33,17 @@ def idm_dir(tmp_path_factory):
 
 
 FP32 = ["--precision", "fp32"]  # the reference below is fp32; auto would take bf16 on a CPU with bf16 units
+
+
+def _decoded(mp4):
+    """The video's frames as OpenCV decodes them, resized to the tiny IDM's 32x32 and turned RGB."""
+    import cv2
+
+    decoded = []
+    cap = cv2.VideoCapture(str(mp4))
+    while (ok_f := cap.read())[0]:
+        decoded.append(cv2.resize(ok_f[1], (32, 32), interpolation=cv2.INTER_LINEAR)[..., ::-1])
+    return np.stack(decoded)
 
 
 def _read(jsonl, **options):
@@ -79,19 +90,13 @@ def test_label_command(idm_dir, tmp_path, capsys):
 
     # what the reader reads back is the IDM's argmax action of every frame
     model = load_idm(idm_dir)
-    import cv2
-
-    decoded = []
-    cap_v = cv2.VideoCapture(str(videos / "play-a.mp4"))
-    while (ok_f := cap_v.read())[0]:
-        decoded.append(cv2.resize(ok_f[1], (32, 32), interpolation=cv2.INTER_LINEAR)[..., ::-1])
-    want = idm.predict(model.log_probs(np.stack(decoded)))
+    want = idm.predict(model.log_probs(_decoded(videos / "play-a.mp4")))
     got = _read(out / "play-a.jsonl", drop_null=False)
     np.testing.assert_array_equal(got["buttons"], want["buttons"])
     np.testing.assert_array_equal(got["camera_bins"], want["camera_bins"])
     side = json.loads((out / "play-a.labels.json").read_text())
     assert side["labels"] == "inferred" and side["frames"] == 70 and side["idm"]["identity"] == model.identity
-    assert side["windows"] == {"size": 32, "tail": "overlap", "count": 3} and "isGuiOpen" in side["unknown"]
+    assert side["windows"] == {"size": 32, "tail": "overlap", "hop": 32, "count": 3} and "isGuiOpen" in side["unknown"]
 
     # the output folder is a dataset: videos linked beside their labels, read as inferred
     eps, problems = C.find_episodes(out)
@@ -125,8 +130,34 @@ def test_cache_manifest_says_which_labels(tmp_path):
 
 
 @pytest.mark.parametrize("tail", ["overlap", "short"])
-def test_streamed_windows_are_the_models_windows(tail):
-    for n in (0, 5, 32, 40, 64, 70):
-        frames = [np.full((1,), i) for i in range(n)]
-        got = [(int(w[0, 0]), int(w[-1, 0]) + 1, int(w[-1, 0]) + 1 - k) for w, k in stream_windows(frames, 32, tail)]
-        assert got == idm.windows(n, 32, tail), n
+@pytest.mark.parametrize("hop", [None, 16, 8, 31])
+def test_streamed_windows_label_every_frame_once_from_a_window_that_holds_it(tail, hop):
+    size = 32
+    margin = (size - (hop or size)) // 2
+    for n in (0, 5, 31, 32, 40, 64, 70, 100):
+        labelled = []
+        for w, start, keep_from, keep_to in idm.stream_windows([np.full((1,), i) for i in range(n)], size, tail, hop):
+            assert w[:, 0].tolist() == list(range(start, start + len(w))) and len(w) <= size
+            assert start <= keep_from < keep_to <= start + len(w)
+            labelled += range(keep_from, keep_to)
+            if len(w) == size:  # a full window: its kept frames have `margin` frames on either side, but at the ends
+                assert keep_from - start >= margin or start == 0, (n, start, keep_from)
+                assert start + size - keep_to >= margin or start + size == n, (n, start, keep_to)
+            else:
+                assert tail == "short" or n < size
+        assert labelled == list(range(n)), (n, labelled)
+
+
+def test_hops_label_as_the_model_does(idm_dir, tmp_path, capsys):
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    write_video(videos / "a.mp4", 50, np.random.default_rng(2).integers(0, 256, (50, 360, 640, 3), dtype=np.uint8))
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--hop", "33", "--no-progress", *FP32]) == 2
+    assert "--hop 33: the hop between windows must be 1..32 frames" in capsys.readouterr().err
+    assert main(["--idm", str(idm_dir), "--videos", str(videos), "--hop", "16", "--no-progress", *FP32]) == 0
+    want = idm.predict(load_idm(idm_dir).log_probs(_decoded(videos / "a.mp4"), hop=16))
+    got = _read(videos / "a.jsonl", drop_null=False)
+    np.testing.assert_array_equal(got["camera_bins"], want["camera_bins"])
+    np.testing.assert_array_equal(got["buttons"], want["buttons"])
+    side = json.loads((videos / "a.labels.json").read_text())
+    assert side["windows"] == {"size": 32, "tail": "overlap", "hop": 16, "count": 3}  # at 0, 16 and the last 32

@@ -39,6 +39,7 @@ Parameters: a plain pytree at the torch keys' paths (``net/conv3d_layer/layer/we
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -391,19 +392,50 @@ def labelling_microbatch(cfg: IDMConfig) -> int | None:
     return None if largest <= WHOLE_WINDOW_BYTES else CNN_MICROBATCH
 
 
-def windows(n: int, size: int = WINDOW, tail: str = "overlap") -> list[tuple[int, int, int]]:
-    """How an ``n``-frame video is cut into IDM calls: ``(start, stop, keep_from)`` per window; the labels of
-    frames ``keep_from .. stop-1`` are taken from it. Windows of ``size`` frames end to end, as OpenAI's demo
-    feeds them; the rest: ``tail="short"`` one shorter window (the demo), ``"overlap"`` (default) the last
-    ``size`` frames of the video, so the last frames get a full window of context too."""
-    if tail not in ("overlap", "short"):
-        raise ValueError(f"tail must be 'overlap' or 'short', got {tail!r}")
-    out = [(s, s + size, s) for s in range(0, n - n % size, size)]
-    rest = n % size
-    if rest:
-        start = n - size if (tail == "overlap" and n > size) else n - rest
-        out.append((start, n, n - rest))
-    return out
+TAILS = ("overlap", "short")  # how the frames after the last full window are labelled (stream_windows)
+
+
+def stream_windows(frames, size: int = WINDOW, tail: str = "overlap", hop: int | None = None):
+    """How a stream of frames is cut into IDM calls, holding at most two windows of frames: yields ``(window [t, ...],
+    start, keep_from, keep_to)``, the window being frames ``start .. start+t-1`` of the stream; the labels of frames
+    ``keep_from .. keep_to-1`` are taken from it, so every frame is labelled exactly once, in order.
+
+    Windows of ``size`` frames start every ``hop`` frames (default ``size``: end to end, as OpenAI's demo feeds
+    them); each keeps the ``hop`` frames around its middle (the first one from frame 0), so that with ``hop <
+    size`` a frame is labelled from the window where it has ``(size - hop) // 2`` or more frames on either side,
+    where end to end a window's last frame sees none after it; a window that ends the stream keeps its frames to
+    the end. The frames after the last full window: ``tail="overlap"`` (default) from the stream's last ``size``
+    frames, so they get a full window of context too; ``"short"`` from a window of themselves alone (the demo).
+    Measured on the 64x64 IDM of ``benchmarks/results/epyc-avx2-no-bf16-2vcpu/idm_configs.txt`` (16-frame windows):
+    camera on the held-out change steps 0.7684 end to end, 0.7774 with ``hop=8``, 0.7782 with ``hop=4``."""
+    if tail not in TAILS:
+        raise ValueError(f"tail must be one of {', '.join(TAILS)}, got {tail!r}")
+    hop = size if hop is None else hop
+    if not 0 < hop <= size:
+        raise ValueError(f"the hop between IDM windows must be 1..{size} frames (the window), got {hop}")
+    keep_to = size - (size - hop) // 2  # in a window, past the frames kept from it
+    buf, n, done, last = collections.deque(maxlen=size), 0, 0, None
+    for frame in frames:
+        buf.append(frame)
+        n += 1
+        start = n - size
+        if start >= 0 and start % hop == 0:
+            if last is not None:  # held back until the next one, so that a window that ends the stream keeps its end
+                yield *last, done, last[1] + keep_to
+                done = last[1] + keep_to
+            last = (np.stack(buf), start)
+    if last is not None:
+        stop = n if last[1] + size == n else last[1] + keep_to
+        yield *last, done, stop
+        done = stop
+    if done < n:
+        rest = list(buf) if tail == "overlap" else list(buf)[len(buf) - (n - done):]
+        yield np.stack(rest), n - len(rest), done, n
+
+
+def windows(n: int, size: int = WINDOW, tail: str = "overlap", hop: int | None = None) -> list[tuple[int, int, int, int]]:
+    """:func:`stream_windows`' plan for an ``n``-frame video: ``(start, stop, keep_from, keep_to)`` per window."""
+    return [(s, s + len(w), a, b) for w, s, a, b in stream_windows(np.arange(n), size, tail, hop)]
 
 
 # ---------------------------------------------------------------------------------------- converter
@@ -485,17 +517,15 @@ class InverseDynamicsModel:
                                        microbatch=self.microbatch)
         return {k: np.asarray(v[0, :t]) for k, v in out.items()}
 
-    def log_probs(self, frames, tail: str = "overlap", on_window=None) -> dict[str, np.ndarray]:
-        """Every frame of a video (uint8 ``[T, H, W, 3]``, resized when needed), window after window
-        (:func:`windows`); ``on_window(n_frames)`` is called after each (a progress bar)."""
-        frames = np.asarray(frames)
+    def log_probs(self, frames, tail: str = "overlap", on_window=None, hop: int | None = None) -> dict[str, np.ndarray]:
+        """Every frame of a video (an iterable of uint8 ``[H, W, 3]`` frames, resized when needed), window after
+        window (:func:`stream_windows`); ``on_window(n_frames)`` is called after each (a progress bar)."""
         parts = {"buttons": [], "camera": []}
-        for start, stop, keep in windows(len(frames), self.window, tail):
-            out = self.window_log_probs(frames[start:stop])
-            for k, v in out.items():
-                parts[k].append(v[keep - start :])
+        for window, start, keep_from, keep_to in stream_windows(frames, self.window, tail, hop):
+            for k, v in self.window_log_probs(window).items():
+                parts[k].append(v[keep_from - start : keep_to - start])
             if on_window is not None:
-                on_window(stop - keep)
+                on_window(keep_to - keep_from)
         if not parts["buttons"]:
             return {"buttons": np.zeros((0, N_BUTTONS, 2), np.float32), "camera": np.zeros((0, 2, N_CAMERA_BINS), np.float32)}
         return {k: np.concatenate(v) for k, v in parts.items()}
@@ -558,6 +588,6 @@ def flops_per_frame(cfg: IDMConfig) -> float:
 __all__ = [
     "IDMConfig", "WINDOW", "IDM_ACTION_TRANSFORMER", "released_4x_kwargs", "small_config", "param_spec", "init",
     "abstract", "param_shapes", "with_precision", "conv3d", "encode_window", "transformer", "heads",
-    "forward_window", "WHOLE_WINDOW_BYTES", "labelling_microbatch", "windows", "convert_checkpoint",
+    "forward_window", "WHOLE_WINDOW_BYTES", "labelling_microbatch", "TAILS", "stream_windows", "windows", "convert_checkpoint",
     "InverseDynamicsModel", "predict", "sample", "flops_per_frame",
 ]

@@ -153,9 +153,9 @@ def head_accuracy(pred: dict, buttons: np.ndarray, bins: np.ndarray) -> dict:
     return out
 
 
-def evaluate(model, episodes) -> dict:
-    """:func:`head_accuracy` of the model's labels (as ``jaxadapter.label`` makes them) over ``episodes``."""
-    preds = [I.predict(model.log_probs(f)) for _, f, _, _ in episodes]
+def evaluate(model, episodes, hop: int | None = None) -> dict:
+    """:func:`head_accuracy` of the model's labels (as ``jaxadapter.label --hop HOP`` makes them) over ``episodes``."""
+    preds = [I.predict(model.log_probs(f, hop=hop)) for _, f, _, _ in episodes]
     if not preds:
         return {}
     pred = {k: np.concatenate([p[k] for p in preds]) for k in ("buttons", "camera_bins")}
