@@ -407,7 +407,7 @@ def stream_windows(frames, size: int = WINDOW, tail: str = "overlap", hop: int |
     the end. The frames after the last full window: ``tail="overlap"`` (default) from the stream's last ``size``
     frames, so they get a full window of context too; ``"short"`` from a window of themselves alone (the demo).
     Measured on the 64x64 IDM of ``benchmarks/results/epyc-avx2-no-bf16-2vcpu/idm_configs.txt`` (16-frame windows):
-    camera on the held-out change steps 0.7684 end to end, 0.7774 with ``hop=8``, 0.7782 with ``hop=4``."""
+    camera on the held-out change steps 0.7667 end to end, 0.7758 with ``hop=8`` (``idm_bins_64_hop.txt``)."""
     if tail not in TAILS:
         raise ValueError(f"tail must be one of {', '.join(TAILS)}, got {tail!r}")
     hop = size if hop is None else hop
