@@ -37,13 +37,26 @@ HEAD = {"temperature": 2.0}
 H, W = 32, 32
 
 
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    """(model_path, weights_path, cfg, jax params, reference policy) for SMALL, seed 0."""
-    d = tmp_path_factory.mktemp("vpt_small")
-    mp, wp = R.write_released_files(d, "small", SMALL, HEAD, seed=0)
+def _converted(tmp_path_factory, name, kwargs):
+    """(model_path, weights_path, cfg, jax params, reference policy) for ``kwargs``, seed 0."""
+    d = tmp_path_factory.mktemp(f"vpt_{name}")
+    mp, wp = R.write_released_files(d, name, kwargs, HEAD, seed=0)
     cfg_json, params, _ = vpt.convert_checkpoint(mp, wp)
     return mp, wp, vpt.VPTConfig.from_json(cfg_json), _jnp(params), R.load_policy(mp, wp)
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    return _converted(tmp_path_factory, "small", SMALL)
+
+
+@pytest.fixture(scope="module")
+def variant(tmp_path_factory):
+    """SMALL_VARIANT's: the chunking, ``first`` and folder tests run on it. What they check is the transformer's
+    state and the backbone's path, the same in both; without the conv norms XLA:CPU compiles each chunk shape in
+    about half the time (3 s of CPU instead of 6), and the tests need four shapes. SMALL's norms are checked by
+    the parity tests, and a converted folder of a normed tower by test_pretrain_vpt."""
+    return _converted(tmp_path_factory, "variant", SMALL_VARIANT)
 
 
 def _jnp(tree):
@@ -98,7 +111,8 @@ def test_1x_keys_and_shapes_match_released_layout():
     assert set(shapes) == {k.replace(".", "/") for k in sd}
     for k, s in sd.items():
         _, transform = vpt._rule(k)
-        assert shapes[k.replace(".", "/")] == transform(np.empty(s, np.float32)).shape, k
+        # the transforms move axes whatever the dtype: one byte an element copies a quarter of the 1x's 284 MB
+        assert shapes[k.replace(".", "/")] == transform(np.empty(s, np.uint8)).shape, k
     assert cfg.maxlen == 128 and cfg.head_dim == 64 and cfg.temperature == 2.0 and cfg.cnn_out_shape == (128, 16, 16)
 
 
@@ -161,15 +175,18 @@ def test_cnn_parity(tmp_path, seed):
 def test_cnn_rewrites_match_plain_ops():
     """The width-folded conv and the strided-view max-pool equal the plain XLA ops (odd sizes included)."""
     rng = np.random.default_rng(4)
+    # jitted, as the chunk function runs them: one compile a shape instead of one per primitive (~1 s less CPU)
+    conv, plain_conv = jax.jit(vpt.conv3x3), jax.jit(lambda layer, x: vpt.nn.conv2d(layer, x, padding=1))
+    pool, plain_pool = jax.jit(vpt.max_pool_3_2_1), jax.jit(lambda x: vpt.nn.max_pool(x, 3, 2, 1))
     for c_in, c_out, width in [(3, 16, 32), (3, 32, 10), (5, 8, 7), (3, 64, 8)]:
         x = jnp.asarray(rng.standard_normal((2, 6, width, c_in)), jnp.float32)
         layer = {"weight": jnp.asarray(rng.standard_normal((3, 3, c_in, c_out)), jnp.float32),
                  "bias": jnp.asarray(rng.standard_normal(c_out), jnp.float32)}
-        assert rel_err(vpt.conv3x3(layer, x), vpt.nn.conv2d(layer, x, padding=1)) <= 1e-6
+        assert rel_err(conv(layer, x), plain_conv(layer, x)) <= 1e-6
     assert vpt._width_fold(3, 16, 32) == 2 and vpt._width_fold(3, 64, 32) == 1 and vpt._width_fold(3, 16, 7) == 1
     for h, w in [(8, 6), (7, 6), (8, 5), (1, 2)]:
         x = jnp.asarray(rng.standard_normal((2, h, w, 3)), jnp.float32)
-        np.testing.assert_array_equal(vpt.max_pool_3_2_1(x), vpt.nn.max_pool(x, 3, 2, 1))
+        np.testing.assert_array_equal(pool(x), plain_pool(x))
 
 
 def test_transformer_block_parity_with_state(small):
@@ -219,10 +236,10 @@ def test_whole_policy_parity(tmp_path, seed, kwargs):
 # -------------------------------------------------------------------------- chunking and first
 
 
-def test_chunk_lengths_equal_frame_by_frame(small):
-    _, _, cfg, params, policy = small
+def test_chunk_lengths_equal_frame_by_frame(variant):
+    _, _, cfg, params, policy = variant
     # Shapes are what costs here (each (batch, padded chunk) is one XLA compile): batch 1 at padded lengths
-    # 1, 8 and 64 only, the ones test_converted_folder_backbone compiles too. 70 = 10 x 7 = 64 + 6.
+    # 1, 8 and 64 only, the ones test_converted_folder_backbone compiles too (on the same config). 70 = 10 x 7 = 64 + 6.
     t, piece = 70, 64
     frames = _frames(3, 1, t)
     first = np.zeros((1, t), bool)
@@ -243,14 +260,17 @@ def test_chunk_lengths_equal_frame_by_frame(small):
     late, _ = _run_jax(params, cfg, other, first, chunk=piece, max_chunk=piece)
     horizon = changed + cfg.n_recurrence_layers * (cfg.maxlen - 1)
     assert t - horizon >= 2 * cfg.maxlen
-    assert rel_err(late[:, horizon:], one[:, horizon:]) <= 1e-5
-    assert rel_err(late[:, horizon - 1], one[:, horizon - 1]) > 1e-4
+    assert rel_err(late[:, horizon:], one[:, horizon:]) <= 1e-5  # measured 0.0: bit for bit
+    # the last frame that still sees a changed one, through both blocks at the band's edge, differs by more than
+    # what this test calls equal: measured 5.6e-5 (5.2e-5 to 6.9e-5 at seeds 0-2; SMALL's norms give 2.5e-4)
+    assert rel_err(late[:, horizon - 1], one[:, horizon - 1]) > 1e-5
     assert rel_err(late[:, changed : changed + cfg.maxlen - 1], one[:, changed : changed + cfg.maxlen - 1]) > 1e-3
 
 
-def test_first_resets_in_the_middle_of_a_chunk(small):
-    _, _, cfg, params, policy = small
-    # chunk of cfg.timesteps frames at batch 2: the shape test_whole_policy_parity compiles (batch 1 at 8 for fresh)
+def test_first_resets_in_the_middle_of_a_chunk(variant):
+    _, _, cfg, params, policy = variant
+    # chunk of cfg.timesteps frames at batch 2: the shape test_whole_policy_parity compiles for SMALL_VARIANT (batch 1
+    # at 8 for fresh)
     t = cfg.timesteps
     frames = _frames(6, 2, t)
     first = np.zeros((2, t), bool)
@@ -270,8 +290,8 @@ def test_first_resets_in_the_middle_of_a_chunk(small):
 # ------------------------------------------------------------------------ converted backbone
 
 
-def test_converted_folder_backbone(small, tmp_path):
-    mp, wp, _, _, policy = small
+def test_converted_folder_backbone(variant, tmp_path):
+    mp, wp, _, _, policy = variant
     cfg_json, params, summary = vpt.convert_checkpoint(mp, wp)
     save_converted(tmp_path / "vpt", "vpt", cfg_json, params, {"model": str(mp), "weights": str(wp)})
     bb = load_backbone(tmp_path / "vpt")
