@@ -25,14 +25,24 @@ from jaxadapter import distributed
 from jaxadapter.distributed import DistributedError
 
 REPO = Path(__file__).resolve().parents[1]
+# LLVM's optimisation of the compiled code is most of these runs' CPU time: at the default level a training process
+# here spends about 10 of its 13 CPU-seconds compiling, 6 of them on the train step, which compiles in 2-3 at level 0.
+# Every run that is compared, the one-device reference included, compiles at the same level, and the programs (the
+# sharded step, its collectives, the evaluation) are the same HLO, so the runs must still agree to the same tolerances.
+QUICK_COMPILE = "--xla_backend_optimization_level=0"
 
 
 def env_with(devices: int | None = None, **extra) -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
+    flags = [f for f in env.get("XLA_FLAGS", "").split()
+             if "force_host_platform_device_count" not in f and "backend_optimization_level" not in f]
+    flags.append(QUICK_COMPILE)
     if devices:
         flags.append(f"--xla_force_host_platform_device_count={devices}")
     env["XLA_FLAGS"] = " ".join(flags)
+    # every program into the session's compilation cache (conftest.py), not only those that took a second to compile:
+    # the later runs load the init and random-draw programs, and the resumed group its steps, instead of compiling them
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env.update(extra)
     return env
 
@@ -81,13 +91,39 @@ TRAIN_SCRIPT = textwrap.dedent(
     from jaxadapter.training import adapters, loop
     from tests.test_training import make_standin
 
+
+    def every_process_writes_the_compilation_cache():
+        # JAX writes its persistent compilation cache (the test session's, JAX_COMPILATION_CACHE_DIR) from process 0
+        # only, and on the CPU process 1's programs have keys of their own (their device assignment): without this
+        # the resumed process 1 compiles its steps a second time. A JAX without these internals just compiles.
+        try:
+            from jax._src import compiler, distributed as jax_distributed
+            write = compiler._cache_write
+        except (ImportError, AttributeError):
+            return
+        if not hasattr(jax_distributed.global_state, "process_id"):
+            return
+
+        def write_as_process_0(*args, **kwargs):
+            state = jax_distributed.global_state
+            index, state.process_id = state.process_id, 0
+            try:
+                return write(*args, **kwargs)
+            finally:
+                state.process_id = index
+
+        compiler._cache_write = write_as_process_0
+
+
     if len(sys.argv) > 2:  # --coordinator HOST:PORT N I: one of several processes
         distributed.initialize(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+        every_process_writes_the_compilation_cache()
     out, devices = sys.argv[1], jax.device_count()
-    cache = make_standin(n_episodes=6, length=60, dim=16, seed=3)
+    # 165 training windows (10 steps of 16 an epoch), 33 validation windows (3 evaluation batches, the last padded)
+    cache = make_standin(n_episodes=6, length=40, dim=16, seed=3)
     # the FiLM adapter, small: its step compiles in about two thirds of the transformer's time, in every process
     acfg = adapters.FilmAdapterConfig(feature_dim=16, window=8, width=16, hidden=16, depth=1, context=16)
-    cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=36), epochs=2, seed=5, log_every=1)
+    cfg = loop.TrainConfig(acfg, data=loop.DataConfig(batch=16, eval_batch=16), epochs=2, seed=5, log_every=1)
     result = {"devices": devices}
     try:
         if devices == 4:
