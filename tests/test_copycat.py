@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -28,6 +29,9 @@ from jaxadapter.training.config import AntiCopyConfig, DataConfig, OptimConfig, 
 CFG = TrainConfig(adapters.TransformerAdapterConfig(feature_dim=16, window=6, width=32, depth=1, heads=2, mlp_ratio=2),
                   data=DataConfig(batch=32, eval_batch=128, val_fraction=0.2), optim=OptimConfig(lr=3e-3), epochs=2,
                   log_every=10)
+# The metric and loss code called jitted, as the train and eval steps run it: called eagerly, each of its primitives
+# is an XLA compile of its own at every new shape (the five small tests here: 7.4 s of CPU eagerly, 3.5 s jitted)
+metric_sums, training_loss = jax.jit(losses.metric_sums), jax.jit(losses.training_loss)
 
 
 def _windows(cache, cfg=CFG):
@@ -47,8 +51,9 @@ def test_copy_baseline_closed_form_matches_the_explicit_mixture(seed):
     p_b[np.arange(n), val.prev_button] += s_b
     p_c = (1 - s_c) * np.exp(lc.astype(np.float64))[None].repeat(n, 0)
     p_c[np.arange(n), val.prev_camera] += s_c
-    m = losses.metrics_from_sums(losses.metric_sums(np.log(p_b), np.log(p_c), val.target_button, val.target_camera,
-                                                    prev_button=val.prev_button, prev_camera=val.prev_camera))
+    # unit weights given, as test_change_step_sums_against_numpy gives its weights: one compile for both
+    m = losses.metrics_from_sums(metric_sums(np.log(p_b), np.log(p_c), val.target_button, val.target_camera,
+                                             np.ones(n, np.float32), val.prev_button, val.prev_camera))
     for key in ("ce", "ce_buttons", "ce_camera", "mae", "ce_change", "mae_change"):
         np.testing.assert_allclose(got[f"val_{key}"], m[key], rtol=1e-5, err_msg=key)
     # accuracy is that of repeating a_{T-1}: the share of repeats, and 0 on the change steps by construction
@@ -74,12 +79,12 @@ def test_fit_stay_is_the_maximum_likelihood():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_change_step_sums_against_numpy(seed):
     rng = np.random.default_rng(seed)
-    n = 200
+    n = 190  # as many as the validation windows of test_copy_baseline_closed_form_matches_the_explicit_mixture
     bl, cl = rng.normal(size=(n, actions.N_BUTTON_CLASSES)), rng.normal(size=(n, actions.N_CAMERA_CLASSES))
     classes = np.array(behaviour_classes())
     tgt, prev = classes[rng.integers(0, len(classes), n)], classes[rng.integers(0, len(classes), n)]
     w = rng.random(n)
-    m = losses.metrics_from_sums(losses.metric_sums(bl, cl, tgt[:, 0], tgt[:, 1], w, prev[:, 0], prev[:, 1]))
+    m = losses.metrics_from_sums(metric_sums(bl, cl, tgt[:, 0], tgt[:, 1], w, prev[:, 0], prev[:, 1]))
     lpb = bl - np.log(np.exp(bl).sum(1, keepdims=True))
     lpc = cl - np.log(np.exp(cl).sum(1, keepdims=True))
     on = actions.CAMERA_ON_TABLE[tgt[:, 0]]
@@ -97,7 +102,7 @@ def test_binary_to_classes_inverts_every_round_trip_vector():
     c = np.random.default_rng(0).integers(0, actions.N_CAMERA_CLASSES, b.size)
     c = np.where(actions.CAMERA_ON_TABLE[b] & (b != actions.INVENTORY_CLASS), c, actions.CAMERA_NULL_CLASS)
     valid = ~(actions.CAMERA_ON_TABLE[b] & (b != actions.INVENTORY_CLASS) & (c == actions.CAMERA_NULL_CLASS))
-    rb, rc = binary.binary_to_classes(actions.binary_vector(*actions.classes_to_factored(b, c)))
+    rb, rc = jax.jit(binary.binary_to_classes)(actions.binary_vector(*actions.classes_to_factored(b, c)))
     np.testing.assert_array_equal(np.asarray(rb)[valid], b[valid])
     np.testing.assert_array_equal(np.asarray(rc)[valid], c[valid])
 
@@ -179,9 +184,9 @@ def test_history_dropout_and_change_weight_reach_the_batches():
     # the weighted loss is the weighted mean of the per-window losses
     logits_b = np.random.default_rng(0).normal(size=(64, actions.N_BUTTON_CLASSES)).astype(np.float32)
     logits_c = np.random.default_rng(1).normal(size=(64, actions.N_CAMERA_CLASSES)).astype(np.float32)
-    per = [float(losses.training_loss(jnp.asarray(logits_b[i:i + 1]), jnp.asarray(logits_c[i:i + 1]), b["button"][i:i + 1],
-                                      b["camera"][i:i + 1])) for i in range(64)]
-    got = float(losses.training_loss(jnp.asarray(logits_b), jnp.asarray(logits_c), b["button"], b["camera"], b["weight"]))
+    per = [float(training_loss(jnp.asarray(logits_b[i:i + 1]), jnp.asarray(logits_c[i:i + 1]), b["button"][i:i + 1],
+                               b["camera"][i:i + 1])) for i in range(64)]
+    got = float(training_loss(jnp.asarray(logits_b), jnp.asarray(logits_c), b["button"], b["camera"], b["weight"]))
     np.testing.assert_allclose(got, np.sum(b["weight"] * per) / np.sum(b["weight"]), rtol=1e-5)
     for ablation, withheld in (("history-only", "feats"), ("vision-only", "prev")):
         a, _ = training.make_batch(train, idx, anti_copy=AntiCopyConfig(ablation=ablation), put=lambda x: x)
