@@ -21,10 +21,13 @@ from jaxadapter.training import idm as T
 from jaxadapter.utils import flatten
 
 TC = T.IDMTrainConfig(window=8, stride=8, batch=2, epochs=2, lr=3e-3)
-# As small as the IDM's structure allows (one CNN stack of 8 channels, one transformer block, 16x16 frames): XLA:CPU's
-# compilation of its gradient is most of the test's time, and it grows with the layers, not their widths.
+# As small as the IDM's structure allows (one CNN stack of 8 channels, one transformer block, 16x16 frames), without
+# the norms and the pointwise MLP (options of the VPT net; what is checked here is the fit, its run folder and its
+# resume, not the released layout, which is test_idm's): XLA:CPU's compilation of the gradient is most of the test's
+# time, and it grows with the layers, not their widths.
 _SMALL = I.small_config(hidsize=16, width=1, img=16, heads=2, window=8, chans=(8,), conv3d_out=8)
-CFG = dataclasses.replace(_SMALL, net=dataclasses.replace(_SMALL.net, n_recurrence_layers=1))
+CFG = dataclasses.replace(_SMALL, net=dataclasses.replace(_SMALL.net, n_recurrence_layers=1, conv_norm_groups=None,
+                                                          dense_layer_norm=False, use_pointwise_layer=False))
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +48,13 @@ def test_head_accuracy_counts_change_steps():
     assert acc["exact"] == 0.75 and acc["exact_change"] == 0.0 and acc["camera"] == 1.0
 
 
-@pytest.mark.slow  # XLA:CPU compiles the IDM's gradient (about 10 s of CPU at this size)
+@pytest.mark.slow  # XLA:CPU compiles the IDM's train step (about 9 s of CPU at this size; 14 s with the norms and MLP)
 def test_fit_resume_and_label(data, tmp_path):
     full = T.fit(data, tmp_path / "full", CFG, TC, progress=False, log=lambda s: None)
     assert full["epoch"] == 2 and np.isfinite(full["train_loss"])
     lines = (tmp_path / "full" / "train" / "metrics.jsonl").read_text().splitlines()
     first, last = (json.loads(x) for x in lines)
-    assert last["train_loss"] < first["train_loss"]  # it learns
+    assert last["train_loss"] < first["train_loss"]  # it learns: measured 18.13 -> 16.68
     assert set(last["val"]) >= {"buttons", "camera", "buttons_change", "camera_change", "exact"}
 
     def stop_after_first(msg):
