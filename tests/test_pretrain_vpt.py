@@ -136,10 +136,11 @@ def test_pretrained_folder_is_a_vpt_and_its_released_pair_is_the_same_tower(full
     cfg_json, params, _ = V.convert_checkpoint(model, weights)  # our converter: the same tower, bit for bit
     assert V.VPTConfig.from_json(cfg_json) == CFG and _same(params, bb.params)
     save_converted(tmp_path / "conv", "vpt", cfg_json, params)
-    frames = np.random.default_rng(0).integers(0, 256, (1, 20, 16, 16, 3), dtype=np.uint8)
+    # 40 frames: padded to 64, the chunk shape test_lanes_score_frames_as_the_tower_runs_its_episodes compiles
+    frames = np.random.default_rng(0).integers(0, 256, (1, 40, 16, 16, 3), dtype=np.uint8)
     ours = load_backbone(tmp_path / "conv").encode(frames[0])
     policy = T.load_policy(model, weights)  # strict: every released key name and shape
-    lat, _, _, _, _ = T.run_frames(policy, frames, np.eye(1, 20, dtype=bool), chunk=8)
+    lat, _, _, _, _ = T.run_frames(policy, frames, np.eye(1, 40, dtype=bool), chunk=8)
     assert rel_err(ours, lat[0]) <= 1e-4
 
 
