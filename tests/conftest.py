@@ -42,6 +42,24 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture(scope="module")
+def unoptimised_xla():
+    """A module whose programs compile for far longer than they run asks for this (``pytestmark =
+    pytest.mark.usefixtures("unoptimised_xla")``): they are compiled without most of XLA's optimisation
+    (``jax_disable_most_optimizations``). The caches are cleared on the way in and out: every program of the module
+    is compiled so, whatever ran before in the process, and none compiled so is reused after it."""
+    if jax.config.read("jax_disable_most_optimizations"):  # already so for the whole process
+        yield
+        return
+    jax.clear_caches()
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", False)
+        jax.clear_caches()
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import shutil
 
-import jax
 import numpy as np
 import pytest
 
@@ -27,24 +26,13 @@ PLAN = D.DemoPretraining(seed=3, episodes=3, frames=96, vpt_epochs=4, vpt_lanes=
                                                                  num_attention_heads=2, image_size=32, patch_size=16))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def unoptimised_xla():
-    """This module's programs compiled without most of XLA's optimisation (jax_disable_most_optimizations): each is
-    compiled once and then runs for milliseconds (the VPT train step: 13 ms optimised, 40 ms not), and compiling
-    was most of the file's CPU time (34 of 47 s measured optimised: 11-13 s the VPT train step, 11 s the SigLIP
-    one; about half of that not). What is computed is the same: both towers' held-out numbers agree with an
-    optimised build's to 1e-7. The caches are cleared on the way in and out: every program here is compiled so
-    (whatever ran before in this process), and none compiled so is reused after it."""
-    if jax.config.read("jax_disable_most_optimizations"):  # already so for the whole process
-        yield
-        return
-    jax.clear_caches()
-    jax.config.update("jax_disable_most_optimizations", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_disable_most_optimizations", False)
-        jax.clear_caches()
+# This module's programs compiled without most of XLA's optimisation (jax_disable_most_optimizations): each is
+# compiled once and then runs for milliseconds (the VPT train step: 13 ms optimised, 40 ms not), and compiling
+# was most of the file's CPU time (34 of 47 s measured optimised: 11-13 s the VPT train step, 11 s the SigLIP
+# one; about half of that not). What is computed is the same: both towers' held-out numbers agree with an
+# optimised build's to 1e-7. The caches are cleared on the way in and out: every program here is compiled so
+# (whatever ran before in this process), and none compiled so is reused after it.
+pytestmark = pytest.mark.usefixtures("unoptimised_xla")  # conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -30,25 +30,14 @@ KNOWN = P.PretrainConfig(epochs=15, batch_size=32, learning_rate=3e-3, stride=2,
                          facets=("wall", "pitch"), positives="caption")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def unoptimised_xla():
-    """This module's programs compiled without most of XLA's optimisation (jax_disable_most_optimizations): each is
-    compiled once and then runs for milliseconds, and compiling was most of the file's CPU time (21 of 37 s
-    measured optimised, 10-11 s of it the train step; about half of that not). What is computed is the same: the
-    known-answer run ends as an optimised build's does (val loss 199.0569 -> 17.5254 there, 199.0567 -> 17.5255
-    here; recall the same). The caches are cleared on the way in and out: every program here is compiled so
-    (whatever ran before in this process; the resumed run and its reference share every one), and none compiled
-    so is reused after it."""
-    if jax.config.read("jax_disable_most_optimizations"):  # already so for the whole process
-        yield
-        return
-    jax.clear_caches()
-    jax.config.update("jax_disable_most_optimizations", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_disable_most_optimizations", False)
-        jax.clear_caches()
+# This module's programs compiled without most of XLA's optimisation (jax_disable_most_optimizations): each is
+# compiled once and then runs for milliseconds, and compiling was most of the file's CPU time (21 of 37 s
+# measured optimised, 10-11 s of it the train step; about half of that not). What is computed is the same: the
+# known-answer run ends as an optimised build's does (val loss 199.0569 -> 17.5254 there, 199.0567 -> 17.5255
+# here; recall the same). The caches are cleared on the way in and out: every program here is compiled so
+# (whatever ran before in this process; the resumed run and its reference share every one), and none compiled
+# so is reused after it.
+pytestmark = pytest.mark.usefixtures("unoptimised_xla")  # conftest.py
 
 
 @pytest.fixture(scope="module")
