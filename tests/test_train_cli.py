@@ -1,6 +1,7 @@
 """train.py end to end on a small synthetic dataset: the grid, the table, summary.json, and its errors."""
 
 import contextlib
+import dataclasses
 import functools
 import importlib.util
 import io
@@ -10,24 +11,37 @@ import shutil
 import threading
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 from jaxadapter import actions, rollout
+from jaxadapter.backbones import siglip, vpt
 from jaxadapter.training import adapters
+from jaxadapter.utils import atomic_write_bytes
 
 ROOT = Path(__file__).resolve().parents[1]
 # The grid's training options, given to every train.py here so that its compiled steps serve all the runs (the
-# window, the batch and the schedule's length are compiled in; --seed is not): 2 epochs of windows of 8 steps,
-# 32 a batch, over adapters of one layer (half the default's depth and width, set in train.ADAPTER_CONFIGS by
-# the demo fixture), less to compile and to run. Measured on the 4 x 160-frame demo data, --seed 0 and 1: the
-# transformer adapters' val CE is 0.750, 0.748 (VPT) and 0.746, 0.747 (SigLIP2) of the prior's, val MAE 0.048-0.051
-# against the prior's 0.063 (the default adapters, 2 x 8 steps on 4 x 240 frames: 0.73 of the prior's CE).
-GRID_OPTIONS = ["--epochs", "2", "--window", "8", "--batch", "32"]
+# window, the batch, the learning rate and the schedule's length are compiled in; --seed is not): 2 epochs of
+# windows of 8 steps, 32 a batch, over adapters of one layer (half the default's depth and width, set in
+# train.ADAPTER_CONFIGS by the demo fixture), less to compile and to run; twice the default learning rate, for the
+# 6 steps an epoch of the 4 x 96-frame demo data (222 training windows). Measured there, --seed 0 and 1: the
+# transformer adapters' val CE is 0.673, 0.721 (VPT) and 0.676, 0.722 (SigLIP2) of the prior's, val MAE
+# 0.054-0.060 against the prior's 0.070 (with the default learning rate, VPT's 0.81 of the prior's CE).
+GRID_OPTIONS = ["--epochs", "2", "--window", "8", "--batch", "32", "--lr", "0.004"]
 SMALL_ADAPTERS = {
     "transformer": functools.partial(adapters.TransformerAdapterConfig, width=64, depth=1, heads=2),
     "film": functools.partial(adapters.FilmAdapterConfig, width=64, hidden=128, depth=1, context=64),
 }
+# The demo backbones made smaller, still 192-d (the width the adapters' compiled steps are made for): VPT with
+# one IMPALA stack and one transformer layer (vpt.demo_config has three and two), its chunk function compiled in
+# 2.2-2.3 CPU-s instead of 4.1-4.2; SigLIP2 at 64x64 with one layer (siglip.demo_config: 96x96, three), its
+# encoder in 1.1-1.3 instead of 1.8-2.0, and 40% less to run. Each is compiled twice: for extraction's chunks and
+# for the rollouts' single frames.
+SMALL_VPT = {"impala_chans": (16,), "n_recurrence_layers": 1}
+SMALL_SIGLIP = {"image_size": 64, "num_hidden_layers": 1}
+DEMO_EPISODES, DEMO_FRAMES = 4, 96
+ROLLOUT_FRAMES = 8  # the online column's steps per run: the last one with a whole window of the agent's own frames
 
 
 def _train_module():
@@ -37,32 +51,76 @@ def _train_module():
     return module
 
 
+@pytest.fixture(scope="module", autouse=True)
+def xla_cache_settings_kept():
+    """train.py points this process's XLA compilation cache at its --compile-cache (./cache/xla: here a folder of
+    each test's own) and keeps every program; the test files after this one get the session's settings back
+    (conftest: one cache for the session, shared with the other worker and the subprocesses). The cache's keys
+    hold the folder's path (jax puts it in the compile options), so what is compiled under another one is not
+    found there."""
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    before = {n: getattr(jax.config, n) for n in names}
+    yield
+    for n, v in before.items():
+        jax.config.update(n, v)
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """A small version of the default demo: 4 synthetic episodes of 160 frames, the two random demo backbones and
-    small adapters (this module's own train.py, so no other test sees them)."""
+    """A small version of the default demo: DEMO_EPISODES synthetic episodes of DEMO_FRAMES frames, the two random
+    demo backbones made smaller (SMALL_VPT, SMALL_SIGLIP) and small adapters (this module's own train.py, so no
+    other test sees them)."""
     train = _train_module()
     train.ADAPTER_CONFIGS = SMALL_ADAPTERS
     root = tmp_path_factory.mktemp("demo")
-    data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=4, frames=160, log=lambda *a: None)
+    demo_vpt, demo_siglip = vpt.demo_config, siglip.demo_config
+    with pytest.MonkeyPatch.context() as mp:  # each folder's config.json keeps its own: every later load reads it
+        mp.setattr(vpt, "demo_config", lambda: dataclasses.replace(demo_vpt(), **SMALL_VPT))
+        mp.setattr(siglip, "demo_config", lambda: dataclasses.replace(demo_siglip(), **SMALL_SIGLIP))
+        data, backbones = train.prepare_demo(root / "data", root / "weights", episodes=DEMO_EPISODES,
+                                             frames=DEMO_FRAMES, log=lambda *a: None)
     return train, root, data, backbones
 
 
 @pytest.fixture(scope="module")
 def grid(demo):
-    """The 2 x 2 grid, 2 epochs (GRID_OPTIONS), with its online column (1 world x 20 steps per run), trained once:
-    (its printout, summary.json, the SigLIP2 feature cache it made)."""
+    """The 2 x 2 grid, 2 epochs (GRID_OPTIONS), with its online column (1 world x ROLLOUT_FRAMES steps per run),
+    trained once: (its printout, summary.json, the SigLIP2 feature cache it made)."""
     train, root, data, (vpt_bb, siglip_bb) = demo
     argv = ["--data", str(data), "--backbone", str(vpt_bb), "--backbone", str(siglip_bb), "--compare", *GRID_OPTIONS,
             "--runs", str(root / "runs"), "--name", "grid", "--rollouts", "1"]
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
-        mp.setattr(train, "ROLLOUT_FRAMES", 20)
+        mp.setattr(train, "ROLLOUT_FRAMES", ROLLOUT_FRAMES)
+        # compare.png once, at the end (a grid that has run a minute also draws it between the backbones)
+        mp.setattr(train.experiment, "COMPARE_EVERY_S", float("inf"))
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
             assert train.main(argv) == 0
     (siglip_cache,) = (root / "cache").glob("*-demo-siglip2-*")
     return out.getvalue(), json.loads((root / "runs" / "grid" / "summary.json").read_text()), siglip_cache
+
+
+# A 1x1 PNG: the figure file the tests after the grid's write (placeholder_figures)
+PLACEHOLDER_PNG = bytes.fromhex("89504e470d0a1a0a0000000d49484452000000010000000108000000003a7e9b55"
+                                "0000000a49444154789c636000000002000148afa4710000000049454e44ae426082")
+
+
+@pytest.fixture
+def placeholder_figures(monkeypatch):
+    """curves.png and compare.png written as PLACEHOLDER_PNG instead of drawn: the grid's test checks the drawn
+    ones. The four tests of resuming, overwriting and unreadable episodes that use this run train.py a dozen
+    times: 17 figures, 0.3-0.7 CPU-s each with matplotlib, some 7 CPU-s in all, more than the rest of these tests
+    (4.6 CPU-s). The run files a training curve is made from are still read (loop.draw_curves), and the figure
+    files are still there for --overwrite to replace and for a resumed run to write again."""
+    from jaxadapter.training import loop, plots
+
+    def placeholder(path, *args, **kwargs):
+        atomic_write_bytes(Path(path), PLACEHOLDER_PNG)
+        return Path(path)
+
+    monkeypatch.setattr(loop, "training_curves", placeholder)
+    monkeypatch.setattr(plots, "comparison", placeholder)
 
 
 def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
@@ -100,18 +158,19 @@ def test_compare_grid_beats_the_prior_and_writes_summary(demo, grid):
     for r in summary["runs"]:
         assert (Path(r["run_dir"]) / "val_windows.npz").is_file(), r["name"]
     # the online column: every run's agent and the baselines on the same world, in the table and in summary.json
-    assert "online: 1 x 20 steps" in out and "baseline: scripted" in out
+    assert f"online: 1 x {ROLLOUT_FRAMES} steps" in out and "baseline: scripted" in out
     for r in runs.values():
         assert set(r["rollouts"]) >= {"episodes", "frames", "seed", "agent", "baselines", "summary"}
-        assert r["rollouts"]["frames"] == 20 and Path(r["rollouts"]["summary"]).is_file()
+        assert r["rollouts"]["frames"] == ROLLOUT_FRAMES and Path(r["rollouts"]["summary"]).is_file()
         assert r["rollouts"]["baselines"]["scripted"]["agreement_buttons"] == 1.0
     # played beside the training of the next runs, the scores are those of the agent played alone afterwards
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)  # the runs name their feature caches as the command was given them
         for key in (("vpt", "transformer"), ("siglip2", "film")):
             r = runs[key]
-            alone = rollout.run_rollouts(r["run_dir"], 1, 20, r["rollouts"]["seed"], train.ROLLOUT_TEMPERATURE,
-                                         log=lambda *a: None, out_dir=root / "alone" / r["name"])
+            alone = rollout.run_rollouts(r["run_dir"], 1, ROLLOUT_FRAMES, r["rollouts"]["seed"],
+                                         train.ROLLOUT_TEMPERATURE, log=lambda *a: None,
+                                         out_dir=root / "alone" / r["name"])
             assert alone["agent"] == r["rollouts"]["agent"], key
 
 
@@ -165,7 +224,8 @@ def test_errors_are_one_clear_line(demo, grid, monkeypatch, capsys, tmp_path):
     shutil.rmtree(tmp_path / "runs", ignore_errors=True)
 
 
-def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, monkeypatch, capsys, tmp_path):
+def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, placeholder_figures, monkeypatch,
+                                                                  capsys, tmp_path):
     train, root, data, (vpt_bb, siglip_bb) = demo
     monkeypatch.chdir(tmp_path)
     runs = tmp_path / "runs"
@@ -224,7 +284,8 @@ def test_an_existing_run_is_refused_unless_resumed_or_overwritten(demo, grid, mo
     assert e.value.code == 2 and "not allowed with argument --" in capsys.readouterr().err
 
 
-def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid, monkeypatch, capsys, tmp_path):
+def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid, placeholder_figures, monkeypatch,
+                                                                      capsys, tmp_path):
     """--overwrite replaces a run only once its new training is complete; Ctrl-C during the second run leaves the
     first one replaced, the other three as they were, and a hint that works."""
     train, root, data, (vpt_bb, siglip_bb) = demo
@@ -268,14 +329,15 @@ def test_an_interrupted_overwrite_keeps_every_run_it_had_not_replaced(demo, grid
     assert hinted[0].endswith("train.py") and train.parse_args(hinted[1:]).resume
 
 
-def test_an_interrupted_overwrite_run_again_takes_up_where_it_stopped(demo, grid, monkeypatch, capsys, tmp_path):
+def test_an_interrupted_overwrite_run_again_takes_up_where_it_stopped(demo, grid, placeholder_figures, monkeypatch,
+                                                                      capsys, tmp_path):
     """The same --overwrite again after Ctrl-C: the run it had replaced is not trained again, the run it was
     training resumes from its last finished epoch (README: "run the same command again")."""
     train, root, data, (vpt_bb, siglip_bb) = demo
     monkeypatch.chdir(tmp_path)
+    shutil.copytree(root / "runs" / "grid", tmp_path / "g")  # an existing grid, trained by the grid fixture
     argv = ["--data", str(data), "--backbone", str(siglip_bb), "--cache", str(grid[2]), "--compare", "--no-ablations",
             *GRID_OPTIONS, "--runs", str(tmp_path), "--name", "g"]  # the grid's options: its compiled steps
-    assert train.main(argv) == 0
     real, epochs = train.experiment.training._train_epoch, []
 
     def interrupted(run, state, plan, cfg, epoch, step):
@@ -307,8 +369,8 @@ def test_an_interrupted_overwrite_run_again_takes_up_where_it_stopped(demo, grid
     assert not (tmp_path / "g" / ".overwrite").exists()
 
 
-def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(demo, grid, monkeypatch, capsys,
-                                                                             tmp_path):
+def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(demo, grid, placeholder_figures,
+                                                                             monkeypatch, capsys, tmp_path):
     """A malformed .jsonl line: the others train, the end of the output names the file and why, exit 1 (0 with
     --skip-bad). The default run name has the data folder in it, so a second dataset is not refused."""
     train, root, data, (vpt_bb, siglip_bb) = demo
@@ -321,8 +383,9 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
 
     # the demo's four episodes and a fifth, torn one (a copy of the last, one line cut short): the four that are
     # read are the grid's, so the split, the windows and the schedule's length are too and the grid's compiled
-    # steps serve this run (three episodes would compile them again: ~9 of this test's ~11 s), and so do the
-    # floor's draws (their key is the episodes' simulations and targets, not the folder)
+    # steps serve this run (three episodes would compile the transformer's train and eval steps again, some 15
+    # CPU-s, ten times this test), and so do the floor's draws (their key is the episodes' simulations and
+    # targets, not the folder)
     second = tmp_path / "second"
     shutil.copytree(data, second)
     last = sorted(second.rglob("*.jsonl"))[-1]
@@ -332,6 +395,9 @@ def test_unreadable_episodes_are_listed_at_the_end_and_exit_1_unless_skip_bad(de
     lines[5] = lines[5][:-7]  # a torn line
     jsonl.write_text("\n".join(lines) + "\n")
     shutil.copytree(root / "cache" / "oracle", tmp_path / "oracle")
+    # and the grid's SigLIP2 features of those four (a cache is not bound to its data folder): only the torn
+    # episode is extracted, and fails
+    shutil.copytree(grid[2], tmp_path / "cache")
     argv = ["--data", str(second), "--cache", str(tmp_path / "cache")] + common
     assert train.main(argv) == 1
     err = capsys.readouterr().err
